@@ -1,0 +1,176 @@
+"""Device-side element geometry (jnp): volumes, areas, perimeters, centroids, normals, ordering.
+
+All functions take element-gathered positions, work on any leading batch shape, are jit/vmap
+friendly and return finite values for degenerate or inverted elements. Padded vertex slots of an
+element repeat one of its real vertices (see `maven_jax.scene`), which keeps the formulas exact:
+a triangle stored in a width-4 facet row repeats vertex 0 in slot 3, so the quad formulas below
+reduce to the triangle ones; a tet stored in a width-8 cell row uses the tet branch.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from maven_jax.mesh import HEX_FACES, TET_FACES
+
+_TINY = 1e-30
+_G = 0.5 / np.sqrt(3.0)
+# 2x2x2 Gauss points on [0,1]^3; det J of a trilinear map is of degree <= 2 per axis, so this
+# rule integrates the hex volume exactly.
+_GAUSS = np.array(
+    [[0.5 + a, 0.5 + b, 0.5 + c] for a in (-_G, _G) for b in (-_G, _G) for c in (-_G, _G)]
+)
+_HEX_REF = np.array(
+    [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float
+)
+
+
+def safe_norm(v: jnp.ndarray, axis: int = -1, keepdims: bool = False) -> jnp.ndarray:
+    """Euclidean norm whose gradient is finite at zero."""
+    sq = jnp.sum(v * v, axis=axis, keepdims=keepdims)
+    return jnp.where(sq > _TINY, jnp.sqrt(jnp.maximum(sq, _TINY)), 0.0)
+
+
+def cross(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """Cross product written out (cheaper than jnp.cross on CPU for small trailing dims)."""
+    return jnp.stack(
+        [
+            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
+        ],
+        axis=-1,
+    )
+
+
+def det3(a: jnp.ndarray, b: jnp.ndarray, c: jnp.ndarray) -> jnp.ndarray:
+    """Determinant of the 3x3 matrix with columns a, b, c (= a . (b x c))."""
+    return jnp.sum(a * cross(b, c), axis=-1)
+
+
+def tet_volume(x: jnp.ndarray) -> jnp.ndarray:
+    """Signed volume of tets, x [...,4,3]; positive for VTK order."""
+    return (
+        det3(x[..., 1, :] - x[..., 0, :], x[..., 2, :] - x[..., 0, :], x[..., 3, :] - x[..., 0, :])
+        / 6.0
+    )
+
+
+def _hex_shape_gradients() -> np.ndarray:
+    """d N_a / d xi at the Gauss points, [8 gauss, 8 nodes, 3]."""
+    grads = np.zeros((8, 8, 3))
+    for g, (u, v, w) in enumerate(_GAUSS):
+        for a, (p, q, r) in enumerate(_HEX_REF):
+            fu, fv, fw = (u if p else 1 - u), (v if q else 1 - v), (w if r else 1 - w)
+            du, dv, dw = (1 if p else -1), (1 if q else -1), (1 if r else -1)
+            grads[g, a] = [du * fv * fw, fu * dv * fw, fu * fv * dw]
+    return grads
+
+
+_HEX_DN = _hex_shape_gradients()
+
+
+def hex_volume(x: jnp.ndarray) -> jnp.ndarray:
+    """Signed volume of trilinear hexes, x [...,8,3] in VTK order; exact (2x2x2 Gauss of det J)."""
+    jac = jnp.einsum("gak,...ai->...gik", _HEX_DN.astype(x.dtype), x)  # [...,8,3(i),3(k)]
+    det = det3(jac[..., :, 0], jac[..., :, 1], jac[..., :, 2])
+    return jnp.sum(det, axis=-1) / 8.0
+
+
+def facet_vector_area(x: jnp.ndarray) -> jnp.ndarray:
+    """Area vector of facets, x [...,4,3]: half the cross product of the diagonals.
+
+    Exact for triangles (slot 3 repeats vertex 0) and planar quads; for a warped quad it is the
+    area of its projection on the mean plane.
+    """
+    return 0.5 * cross(x[..., 2, :] - x[..., 0, :], x[..., 3, :] - x[..., 1, :])
+
+
+def facet_area(x: jnp.ndarray) -> jnp.ndarray:
+    """Area of facets, x [...,4,3]."""
+    return safe_norm(facet_vector_area(x))
+
+
+def facet_normal(x: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Unit normal and validity of facets, x [...,4,3]; a zero-area facet gets (0,0,0), False."""
+    a = facet_vector_area(x)
+    n = safe_norm(a, keepdims=True)
+    valid = n[..., 0] > 1e-12 * jnp.maximum(1.0, facet_perimeter(x) ** 2)
+    return jnp.where(valid[..., None], a / jnp.maximum(n, _TINY), 0.0), valid
+
+
+def facet_perimeter(x: jnp.ndarray) -> jnp.ndarray:
+    """Perimeter of facets, x [...,4,3] (a triangle's repeated slot adds a zero-length edge)."""
+    return jnp.sum(safe_norm(jnp.roll(x, -1, axis=-2) - x), axis=-1)
+
+
+def masked_centroid(x: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """Mean of the real vertices, x [...,K,3], mask [...,K]."""
+    m = mask.astype(x.dtype)[..., None]
+    return jnp.sum(x * m, axis=-2) / jnp.maximum(jnp.sum(m, axis=-2), 1.0)
+
+
+def centroid_vectors(x: jnp.ndarray, mask: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Centroid [...,3] and centroid->vertex vectors [...,K,3] (zero on padded slots)."""
+    c = masked_centroid(x, mask)
+    return c, jnp.where(mask[..., None], x - c[..., None, :], 0.0)
+
+
+def sort_by_distance(vectors: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """Permutation [...,K] ordering real slots by distance to the centroid, padded slots last.
+
+    Stable: equal distances keep their local index order.
+    """
+    d = jnp.where(mask, jnp.sum(vectors * vectors, axis=-1), jnp.inf)
+    return jnp.argsort(d, axis=-1, stable=True)
+
+
+def cell_volume(x: jnp.ndarray, nverts: jnp.ndarray) -> jnp.ndarray:
+    """Signed volume of cells stored in width-8 rows, x [...,8,3], nverts [...] (4 | 8)."""
+    return jnp.where(nverts == 4, tet_volume(x[..., :4, :]), hex_volume(x))
+
+
+def cell_surface_area(x: jnp.ndarray, nverts: jnp.ndarray) -> jnp.ndarray:
+    """Total surface area of cells, x [...,8,3], nverts [...] (4 | 8)."""
+    tet = jnp.sum(facet_area(x[..., TET_FACES, :]), axis=-1)
+    hex_ = jnp.sum(facet_area(x[..., HEX_FACES, :]), axis=-1)
+    return jnp.where(nverts == 4, tet, hex_)
+
+
+class ElementGeometry(NamedTuple):
+    """Per-step geometry of every cell and facet of a padded scene (zero on padded entries)."""
+
+    cell_volume: jnp.ndarray  # [C]
+    cell_area: jnp.ndarray  # [C] total surface area
+    cell_centroid: jnp.ndarray  # [C,3]
+    cell_vectors: jnp.ndarray  # [C,8,3] centroid -> vertex, zero on unused slots
+    facet_area: jnp.ndarray  # [F]
+    facet_perimeter: jnp.ndarray  # [F]
+    facet_centroid: jnp.ndarray  # [F,3]
+    facet_vectors: jnp.ndarray  # [F,4,3]
+    facet_normal: jnp.ndarray  # [F,3] unit, zero where degenerate
+
+
+def element_geometry(pos: jnp.ndarray, scene) -> ElementGeometry:
+    """All element geometry of `scene` (a `maven_jax.scene.Scene`) at vertex positions pos [V,3]."""
+    xc = pos[scene.cells]
+    xf = pos[scene.facets]
+    cm = scene.cell_mask.astype(pos.dtype)
+    fm = scene.facet_mask.astype(pos.dtype)
+    c_cen, c_vec = centroid_vectors(xc, scene.cell_vmask)
+    f_cen, f_vec = centroid_vectors(xf, scene.facet_vmask)
+    normal, _ = facet_normal(xf)
+    return ElementGeometry(
+        cell_volume=cell_volume(xc, scene.cell_nverts) * cm,
+        cell_area=cell_surface_area(xc, scene.cell_nverts) * cm,
+        cell_centroid=c_cen * cm[:, None],
+        cell_vectors=c_vec * cm[:, None, None],
+        facet_area=facet_area(xf) * fm,
+        facet_perimeter=facet_perimeter(xf) * fm,
+        facet_centroid=f_cen * fm[:, None],
+        facet_vectors=f_vec * fm[:, None, None],
+        facet_normal=normal * fm[:, None],
+    )

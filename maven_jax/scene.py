@@ -1,0 +1,244 @@
+"""Padded device tuples for one scene, size buckets, and batching.
+
+A `Scene` holds the static topology of a scene padded to a `Bucket`, so that a dataset compiles a
+handful of shapes. Padding conventions (every consumer relies on them):
+- padded vertices, cells, facets, edges have mask False; their index rows point at vertex 0;
+- inside a real element, unused slots repeat the element's first vertex and have slot mask False
+  (a triangle in a width-4 facet row, a tet in a width-8 cell row), which keeps
+  `maven_jax.geometry` exact;
+- incidence tables (`cell_facets`, `facet_cells`) point at entry 0 where their mask is False.
+Padding never changes a result on real entries (tests/test_scene.py proves it).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import chex
+import flax.struct
+import jax
+import numpy as np
+
+from maven_jax.mesh import MAX_CELL_FACETS, Topology, build_topology, contact_vertices
+
+
+class Bucket(NamedTuple):
+    """Padded sizes: vertices, cells, facets, mesh edges, facet contact pairs, world edges."""
+
+    vertices: int
+    cells: int
+    facets: int
+    edges: int
+    contacts: int
+    world_edges: int
+
+
+def bucket_size(n: int, minimum: int = 8) -> int:
+    """Smallest m = {4,5,6,7}·2^k with m >= max(n, minimum): at most 25 % padding, few shapes."""
+    n = max(int(n), minimum)
+    k = max(0, math.floor(math.log2(n)) - 2)
+    while True:
+        for mult in (4, 5, 6, 7):
+            if mult * 2**k >= n:
+                return mult * 2**k
+        k += 1
+
+
+def can_touch(topology: Topology, self_contact: bool = False) -> bool:
+    """True when the scene has two contact-eligible facets of different bodies (or self-contact)."""
+    bodies = np.unique(topology.facet_body[topology.facet_contact])
+    has_kinematic = bool(np.any(topology.facet_kinematic))
+    has_deformable = bool(np.any(topology.facet_contact & ~topology.facet_kinematic))
+    return has_deformable and (has_kinematic or self_contact or len(bodies) > 1)
+
+
+def contact_capacity(topology: Topology, factor: float = 2.0, self_contact: bool = False) -> int:
+    """Default facet-pair capacity: factor x deformable contact facets; 0 if untouchable."""
+    if not can_touch(topology, self_contact):
+        return 0
+    n = int(np.sum(topology.facet_contact & ~topology.facet_kinematic))
+    return bucket_size(factor * n)
+
+
+def bucket_for(
+    topology: Topology, num_vertices: int, contact_factor: float = 2.0, self_contact: bool = False
+) -> Bucket:
+    """The bucket of one scene: each count rounded up by `bucket_size`."""
+    cap = contact_capacity(topology, contact_factor, self_contact)
+    return Bucket(
+        vertices=bucket_size(num_vertices),
+        cells=bucket_size(topology.num_cells),
+        facets=bucket_size(topology.num_facets),
+        edges=bucket_size(len(topology.edges)),
+        contacts=cap,
+        world_edges=cap,
+    )
+
+
+def merge_buckets(buckets) -> Bucket:
+    """Elementwise max: one bucket that fits every scene of a group."""
+    return Bucket(*(max(b[i] for b in buckets) for i in range(len(Bucket._fields))))
+
+
+@flax.struct.dataclass
+class Scene:
+    """Static padded topology of one scene (or a batch of scenes, leading axis)."""
+
+    node_type: np.ndarray  # [V] int32
+    vertex_mask: np.ndarray  # [V] bool
+    vertex_contact: np.ndarray  # [V] bool: on a contact-eligible facet
+    vertex_body: np.ndarray  # [V] int32
+    mesh_pos: np.ndarray  # [V,3] float32 rest positions
+    cells: np.ndarray  # [C,8] int32
+    cell_vmask: np.ndarray  # [C,8] bool
+    cell_nverts: np.ndarray  # [C] int32 (4 | 8; 8 on padding)
+    cell_mask: np.ndarray  # [C] bool
+    cell_facets: np.ndarray  # [C,6] int32
+    cell_facet_mask: np.ndarray  # [C,6] bool
+    facets: np.ndarray  # [F,4] int32
+    facet_vmask: np.ndarray  # [F,4] bool
+    facet_mask: np.ndarray  # [F] bool
+    facet_cells: np.ndarray  # [F,2] int32
+    facet_cell_mask: np.ndarray  # [F,2] bool
+    facet_contact: np.ndarray  # [F] bool
+    facet_kinematic: np.ndarray  # [F] bool
+    facet_body: np.ndarray  # [F] int32
+    edges: np.ndarray  # [E,2] int32 undirected mesh edges
+    edge_mask: np.ndarray  # [E] bool
+    contact_capacity: int = flax.struct.field(pytree_node=False, default=0)
+    world_capacity: int = flax.struct.field(pytree_node=False, default=0)
+
+    @property
+    def has_contact(self) -> bool:
+        """Static: False compiles no contact search at all."""
+        return self.contact_capacity > 0
+
+    @property
+    def bucket(self) -> Bucket:
+        return Bucket(
+            self.node_type.shape[-1],
+            self.cells.shape[-2],
+            self.facets.shape[-2],
+            self.edges.shape[-2],
+            self.contact_capacity,
+            self.world_capacity,
+        )
+
+
+def _pad(a: np.ndarray, n: int, fill, name: str) -> np.ndarray:
+    if a.shape[0] > n:
+        raise ValueError(f"{name}: {a.shape[0]} entries do not fit the bucket size {n}")
+    out = np.full((n, *a.shape[1:]), fill, dtype=a.dtype)
+    out[: a.shape[0]] = a
+    return out
+
+
+def _fill_slots(table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Replace -1 slots by the row's first vertex; return (table, slot mask)."""
+    mask = table >= 0
+    return np.where(mask, table, table[:, :1]), mask
+
+
+def make_scene(
+    mesh_pos,
+    node_type,
+    cells_tet=None,
+    cells_hex=None,
+    obstacle_facets=None,
+    bucket: Bucket | None = None,
+    topology: Topology | None = None,
+    contact_factor: float = 2.0,
+    self_contact: bool = False,
+) -> Scene:
+    """Build the padded `Scene` of one trajectory's static arrays (host numpy)."""
+    mesh_pos = np.asarray(mesh_pos, np.float32)
+    num_v = mesh_pos.shape[0]
+    chex.assert_shape(mesh_pos, (num_v, 3))
+    node_type = np.asarray(node_type, np.int32)
+    chex.assert_shape(node_type, (num_v,))
+    topo = topology or build_topology(cells_tet, cells_hex, obstacle_facets, num_v)
+    own = bucket_for(topo, num_v, contact_factor, self_contact)
+    bucket = bucket or own
+    if own.contacts and not bucket.contacts:
+        raise ValueError("bucket has no contact capacity but the scene can touch")
+    cells, cell_vmask = (
+        _fill_slots(topo.cells)
+        if topo.num_cells
+        else (np.zeros((0, 8), np.int32), np.zeros((0, 8), bool))
+    )
+    facets, facet_vmask = (
+        _fill_slots(topo.facets)
+        if topo.num_facets
+        else (np.zeros((0, 4), np.int32), np.zeros((0, 4), bool))
+    )
+    cell_facets = topo.cell_facets.reshape(-1, MAX_CELL_FACETS)
+    facet_cells = topo.facet_cells.reshape(-1, 2)
+    V, C, F, E = bucket.vertices, bucket.cells, bucket.facets, bucket.edges
+    return Scene(
+        node_type=_pad(node_type, V, 0, "vertices"),
+        vertex_mask=_pad(np.ones(num_v, bool), V, False, "vertices"),
+        vertex_contact=_pad(contact_vertices(topo, num_v), V, False, "vertices"),
+        vertex_body=_pad(topo.vertex_body, V, 0, "vertices"),
+        mesh_pos=_pad(mesh_pos, V, 0.0, "vertices"),
+        cells=_pad(cells.astype(np.int32), C, 0, "cells"),
+        cell_vmask=_pad(cell_vmask, C, False, "cells"),
+        cell_nverts=_pad(topo.cell_nverts.astype(np.int32), C, 8, "cells"),
+        cell_mask=_pad(np.ones(topo.num_cells, bool), C, False, "cells"),
+        cell_facets=_pad(np.maximum(cell_facets, 0).astype(np.int32), C, 0, "cells"),
+        cell_facet_mask=_pad(cell_facets >= 0, C, False, "cells"),
+        facets=_pad(facets.astype(np.int32), F, 0, "facets"),
+        facet_vmask=_pad(facet_vmask, F, False, "facets"),
+        facet_mask=_pad(np.ones(topo.num_facets, bool), F, False, "facets"),
+        facet_cells=_pad(np.maximum(facet_cells, 0).astype(np.int32), F, 0, "facets"),
+        facet_cell_mask=_pad(facet_cells >= 0, F, False, "facets"),
+        facet_contact=_pad(topo.facet_contact, F, False, "facets"),
+        facet_kinematic=_pad(topo.facet_kinematic, F, False, "facets"),
+        facet_body=_pad(topo.facet_body.astype(np.int32), F, 0, "facets"),
+        edges=_pad(topo.edges.astype(np.int32), E, 0, "edges"),
+        edge_mask=_pad(np.ones(len(topo.edges), bool), E, False, "edges"),
+        contact_capacity=bucket.contacts,
+        world_capacity=bucket.world_edges,
+    )
+
+
+def scene_from_trajectory(traj: dict, bucket: Bucket | None = None, **kwargs) -> Scene:
+    """`make_scene` on a dataset trajectory dict (see docs/design.md)."""
+    return make_scene(
+        traj["mesh_pos"],
+        traj["node_type"],
+        traj.get("cells_tet"),
+        traj.get("cells_hex"),
+        traj.get("obstacle_facets"),
+        bucket=bucket,
+        **kwargs,
+    )
+
+
+def trajectory_bucket(traj: dict, **kwargs) -> Bucket:
+    """Bucket of a dataset trajectory dict."""
+    topo = build_topology(
+        traj.get("cells_tet"),
+        traj.get("cells_hex"),
+        traj.get("obstacle_facets"),
+        traj["mesh_pos"].shape[0],
+    )
+    return bucket_for(topo, traj["mesh_pos"].shape[0], **kwargs)
+
+
+def pad_vertices(a: np.ndarray, num_vertices: int, axis: int = 0) -> np.ndarray:
+    """Zero-pad a per-vertex array (e.g. world_pos [T,V,3]) along `axis` to the bucket size."""
+    a = np.asarray(a)
+    if a.shape[axis] > num_vertices:
+        raise ValueError(f"{a.shape[axis]} vertices do not fit the bucket size {num_vertices}")
+    width = [(0, 0)] * a.ndim
+    width[axis] = (0, num_vertices - a.shape[axis])
+    return np.pad(a, width)
+
+
+def stack_scenes(scenes) -> Scene:
+    """Batch scenes of one bucket along a new leading axis."""
+    buckets = {s.bucket for s in scenes}
+    if len(buckets) != 1:
+        raise ValueError(f"stack_scenes needs one bucket, got {sorted(buckets)}")
+    return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *scenes)

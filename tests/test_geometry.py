@@ -1,0 +1,181 @@
+"""Element geometry against independent truths: analytic values, fine subdivision, invariances."""
+
+import itertools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+from scipy.spatial.transform import Rotation
+
+from maven_jax import geometry, meshgen, scene
+
+UNIT_HEX = np.array(
+    [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1.0]]
+)
+
+
+def trilinear(corners, uvw):
+    """Map reference points uvw [...,3] through the trilinear hex with `corners` [8,3]."""
+    u, v, w = uvw[..., 0:1], uvw[..., 1:2], uvw[..., 2:3]
+    out = 0.0
+    for a, (p, q, r) in enumerate(UNIT_HEX.astype(int)):
+        out = out + corners[a] * (u if p else 1 - u) * (v if q else 1 - v) * (w if r else 1 - w)
+    return out
+
+
+def fine_tet_volume(corners, n=24):
+    """Volume of a trilinear hex by a Kuhn tet split of an n^3 subdivision (converges O(n^-2))."""
+    ref, tets = meshgen.tet_box((n, n, n))
+    x = trilinear(corners, ref)[tets]
+    e1, e2, e3 = (x[:, i] - x[:, 0] for i in (1, 2, 3))
+    return float(np.sum(np.einsum("ni,ni->n", e1, np.cross(e2, e3))) / 6.0)
+
+
+class TestVolumes(chex.TestCase):
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_unit_elements(self):
+        tet = jnp.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
+        vol = self.variant(geometry.tet_volume)(tet)
+        np.testing.assert_allclose(vol, 1 / 6, rtol=1e-6)
+        regular = jnp.array([[1, 1, 1], [-1, 1, -1], [1, -1, -1], [-1, -1, 1.0]])
+        np.testing.assert_allclose(
+            self.variant(geometry.tet_volume)(regular), (2 * np.sqrt(2)) ** 3 / (6 * np.sqrt(2))
+        )
+        np.testing.assert_allclose(self.variant(geometry.hex_volume)(jnp.asarray(UNIT_HEX)), 1.0)
+        area = self.variant(geometry.cell_surface_area)(jnp.asarray(UNIT_HEX), jnp.array(8))
+        np.testing.assert_allclose(area, 6.0, rtol=1e-6)
+        tet8 = jnp.concatenate([tet, jnp.repeat(tet[:1], 4, axis=0)])
+        np.testing.assert_allclose(
+            self.variant(geometry.cell_surface_area)(tet8, jnp.array(4)),
+            1.5 + np.sqrt(3) / 2,
+            rtol=1e-6,
+        )
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_sheared_hex_matches_convex_hull(self):
+        shear = np.array([[1.0, 0.7, 0.2], [0.0, 1.3, -0.4], [0.0, 0.0, 0.8]])
+        corners = UNIT_HEX @ shear.T
+        vol = self.variant(geometry.hex_volume)(jnp.asarray(corners))
+        np.testing.assert_allclose(vol, ConvexHull(corners).volume, rtol=1e-5)
+
+
+def test_trilinear_hex_with_warped_faces_matches_fine_subdivision():
+    rng = np.random.default_rng(0)
+    corners = UNIT_HEX + 0.25 * rng.standard_normal((8, 3))
+    exact = float(geometry.hex_volume(jnp.asarray(corners, jnp.float32)))
+    coarse, fine = fine_tet_volume(corners, 12), fine_tet_volume(corners, 24)
+    richardson = (4 * fine - coarse) / 3  # removes the O(n^-2) term
+    assert abs(fine - exact) < abs(coarse - exact)
+    np.testing.assert_allclose(exact, richardson, rtol=1e-5)
+
+
+def test_domain_volume_equals_sum_of_cells():
+    """A globally trilinear domain meshed by sub-hexes: summed cell volumes = domain volume."""
+    rng = np.random.default_rng(1)
+    corners = UNIT_HEX * [2.0, 1.0, 3.0] + 0.3 * rng.standard_normal((8, 3))
+    ref, cells = meshgen.hex_box((3, 4, 2))
+    pts = trilinear(corners, ref)
+    total = np.sum(geometry.hex_volume(jnp.asarray(pts[cells], jnp.float32)))
+    np.testing.assert_allclose(
+        total, geometry.hex_volume(jnp.asarray(corners, jnp.float32)), rtol=1e-5
+    )
+    pts_t, tets = meshgen.tet_box((3, 4, 2), size=(2.0, 1.0, 3.0))
+    np.testing.assert_allclose(
+        np.sum(geometry.tet_volume(jnp.asarray(pts_t[tets]))), 6.0, rtol=1e-5
+    )
+
+
+def test_rigid_motion_invariance_with_large_offset():
+    rng = np.random.default_rng(2)
+    pts, cells = meshgen.hex_box((2, 2, 2))
+    pts = pts + 0.1 * rng.standard_normal(pts.shape)
+    rot = Rotation.random(random_state=3).as_matrix()
+    moved = pts @ rot.T + 1e3
+    sc = scene.make_scene(pts, np.zeros(len(pts)), None, cells, None)
+    geom = jax.jit(geometry.element_geometry)
+    a = geom(jnp.asarray(pts, jnp.float32), sc)
+    b = geom(jnp.asarray(moved, jnp.float32), sc)
+    for name in ("cell_volume", "cell_area", "facet_area", "facet_perimeter"):
+        np.testing.assert_allclose(
+            getattr(b, name), getattr(a, name), rtol=2e-3, atol=1e-4, err_msg=name
+        )
+    np.testing.assert_allclose(b.facet_normal, a.facet_normal @ rot.T, atol=2e-3)
+
+
+def test_facet_area_perimeter_triangle_and_quad():
+    tri = jnp.array([[0, 0, 0], [3, 0, 0], [0, 4, 0], [0, 0, 0.0]])
+    np.testing.assert_allclose(geometry.facet_area(tri), 6.0)
+    np.testing.assert_allclose(geometry.facet_perimeter(tri), 12.0)
+    n, valid = geometry.facet_normal(tri)
+    np.testing.assert_allclose(n, [0, 0, 1]) and bool(valid)
+    quad = jnp.array([[0, 0, 0], [2, 0, 0], [2, 3, 0], [0, 3, 0.0]])
+    np.testing.assert_allclose(geometry.facet_area(quad), 6.0)
+    np.testing.assert_allclose(geometry.facet_perimeter(quad), 10.0)
+
+
+def test_degenerate_and_inverted_elements_are_finite():
+    flat = jnp.zeros((4, 3))
+    n, valid = geometry.facet_normal(flat)
+    assert not bool(valid) and np.all(np.asarray(n) == 0)
+    grads = jax.grad(lambda x: geometry.facet_normal(x)[0].sum() + geometry.facet_area(x))(flat)
+    assert np.all(np.isfinite(grads))
+    inverted = UNIT_HEX.copy()
+    inverted[[4, 5, 6, 7], 2] = -1.0  # top pushed through the bottom
+    assert float(geometry.hex_volume(jnp.asarray(inverted))) < 0
+    sliver = jnp.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.3, 0.3, 1e-7]])
+    vol = geometry.tet_volume(sliver)
+    assert np.isfinite(vol) and vol > 0
+    collapsed = jnp.zeros((8, 3))
+    out = [geometry.hex_volume(collapsed), geometry.cell_surface_area(collapsed, jnp.array(8))]
+    assert np.all(np.isfinite(out))
+
+
+def test_sort_by_distance_is_stable_and_puts_padding_last():
+    vec = jnp.array([[2.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0], [0, 0, 0.5]])
+    mask = jnp.array([True, True, True, False])
+    order = geometry.sort_by_distance(vec, mask)
+    assert order.tolist() == [1, 2, 0, 3]  # slots 1 and 2 tie: local order kept
+    cube = jnp.asarray(UNIT_HEX - 0.5)
+    assert geometry.sort_by_distance(cube, jnp.ones(8, bool)).tolist() == list(range(8))
+
+
+def test_padding_does_not_change_real_entries():
+    rng = np.random.default_rng(4)
+    pts_h, hexes = meshgen.hex_box((2, 1, 2))
+    pts_t, tets = meshgen.tet_box((1, 1, 1), origin=(3.0, 0, 0))
+    pts = np.concatenate([pts_h, pts_t]) + 0.05 * rng.standard_normal((len(pts_h) + len(pts_t), 3))
+    nt = np.zeros(len(pts), np.int32)
+    small = scene.make_scene(pts, nt, tets + len(pts_h), hexes, None)
+    b = small.bucket
+    big = scene.make_scene(
+        pts,
+        nt,
+        tets + len(pts_h),
+        hexes,
+        None,
+        bucket=b._replace(
+            vertices=2 * b.vertices, cells=3 * b.cells, facets=2 * b.facets, edges=2 * b.edges
+        ),
+    )
+    geom = jax.jit(geometry.element_geometry)
+    ga = geom(jnp.asarray(scene.pad_vertices(pts, b.vertices), jnp.float32), small)
+    gb = geom(jnp.asarray(scene.pad_vertices(pts, 2 * b.vertices), jnp.float32), big)
+    nc, nf = int(small.cell_mask.sum()), int(small.facet_mask.sum())
+    for name, value in ga._asdict().items():
+        n = nc if name.startswith("cell") else nf
+        # equal up to float32 rounding: XLA may vectorise the two shapes differently
+        np.testing.assert_allclose(
+            getattr(gb, name)[:n], value[:n], rtol=1e-6, atol=1e-7, err_msg=name
+        )
+        assert np.all(np.asarray(getattr(gb, name)[n:]) == 0), name
+
+
+@pytest.mark.parametrize("perm", list(itertools.permutations(range(3)))[:3])
+def test_hex_volume_under_axis_permutation(perm):
+    corners = UNIT_HEX * [1.0, 2.0, 3.0]
+    np.testing.assert_allclose(
+        geometry.hex_volume(jnp.asarray(corners[:, list(perm)])) ** 2, 36.0, rtol=1e-6
+    )

@@ -1,0 +1,88 @@
+"""Size buckets, padded scene conventions and batching."""
+
+import numpy as np
+import pytest
+
+from maven_jax import meshgen, scene
+
+
+def test_bucket_size_rule():
+    for n in range(0, 5000, 7):
+        m = scene.bucket_size(n)
+        assert m >= max(n, 8)
+        assert m <= max(8, 1.25 * n)  # at most 25 % padding
+        k = int(np.log2(m)) - 2
+        assert m // 2**k in (4, 5, 6, 7) and m % 2**k == 0
+    sizes = {scene.bucket_size(n) for n in range(513, 1025)}
+    assert len(sizes) == 4  # a few shapes per octave
+
+
+def _bar_with_plate():
+    pts, hexes = meshgen.hex_box((4, 1, 1), size=(4.0, 1.0, 1.0))
+    plate = np.array([[0, 0, -0.5], [4, 0, -0.5], [4, 1, -0.5], [0, 1, -0.5]])
+    allpts = np.concatenate([pts, plate])
+    node_type = np.r_[np.zeros(len(pts)), np.ones(4)].astype(np.int32)
+    obstacle = np.array([[0, 2, 1], [0, 3, 2]]) + len(pts)  # width 3 is accepted
+    return allpts, node_type, hexes, obstacle
+
+
+def test_make_scene_conventions():
+    pts, nt, hexes, obstacle = _bar_with_plate()
+    sc = scene.make_scene(pts, nt, None, hexes, obstacle)
+    b = sc.bucket
+    assert b.vertices == scene.bucket_size(len(pts))
+    assert sc.vertex_mask.sum() == len(pts)
+    assert sc.cell_mask.sum() == 4 and sc.facet_mask.sum() == 21 + 2
+    # unused slots of real rows repeat the first vertex; padded rows point at 0
+    tri = sc.facets[sc.facet_kinematic]
+    assert np.all(tri[:, 3] == tri[:, 0]) and not sc.facet_vmask[sc.facet_kinematic][:, 3].any()
+    assert np.all(sc.cells[~sc.cell_mask] == 0) and not sc.cell_vmask[~sc.cell_mask].any()
+    assert not sc.cell_facet_mask[~sc.cell_mask].any()
+    # contact: deformable boundary + kinematic facets; interior facets never
+    n_real = int(sc.facet_mask.sum())
+    interior = sc.facet_mask & ~sc.facet_contact
+    assert interior.sum() == 3 and np.all(sc.facet_cell_mask[interior].all(axis=1))
+    assert sc.has_contact and sc.contact_capacity >= 2 * (n_real - 3 - 2)
+    assert sc.vertex_contact[: len(pts)].all()
+
+
+def test_scene_without_anything_to_touch_has_no_contact_capacity():
+    pts, hexes = meshgen.hex_box((2, 2, 2))
+    sc = scene.make_scene(pts, np.zeros(len(pts)), None, hexes, None)
+    assert sc.contact_capacity == 0 and sc.world_capacity == 0 and not sc.has_contact
+    two = np.concatenate([pts, pts + 5.0])
+    sc2 = scene.make_scene(two, np.zeros(len(two)), None, np.concatenate([hexes, hexes + len(pts)]))
+    assert sc2.has_contact  # two deformable bodies can touch each other
+
+
+def test_bucket_too_small_and_stacking():
+    pts, nt, hexes, obstacle = _bar_with_plate()
+    own = scene.make_scene(pts, nt, None, hexes, obstacle).bucket
+    with pytest.raises(ValueError, match="do not fit"):
+        scene.make_scene(pts, nt, None, hexes, obstacle, bucket=own._replace(cells=2))
+    big = own._replace(vertices=own.vertices * 2)
+    a = scene.make_scene(pts, nt, None, hexes, obstacle, bucket=big)
+    b = scene.make_scene(pts + 1.0, nt, None, hexes, obstacle, bucket=big)
+    batch = scene.stack_scenes([a, b])
+    assert batch.mesh_pos.shape == (2, big.vertices, 3)
+    assert batch.contact_capacity == a.contact_capacity
+    with pytest.raises(ValueError, match="one bucket"):
+        scene.stack_scenes([a, scene.make_scene(pts, nt, None, hexes, obstacle)])
+    merged = scene.merge_buckets([own, big, own._replace(facets=own.facets + 1)])
+    assert merged == big._replace(facets=own.facets + 1)
+
+
+def test_trajectory_helpers():
+    pts, nt, hexes, obstacle = _bar_with_plate()
+    traj = {
+        "mesh_pos": pts.astype(np.float32),
+        "node_type": nt,
+        "cells_tet": np.zeros((0, 4)),
+        "cells_hex": hexes,
+        "obstacle_facets": obstacle,
+    }
+    sc = scene.scene_from_trajectory(traj)
+    assert sc.bucket == scene.trajectory_bucket(traj)
+    world = np.ones((5, len(pts), 3))
+    padded = scene.pad_vertices(world, sc.bucket.vertices, axis=1)
+    assert padded.shape == (5, sc.bucket.vertices, 3) and padded[:, len(pts) :].sum() == 0
