@@ -1,0 +1,67 @@
+# Two commands from a fresh clone: `make train DATASET=mbd` and `make test` (README.md).
+# Every target creates .venv on first use and reinstalls the package when pyproject.toml changes.
+
+PYTHON ?= python3
+VENV := .venv
+STAMP := $(VENV)/.installed
+PY := $(VENV)/bin/python
+
+DATASETS := mbd dp cg
+MODELS := maven mgn fignet maven_a maven_b maven_c
+
+MODEL ?= maven
+DATA ?= data/$(DATASET)
+RUN ?= runs/$(DATASET)-$(MODEL)
+STEPS ?=
+QUICK ?=
+
+# Argument checks run when the Makefile is read, so a typo fails at once (before any install).
+one_of = $(and $(filter 1,$(words $(1))),$(filter $(1),$(2)))
+ifneq ($(filter train data,$(MAKECMDGOALS)),)
+ifeq ($(call one_of,$(DATASET),$(DATASETS)),)
+$(error unknown DATASET='$(DATASET)'; known: $(DATASETS))
+endif
+endif
+ifneq ($(filter train,$(MAKECMDGOALS)),)
+ifeq ($(call one_of,$(MODEL),$(MODELS)),)
+$(error unknown MODEL='$(MODEL)'; known: $(MODELS))
+endif
+endif
+ifneq ($(filter eval,$(MAKECMDGOALS)),)
+ifeq ($(origin RUN)$(DATASET),file)
+$(error make eval needs RUN=<run dir> (or DATASET=... for runs/DATASET-MODEL))
+endif
+endif
+
+.PHONY: help .venv test train data eval bench clean-venv
+
+help:
+	@echo "make train DATASET=<$(DATASETS)> [MODEL=<$(MODELS)>] [STEPS=N] [RUN=dir] [DATA=dir]"
+	@echo "make test | make data DATASET=... [DATA=dir] | make eval RUN=dir | make bench [QUICK=1]"
+
+.venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -e '.[dev]'
+	touch $@
+
+test: $(STAMP)
+	$(VENV)/bin/pytest -n 2 -q
+	$(VENV)/bin/ruff check .
+
+train: $(STAMP)
+	$(PY) -m experiments.train --dataset $(DATASET) --model $(MODEL) \
+		$(if $(STEPS),--steps $(STEPS)) --run $(RUN) --data $(DATA)
+
+data: $(STAMP)
+	$(PY) -m data_tools.generate $(DATASET) --out $(DATA) --preset small --workers 2
+
+eval: $(STAMP)
+	$(PY) -m experiments.evaluate --run $(RUN)
+
+bench: $(STAMP)
+	$(PY) -m experiments.benchmark $(if $(QUICK),--quick)
+
+clean-venv:
+	rm -rf $(VENV)

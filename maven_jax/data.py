@@ -1,0 +1,552 @@
+"""Dataset folder on disk: `meta.json` + npz shards per split, with full validation on read.
+
+Layout (docs/design.md, "Dataset folder"): `root/meta.json` and
+`root/{split}-{i:05d}-of-{n:05d}.npz`; inside a shard, trajectory `k` stores field `f` under the
+key `"{k:04d}.{f}"`. Writes are atomic (temp file in the same folder, fsync, `os.replace`), so a
+crash never leaves a half-written shard under its final name. Reads never unpickle, keep at most
+two shards open and validate every trajectory they return; every problem raises
+`DatasetError("<file>: trajectory <k>: field <name>: <problem>")`, so a broken dataset is found at
+its source, not as a NaN hours into training.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import os
+import re
+import tempfile
+import threading
+import zipfile
+import zlib
+from collections import OrderedDict
+from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from maven_jax.geometry import hex_volume, tet_volume
+from maven_jax.mesh import obstacle_table
+
+FORMAT_VERSION = 1
+META_NAME = "meta.json"
+ELEMENT_TYPES = ("tet4", "hex8")
+META_KEYS = (
+    "format_version",
+    "name",
+    "units",
+    "dt",
+    "fields",
+    "node_types",
+    "element_types",
+    "splits",
+    "source",
+)
+
+
+class NodeType(enum.IntEnum):
+    """Vertex codes (MeshGraphNets convention). Kinematic = OBSTACLE or HANDLE."""
+
+    NORMAL = 0
+    OBSTACLE = 1
+    HANDLE = 3
+
+
+NODE_TYPES = {t.name: int(t) for t in NodeType}
+
+# Every field a trajectory may hold, as written into meta.json "fields". Symbolic dims: T frames,
+# V vertices, C4 tets, C8 hexes, Fo kinematic facets.
+FIELDS: dict[str, dict[str, Any]] = {
+    "mesh_pos": {"dtype": "float32", "shape": ["V", 3]},
+    "world_pos": {"dtype": "float32", "shape": ["T", "V", 3]},
+    "node_type": {"dtype": "int32", "shape": ["V"]},
+    "cells_tet": {"dtype": "int32", "shape": ["C4", 4]},
+    "cells_hex": {"dtype": "int32", "shape": ["C8", 8]},
+    "obstacle_facets": {"dtype": "int32", "shape": ["Fo", 4]},
+    "stress": {"dtype": "float32", "shape": ["T", "V", 1]},
+    "peeq": {"dtype": "float32", "shape": ["T", "V", 1]},
+}
+OPTIONAL_FIELDS = ("stress", "peeq")
+REQUIRED_FIELDS = tuple(f for f in FIELDS if f not in OPTIONAL_FIELDS)
+# Topology fields a caller may omit; they are stored as empty tables.
+_EMPTY_OK = {"cells_tet": 4, "cells_hex": 8, "obstacle_facets": 4}
+# A reader also accepts kinematic triangles stored as [Fo,3] (widened to 4 on read).
+_WIDTH3 = {"obstacle_facets": {"dtype": "int32", "shape": ["Fo", 3]}}
+_CELL_FIELDS = {"cells_tet": "tet4", "cells_hex": "hex8"}
+_SPLIT_NAME = re.compile(r"^[A-Za-z0-9_]+$")
+_KEY = re.compile(r"^(\d{4})\.([a-z_]+)\.npy$")
+_SHARD_CACHE = 2
+# What numpy / zipfile raise on a damaged member.
+_CORRUPT = (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError)
+
+
+class DatasetError(ValueError):
+    """A dataset on disk (or about to be written) is malformed; the message says where and why."""
+
+
+def shard_path(root: str | os.PathLike, split: str, index: int, num_shards: int) -> Path:
+    """Path of shard `index` of `num_shards` of `split`: `{split}-{i:05d}-of-{n:05d}.npz`."""
+    return Path(root) / f"{split}-{index:05d}-of-{num_shards:05d}.npz"
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _fail(where: str, field: str, problem: str) -> DatasetError:
+    return DatasetError(f"{where}: field {field}: {problem}")
+
+
+def _check_array(
+    traj: Mapping[str, Any], name: str, where: str, dims: dict[str, tuple[int, str]]
+) -> None:
+    """Dtype, rank, fixed dims and symbolic dims of one field; `dims` maps a symbolic dim to the
+    (size, field) that first fixed it."""
+    a = traj[name]
+    spec = FIELDS[name]
+    if not isinstance(a, np.ndarray):
+        raise _fail(where, name, f"expected a numpy array, got {type(a).__name__}")
+    if a.dtype != np.dtype(spec["dtype"]):
+        raise _fail(where, name, f"wrong dtype {a.dtype}, expected {spec['dtype']}")
+    shape = spec["shape"]
+    if a.ndim != len(shape):
+        raise _fail(where, name, f"wrong shape {list(a.shape)}, expected {shape}")
+    for size, want in zip(a.shape, shape, strict=True):
+        if isinstance(want, int) and size != want:
+            raise _fail(where, name, f"wrong shape {list(a.shape)}, expected {shape}")
+        if isinstance(want, str):
+            first, source = dims.setdefault(want, (size, name))
+            if first != size:
+                raise _fail(where, name, f"{want} mismatch: {size} here, {first} in {source}")
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        raise _fail(where, name, f"{int(np.sum(~np.isfinite(a)))} non-finite values (NaN/inf)")
+
+
+def _check_indices(
+    table: np.ndarray,
+    name: str,
+    where: str,
+    node_type: np.ndarray,
+    allowed: tuple[NodeType, ...],
+    pad_ok: bool,
+) -> None:
+    """Indices in [0, V), distinct per row, pointing at vertices of an allowed node type."""
+    num_vertices = node_type.shape[0]
+    real = np.ones(table.shape, bool)
+    if pad_ok:  # only the last column of a facet may be -1 (a triangle)
+        real[:, -1] = table[:, -1] != -1
+    bad = real & ((table < 0) | (table >= num_vertices))
+    if np.any(bad):
+        row = int(np.argwhere(bad)[0, 0])
+        raise _fail(
+            where,
+            name,
+            f"row {row}: vertex index out of range [0, {num_vertices}): "
+            f"{table[row].tolist()} (negative or too large)",
+        )
+    rows = np.sort(np.where(real, table, -1 - np.arange(table.shape[1])), axis=1)
+    dup = np.any(rows[:, 1:] == rows[:, :-1], axis=1)
+    if np.any(dup):
+        row = int(np.argmax(dup))
+        raise _fail(where, name, f"row {row}: repeated vertex {table[row].tolist()}")
+    types = node_type[np.where(real, table, 0)]
+    wrong = real & ~np.isin(types, [int(t) for t in allowed])
+    if np.any(wrong):
+        row, col = (int(i) for i in np.argwhere(wrong)[0])
+        v = int(table[row, col])
+        kind = NodeType(int(node_type[v])).name
+        raise _fail(
+            where,
+            name,
+            f"row {row}: vertex {v} has node type {kind}, "
+            f"expected {'/'.join(t.name for t in allowed)}",
+        )
+
+
+def _check_volumes(mesh_pos: np.ndarray, cells: np.ndarray, name: str, where: str) -> None:
+    """Rest volume of every cell must be positive (an inverted or flat element is an error)."""
+    if cells.shape[0] == 0:
+        return
+    volume = tet_volume if cells.shape[1] == 4 else hex_volume
+    vol = np.asarray(volume(mesh_pos[cells]))
+    bad = ~(vol > 0)
+    if np.any(bad):
+        row = int(np.argmax(bad))
+        raise _fail(
+            where,
+            name,
+            f"{int(np.sum(bad))} cells with non-positive rest volume "
+            f"(first: row {row}, volume {float(vol[row]):.3g})",
+        )
+
+
+def validate_trajectory(
+    traj: Mapping[str, Any], where: str, element_types: Iterable[str] = ELEMENT_TYPES
+) -> dict[str, np.ndarray]:
+    """Check one trajectory; return it with absent topology tables filled in and facets widened.
+
+    Raises `DatasetError(f"{where}: field F: problem")`. `where` is "FILE: trajectory K".
+    Cells may only use NORMAL/HANDLE vertices, kinematic facets only OBSTACLE vertices.
+    """
+    unknown = sorted(set(traj) - set(FIELDS))
+    if unknown:
+        raise _fail(where, unknown[0], f"unknown field; known: {', '.join(FIELDS)}")
+    out = dict(traj)
+    for name in REQUIRED_FIELDS:
+        if name not in out:
+            if name not in _EMPTY_OK:
+                raise _fail(where, name, "missing")
+            out[name] = np.zeros((0, _EMPTY_OK[name]), np.int32)
+    obstacle = out["obstacle_facets"]
+    if isinstance(obstacle, np.ndarray) and obstacle.ndim == 2 and obstacle.shape[1] == 3:
+        if obstacle.dtype != np.int32:
+            raise _fail(where, "obstacle_facets", f"wrong dtype {obstacle.dtype}, expected int32")
+        out["obstacle_facets"] = obstacle_table(obstacle).astype(np.int32)
+
+    dims: dict[str, tuple[int, str]] = {}
+    order = ("world_pos", "mesh_pos", *(f for f in FIELDS if f not in ("world_pos", "mesh_pos")))
+    for name in (f for f in order if f in out):
+        _check_array(out, name, where, dims)
+    size = {k: v[0] for k, v in dims.items()}
+    if size["T"] < 1 or size["V"] < 1:
+        raise _fail(where, "world_pos", f"empty: {size['T']} frames, {size['V']} vertices")
+
+    node_type = out["node_type"]
+    bad = ~np.isin(node_type, list(NODE_TYPES.values()))
+    if np.any(bad):
+        raise _fail(
+            where,
+            "node_type",
+            f"unknown code {int(node_type[np.argmax(bad)])} at vertex "
+            f"{int(np.argmax(bad))}; known: {NODE_TYPES}",
+        )
+    allowed = set(element_types)
+    if size["C4"] + size["C8"] == 0:
+        raise _fail(where, "cells_tet", "scene has no cells (cells_tet and cells_hex both empty)")
+    for name, etype in _CELL_FIELDS.items():
+        cells = out[name]
+        if cells.shape[0] and etype not in allowed:
+            raise _fail(
+                where, name, f"element type {etype} not in meta element_types {sorted(allowed)}"
+            )
+        _check_indices(cells, name, where, node_type, (NodeType.NORMAL, NodeType.HANDLE), False)
+        _check_volumes(out["mesh_pos"], cells, name, where)
+    _check_indices(
+        out["obstacle_facets"], "obstacle_facets", where, node_type, (NodeType.OBSTACLE,), True
+    )
+    return out
+
+
+def _meta_fail(where: str, problem: str) -> DatasetError:
+    return DatasetError(f"{where}: {problem}")
+
+
+def validate_meta(meta: Mapping[str, Any], where: str = META_NAME) -> dict[str, Any]:
+    """Check the keys and values of meta.json (see docs/design.md); return it as a dict."""
+    if not isinstance(meta, Mapping):
+        raise _meta_fail(where, f"expected a JSON object, got {type(meta).__name__}")
+    for key in META_KEYS:
+        if key not in meta:
+            raise _meta_fail(where, f"missing meta key '{key}'")
+    if meta["format_version"] != FORMAT_VERSION:
+        raise _meta_fail(
+            where,
+            f"format_version {meta['format_version']!r}, this reader supports {FORMAT_VERSION}",
+        )
+    if not isinstance(meta["name"], str) or not meta["name"]:
+        raise _meta_fail(where, "name: expected a non-empty string")
+    if not isinstance(meta["units"], Mapping):
+        raise _meta_fail(where, 'units: expected an object like {"length": "mm"}')
+    dt = meta["dt"]
+    if isinstance(dt, bool) or not isinstance(dt, int | float) or not dt > 0:
+        raise _meta_fail(where, f"dt: expected a positive number, got {dt!r}")
+    if dict(meta["node_types"]) != NODE_TYPES:
+        raise _meta_fail(where, f"node_types {meta['node_types']!r}, expected {NODE_TYPES}")
+
+    etypes = meta["element_types"]
+    if not isinstance(etypes, list) or not etypes or len(set(etypes)) != len(etypes):
+        raise _meta_fail(where, f"element_types: expected a non-empty list, got {etypes!r}")
+    for e in etypes:
+        if e not in ELEMENT_TYPES:
+            raise _meta_fail(
+                where,
+                f"element_types: unknown element type {e!r}; known: {', '.join(ELEMENT_TYPES)}",
+            )
+
+    fields = meta["fields"]
+    if not isinstance(fields, Mapping):
+        raise _meta_fail(where, "fields: expected an object {name: {dtype, shape}}")
+    for name, spec in fields.items():
+        if name not in FIELDS:
+            raise _meta_fail(where, f"fields: unknown field '{name}'; known: {', '.join(FIELDS)}")
+        if dict(spec) not in (FIELDS[name], _WIDTH3.get(name)):
+            raise _meta_fail(where, f"fields: {name} is {dict(spec)}, expected {FIELDS[name]}")
+    for name in REQUIRED_FIELDS:
+        if name not in fields:
+            raise _meta_fail(where, f"fields: missing required field '{name}'")
+
+    splits = meta["splits"]
+    if not isinstance(splits, Mapping) or not splits:
+        raise _meta_fail(where, "splits: expected a non-empty object {name: {...}}")
+    for name, info in splits.items():
+        if not _SPLIT_NAME.match(name):
+            raise _meta_fail(where, f"splits: bad split name {name!r} (letters, digits, _)")
+        n, s = info.get("num_trajectories"), info.get("num_shards")
+        if not (isinstance(n, int) and n >= 0 and isinstance(s, int) and s >= 1):
+            raise _meta_fail(
+                where,
+                f"splits: {name}: need integer num_trajectories >= 0 and "
+                f"num_shards >= 1, got {dict(info)}",
+            )
+
+    source = meta["source"]
+    if not isinstance(source, Mapping) or not ({"generator", "converter"} & set(source)):
+        raise _meta_fail(where, "source: expected an object with 'generator' or 'converter'")
+    return dict(meta)
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def _atomic_write(path: Path, write) -> Path:
+    """Call `write(file)` on a temp file beside `path`, fsync, then rename it over `path`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+    return path
+
+
+def _to_stored(traj: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """Cast arrays to their on-disk dtype (float -> float32, int -> int32) when that is lossless
+    in kind; anything else is left for `validate_trajectory` to reject."""
+    out = dict(traj)
+    for name in FIELDS.keys() & out.keys():
+        a = np.asarray(out[name])
+        want = np.dtype(FIELDS[name]["dtype"])
+        if a.dtype.kind == want.kind or (want.kind == "i" and a.dtype.kind in "ub"):
+            if want.kind == "i" and a.size and (a.min() < -1 or a.max() > np.iinfo(want).max):
+                raise _fail(where, name, "index out of int32 range")
+            out[name] = a.astype(want, copy=False)
+    return out
+
+
+def write_shard(
+    root: str | os.PathLike,
+    split: str,
+    index: int,
+    num_shards: int,
+    trajectories: Iterable[Mapping[str, Any]],
+    element_types: Iterable[str] = ELEMENT_TYPES,
+) -> Path:
+    """Validate and write trajectories (any iterable, consumed once) as one shard, atomically.
+
+    If a trajectory is invalid or the iterable raises midway, the previous file (if any) is left
+    untouched and no temp file remains.
+    """
+    if not _SPLIT_NAME.match(split) or not 0 <= index < num_shards:
+        raise DatasetError(f"bad shard name: split {split!r}, index {index} of {num_shards}")
+    path = shard_path(root, split, index, num_shards)
+    element_types = tuple(element_types)
+
+    def write(f):
+        with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for k, traj in enumerate(trajectories):
+                where = f"{path}: trajectory {k}"
+                arrays = validate_trajectory(_to_stored(traj, where), where, element_types)
+                for name, a in arrays.items():
+                    with zf.open(f"{k:04d}.{name}.npy", "w", force_zip64=True) as member:
+                        np.lib.format.write_array(member, a, allow_pickle=False)
+
+    return _atomic_write(path, write)
+
+
+def write_meta(root: str | os.PathLike, meta: Mapping[str, Any]) -> Path:
+    """Validate and write `root/meta.json` atomically."""
+    path = Path(root) / META_NAME
+    text = json.dumps(validate_meta(meta, str(path)), indent=2, sort_keys=True) + "\n"
+    return _atomic_write(path, lambda f: f.write(text.encode()))
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def _shard_index(path: Path) -> tuple[zipfile.ZipFile, list[dict[str, str]]]:
+    """Open a shard and group its members by trajectory: [{field: member name}, ...]."""
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as e:
+        raise DatasetError(f"{path}: truncated or corrupt shard ({e})") from e
+    groups: dict[int, dict[str, str]] = {}
+    for member in zf.namelist():
+        m = _KEY.match(member)
+        if not m:
+            zf.close()
+            raise DatasetError(f"{path}: unexpected member {member!r} (want 'KKKK.field.npy')")
+        groups.setdefault(int(m.group(1)), {})[m.group(2)] = member
+    if sorted(groups) != list(range(len(groups))):
+        zf.close()
+        raise DatasetError(
+            f"{path}: trajectory numbers {sorted(groups)} are not 0..{len(groups)}-1"
+        )
+    return zf, [groups[k] for k in range(len(groups))]
+
+
+class Split:
+    """The trajectories of one split: `len(s)`, `s[i]`, `iter(s)`; shards are opened lazily.
+
+    At most two shards are open at a time (LRU); every returned trajectory is validated.
+    """
+
+    def __init__(self, root: Path, name: str, meta: Mapping[str, Any]):
+        self.name = name
+        self.meta = meta
+        info = meta["splits"][name]
+        self.paths = [
+            shard_path(root, name, i, info["num_shards"]) for i in range(info["num_shards"])
+        ]
+        self._members: list[list[dict[str, str]]] = []
+        self._open: OrderedDict[int, zipfile.ZipFile] = OrderedDict()
+        self._lock = threading.Lock()
+        for i, path in enumerate(self.paths):
+            zf, members = _shard_index(path)
+            self._members.append(members)
+            self._remember(i, zf)
+        self._offsets = np.cumsum([0] + [len(m) for m in self._members])
+        if self._offsets[-1] != info["num_trajectories"]:
+            self.close()
+            raise DatasetError(
+                f"{root / META_NAME}: split '{name}': meta says num_trajectories "
+                f"{info['num_trajectories']}, its {len(self.paths)} shards hold "
+                f"{int(self._offsets[-1])}"
+            )
+
+    def _remember(self, i: int, zf: zipfile.ZipFile) -> None:
+        self._open[i] = zf
+        self._open.move_to_end(i)
+        while len(self._open) > _SHARD_CACHE:
+            self._open.popitem(last=False)[1].close()
+
+    def _zip(self, i: int) -> zipfile.ZipFile:
+        if i in self._open:
+            self._open.move_to_end(i)
+        else:
+            self._remember(i, _shard_index(self.paths[i])[0])
+        return self._open[i]
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"split '{self.name}' has {n} trajectories, asked for {i}")
+        i %= n
+        shard = int(np.searchsorted(self._offsets, i, side="right")) - 1
+        k = i - int(self._offsets[shard])
+        path = self.paths[shard]
+        where = f"{path}: trajectory {k}"
+        members = self._members[shard][k]
+        fields = self.meta["fields"]
+        for name in sorted(set(fields) ^ set(members)):
+            problem = (
+                "missing (declared in meta.json)"
+                if name in fields
+                else "not declared in meta.json fields"
+            )
+            raise _fail(where, name, problem)
+        traj = {}
+        with self._lock:
+            zf = self._zip(shard)
+            for name, member in members.items():
+                try:
+                    with zf.open(member) as f:
+                        traj[name] = np.lib.format.read_array(f, allow_pickle=False)
+                except _CORRUPT as e:
+                    raise _fail(where, name, f"corrupt data ({type(e).__name__}: {e})") from e
+        return validate_trajectory(traj, where, self.meta["element_types"])
+
+    def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def close(self) -> None:
+        """Close the open shard files (reopened on the next access)."""
+        with self._lock:
+            while self._open:
+                self._open.popitem()[1].close()
+
+
+class Dataset:
+    """A dataset folder: `Dataset(root)` reads and validates meta.json and checks shard files.
+
+    `ds.split(name)` -> `Split` (cached), `ds.splits` split names, `ds.fields` stored field names
+    (`"stress" in ds.fields` tells whether stress exists), `ds.meta` the validated meta dict.
+    """
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        path = self.root / META_NAME
+        try:
+            text = path.read_text()
+        except OSError as e:
+            raise DatasetError(f"{path}: cannot read meta.json ({e.strerror})") from e
+        try:
+            raw = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{path}: truncated or corrupt JSON ({e})") from e
+        self.meta = validate_meta(raw, str(path))
+        for name, info in self.meta["splits"].items():
+            want = {
+                shard_path(self.root, name, i, info["num_shards"]).name
+                for i in range(info["num_shards"])
+            }
+            have = {p.name for p in self.root.glob(f"{name}-*-of-*.npz")}
+            if want != have:
+                missing, extra = sorted(want - have), sorted(have - want)
+                raise DatasetError(
+                    f"{path}: split '{name}': meta says {info['num_shards']} shards;"
+                    f" missing {missing}, unexpected {extra}"
+                )
+        self._splits: dict[str, Split] = {}
+
+    @property
+    def splits(self) -> tuple[str, ...]:
+        return tuple(self.meta["splits"])
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        return tuple(f for f in FIELDS if f in self.meta["fields"])
+
+    @property
+    def dt(self) -> float:
+        return float(self.meta["dt"])
+
+    def split(self, name: str) -> Split:
+        if name not in self.meta["splits"]:
+            raise DatasetError(f"{self.root / META_NAME}: no split '{name}'; have {self.splits}")
+        if name not in self._splits:
+            self._splits[name] = Split(self.root, name, self.meta)
+        return self._splits[name]
+
+    def close(self) -> None:
+        for s in self._splits.values():
+            s.close()
+
+    def __enter__(self) -> Dataset:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

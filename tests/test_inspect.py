@@ -1,0 +1,59 @@
+"""`python -m data_tools.inspect`: summary numbers against values computed from the test scenes."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from data_tools import inspect
+from maven_jax import data
+
+SEEDS = {"train": [0, 1, 2, 3, 4], "valid": [5, 6]}  # layout of the tiny_dataset fixture
+
+
+def test_summary_values(tiny_dataset, make_trajectory):
+    s = inspect.summarize(tiny_dataset)
+    assert s["name"] == "tiny" and s["source"]["generator"] == "tests"
+    assert s["fields"] == [*data.REQUIRED_FIELDS, "stress"]
+    for name, seeds in SEEDS.items():
+        trajs = [make_trajectory(3 + k % 5, seed=k) for k in seeds]
+        split = s["splits"][name]
+        assert split["trajectories"] == len(seeds)
+        steps = [len(t["world_pos"]) for t in trajs]
+        assert split["sizes"]["steps"] == [min(steps), pytest.approx(np.mean(steps)), max(steps)]
+        # unit hex: 6 faces, unit tet: 4 faces (disjoint), plus one kinematic quad and triangle
+        assert split["sizes"]["facets"] == [12, 12, 12]
+        assert split["sizes"]["boundary facets"] == [10, 10, 10]
+        assert split["sizes"]["kinematic facets"] == [2, 2, 2]
+        assert split["sizes"]["vertices"] == [19, 19, 19]
+        stress = np.concatenate([t["stress"].astype(np.float32).ravel() for t in trajs])
+        assert split["ranges"]["stress"] == [float(stress.min()), float(stress.max())]
+        n = len(seeds)
+        assert split["node_types"] == {"NORMAL": 11 * n, "OBSTACLE": 7 * n, "HANDLE": n}
+
+
+def test_cli_table_and_limit(tiny_dataset, capsys):
+    assert inspect.main([str(tiny_dataset), "--limit", "1"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"^train\s+5\s+2$", out, re.M), out
+    assert re.search(r"^valid\s+2\s+1$", out, re.M), out
+    assert "[train] per scene (first 1)" in out
+    assert re.search(r"^steps\s+3\s+3\.0\s+3$", out, re.M), out  # only seed 0: T = 3
+
+
+def test_cli_module_json(tiny_dataset):
+    run = [sys.executable, "-m", "data_tools.inspect", str(tiny_dataset), "--json"]
+    done = subprocess.run(run, capture_output=True, text=True, timeout=120, check=True)
+    assert json.loads(done.stdout)["splits"]["valid"]["sizes"]["steps"] == [3, 3.5, 4]
+
+
+def test_cli_reports_broken_dataset(tiny_dataset, capsys):
+    shard = data.shard_path(tiny_dataset, "valid", 0, 1)
+    shard.write_bytes(shard.read_bytes()[:100])
+    assert inspect.main([str(tiny_dataset)]) == 1
+    assert f"error: {shard}: truncated or corrupt shard" in capsys.readouterr().err
