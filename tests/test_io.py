@@ -1,0 +1,170 @@
+"""maven_jax.io: reading meshes written by independent writers (gmsh, plain-text Abaqus, meshio
+VTU) and exporting trajectories to XDMF that read back exactly."""
+
+from __future__ import annotations
+
+import gmsh
+import meshio
+import numpy as np
+import pytest
+
+from maven_jax import data, meshgen
+from maven_jax.geometry import hex_volume, tet_volume
+from maven_jax.io import MeshReadError, export_trajectory, read_mesh
+
+
+def test_gmsh_box_with_physical_groups(tmp_path):
+    gmsh.initialize()
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("box")
+        box = gmsh.model.occ.addBox(0, 0, 0, 2.0, 1.0, 0.5)
+        gmsh.model.occ.synchronize()
+        gmsh.model.addPhysicalGroup(3, [box], name="plate")
+        gmsh.option.setNumber("Mesh.MeshSizeMax", 0.4)
+        gmsh.model.mesh.generate(3)
+        node_tags, _, _ = gmsh.model.mesh.getNodes()
+        tet_tags, _ = gmsh.model.mesh.getElementsByType(4)
+        gmsh.write(str(tmp_path / "box.msh"))
+    finally:
+        gmsh.finalize()
+    mesh = read_mesh(tmp_path / "box.msh")
+    assert len(mesh["mesh_pos"]) == len(node_tags)
+    assert len(mesh["cells_tet"]) == len(tet_tags) and len(mesh["cells_hex"]) == 0
+    vol = np.asarray(tet_volume(mesh["mesh_pos"][mesh["cells_tet"]]))
+    assert vol.sum() == pytest.approx(1.0, rel=1e-9)  # the box volume 2 x 1 x 0.5
+    assert np.all(vol > 0)
+    np.testing.assert_array_equal(mesh["cell_sets"]["plate"]["cells_tet"],
+                                  np.arange(len(tet_tags)))
+
+
+INP = """*HEADING
+two hexes and a rigid triangle
+*NODE
+{nodes}
+*ELEMENT, TYPE=C3D8, ELSET=BAR
+101, 1, 2, 5, 4, 7, 8, 11, 10
+102, 2, 3, 6, 5, 8, 9, 12, 11
+*ELEMENT, TYPE=R3D3, ELSET=DIE
+201, 20, 21, 22
+*NSET, NSET=CLAMP
+1, 4, 7, 10
+*ELSET, ELSET=FIRST
+101
+"""
+
+
+def abaqus_nodes():
+    """Labels 1..12 of a 2x1x1 hex grid (two unit hexes) plus a triangle 20-22 below it."""
+    pts = {}
+    for k, (z, y) in enumerate([(0, 0), (0, 1), (1, 0), (1, 1)]):
+        for i in range(3):
+            pts[1 + i + 3 * k] = (float(i), float(y), float(z))
+    pts.update({20: (0.0, 0.0, -1.0), 21: (2.0, 0.0, -1.0), 22: (0.0, 1.0, -1.0)})
+    return pts
+
+
+def test_abaqus_inp_written_as_text(tmp_path):
+    pts = abaqus_nodes()
+    text = "\n".join(f"{k}, {x}, {y}, {z}" for k, (x, y, z) in pts.items())
+    (tmp_path / "m.inp").write_text(INP.format(nodes=text))
+    mesh = read_mesh(tmp_path / "m.inp")
+    index = {label: i for i, label in enumerate(pts)}
+    np.testing.assert_array_equal(mesh["mesh_pos"], np.array(list(pts.values())))
+    want = [[index[v] for v in row] for row in ([1, 2, 5, 4, 7, 8, 11, 10],
+                                                [2, 3, 6, 5, 8, 9, 12, 11])]
+    np.testing.assert_array_equal(mesh["cells_hex"], want)
+    np.testing.assert_array_equal(mesh["obstacle_facets"], [[index[20], index[21], index[22], -1]])
+    assert np.all(np.asarray(hex_volume(mesh["mesh_pos"][mesh["cells_hex"]])) == pytest.approx(1))
+    np.testing.assert_array_equal(mesh["cell_sets"]["FIRST"]["cells_hex"], [0])
+    np.testing.assert_array_equal(mesh["cell_sets"]["DIE"]["facets"], [0])
+    np.testing.assert_array_equal(sorted(mesh["point_sets"]["CLAMP"]),
+                                  [index[v] for v in (1, 4, 7, 10)])
+
+
+def mixed_trajectory(num_frames=4, seed=0):
+    """Hex block + tet block (deformable) + kinematic quad and triangle, with stress and peeq."""
+    rng = np.random.default_rng(seed)
+    ph, hexes = meshgen.hex_box((2, 1, 1))
+    pt, tets = meshgen.tet_box((1, 1, 1), origin=(3.0, 0.0, 0.0))
+    obst = np.array([[0, 0, -1], [1, 0, -1], [1, 1, -1], [0, 1, -1], [5, 0, 0], [6, 0, 0],
+                     [5, 1, 0]], float)
+    mesh_pos = np.concatenate([ph, pt, obst]).astype(np.float32)
+    nh, nt = len(ph), len(pt)
+    node_type = np.zeros(len(mesh_pos), np.int32)
+    node_type[nh + nt:] = data.NodeType.OBSTACLE
+    node_type[0] = data.NodeType.HANDLE
+    world = mesh_pos + rng.normal(0, 0.05, (num_frames, *mesh_pos.shape)).astype(np.float32)
+    o = nh + nt
+    return {
+        "mesh_pos": mesh_pos, "world_pos": world, "node_type": node_type,
+        "cells_tet": (tets + nh).astype(np.int32), "cells_hex": hexes.astype(np.int32),
+        "obstacle_facets": np.array([[o, o + 1, o + 2, o + 3], [o + 4, o + 5, o + 6, -1]],
+                                    np.int32),
+        "stress": rng.uniform(0, 100, (num_frames, len(mesh_pos), 1)).astype(np.float32),
+        "peeq": rng.uniform(0, 0.1, (num_frames, len(mesh_pos), 1)).astype(np.float32),
+    }
+
+
+def test_vtu_written_by_meshio(tmp_path):
+    traj = mixed_trajectory()
+    facets = traj["obstacle_facets"]
+    m = meshio.Mesh(traj["mesh_pos"], [("hexahedron", traj["cells_hex"]),
+                                       ("tetra", traj["cells_tet"]),
+                                       ("quad", facets[:1]), ("triangle", facets[1:, :3])],
+                    point_data={"S": traj["stress"][0, :, 0]})
+    m.write(tmp_path / "m.vtu")
+    mesh = read_mesh(tmp_path / "m.vtu")
+    np.testing.assert_array_equal(mesh["mesh_pos"], traj["mesh_pos"])
+    for key in ("cells_tet", "cells_hex", "obstacle_facets"):
+        np.testing.assert_array_equal(mesh[key], traj[key])
+    np.testing.assert_array_equal(mesh["point_data"]["S"], traj["stress"][0, :, 0])
+
+
+def test_unsupported_element_is_a_one_line_error(tmp_path):
+    m = meshio.Mesh(np.eye(3).tolist() + [[0, 0, 0], [1, 1, 1], [2, 2, 2]],
+                    [("wedge", np.arange(6)[None])])
+    m.write(tmp_path / "w.vtu")
+    with pytest.raises(MeshReadError, match=r"w\.vtu: cells: unsupported element type 'wedge'"):
+        read_mesh(tmp_path / "w.vtu")
+    (tmp_path / "bad.msh").write_text("not a mesh")
+    with pytest.raises(MeshReadError, match=r"bad\.msh: cannot read mesh"):
+        read_mesh(tmp_path / "bad.msh")
+
+
+def test_export_reads_back_exactly(tmp_path):
+    traj = mixed_trajectory()
+    rng = np.random.default_rng(1)
+    pred = {"world_pos": traj["world_pos"] + rng.normal(0, 0.01, traj["world_pos"].shape),
+            "stress": traj["stress"] + 1.0}
+    path = export_trajectory(tmp_path / "sub" / "roll.xdmf", traj, predicted=pred, dt=0.5)
+    assert (tmp_path / "sub" / "roll.h5").exists()
+    with meshio.xdmf.TimeSeriesReader(path) as reader:
+        points, cells = reader.read_points_cells()
+        np.testing.assert_array_equal(points, traj["mesh_pos"])
+        blocks = {c.type: c.data for c in cells}
+        np.testing.assert_array_equal(blocks["tetra"], traj["cells_tet"])
+        np.testing.assert_array_equal(blocks["hexahedron"], traj["cells_hex"])
+        np.testing.assert_array_equal(blocks["quad"], traj["obstacle_facets"][:1])
+        np.testing.assert_array_equal(blocks["triangle"], traj["obstacle_facets"][1:, :3])
+        assert reader.num_steps == len(traj["world_pos"])
+        for k in range(reader.num_steps):
+            t, pd, _ = reader.read_data(k)
+            assert t == 0.5 * k
+            x = (points + pd["displacement"]).astype(np.float32)
+            np.testing.assert_array_equal(x, traj["world_pos"][k])
+            np.testing.assert_array_equal(pd["stress"], traj["stress"][k, :, 0])
+            np.testing.assert_array_equal(pd["peeq"], traj["peeq"][k, :, 0])
+            err = np.sqrt(np.sum((pred["world_pos"][k] - traj["world_pos"][k]) ** 2, axis=-1))
+            np.testing.assert_allclose(pd["pos_error"], err, rtol=1e-12)
+            diff = np.abs(pred["stress"][k, :, 0].astype(float) - traj["stress"][k, :, 0])
+            np.testing.assert_allclose(pd["stress_error"], diff, rtol=1e-12)
+            assert np.all(np.abs(pd["stress_error"] - 1.0) < 1e-4)
+            assert "peeq_error" not in pd  # the prediction has no peeq
+            np.testing.assert_array_equal(pd["node_type"], traj["node_type"])
+
+
+def test_export_rejects_mismatched_prediction(tmp_path):
+    traj = mixed_trajectory()
+    with pytest.raises(AssertionError):
+        export_trajectory(tmp_path / "r.xdmf", traj, predicted=traj["world_pos"][:-1])
