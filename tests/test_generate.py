@@ -1,0 +1,92 @@
+"""End-to-end: `data_tools.generate` writes a valid, reproducible, resumable MBD dataset."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from data_tools.fem.contact import signed_distance
+from data_tools.generate import generate, main
+from maven_jax.data import Dataset, NodeType, shard_path
+
+
+@pytest.mark.slow
+def test_tiny_mbd_dataset_is_valid_physical_reproducible_and_resumable(tmp_path):
+    """One tiny dataset (one setup, so xdist does not build it twice)."""
+    tiny = tmp_path / "mbd"
+    generate("mbd", tiny, 2, 1, 1, seed=3, workers=1, preset="tiny")
+    ds = Dataset(tiny)
+    meta = json.loads((tiny / "meta.json").read_text())
+    assert meta["source"]["seed"] == 3
+    assert meta["source"]["params"]["failures"] == []
+    assert {s: len(ds.split(s)) for s in ("train", "valid", "test")} == {
+        "train": 2, "valid": 1, "test": 1}
+    run = json.loads((tiny / "generate.json").read_text())
+    for k, traj in enumerate(ds.split("train")):
+        nt = traj["node_type"]
+        bar = nt != NodeType.OBSTACLE
+        assert traj["world_pos"].shape[0] == 11
+        # die vertices are static, the two clamps are handles (one fixed, one moving)
+        assert np.ptp(traj["world_pos"][:, ~bar], axis=0).max() == 0.0
+        handles = np.nonzero(nt == NodeType.HANDLE)[0]
+        moved = np.linalg.norm(traj["world_pos"][-1, handles] - traj["mesh_pos"][handles], axis=1)
+        assert (moved < 1e-6).sum() == (moved > 1.0).sum() == len(handles) // 2
+        assert traj["peeq"][-1, bar].max() > 0.002  # stretched beyond yield
+        assert 150.0 < traj["stress"][-1, bar].max() < 300.0  # MPa, near the flow stress
+        params = run["infos"][f"train/{k}"]["params"]
+        b = params["a"] * params["b_over_a"]
+        die = {"a": params["a"], "b": b, "x0": params["a"] * params["c_over_a"], "z0": 0.0}
+        x = traj["world_pos"][-1, bar].astype(np.float64)
+        with jax.enable_x64(True):
+            gap = np.asarray(jax.vmap(signed_distance, in_axes=(None, 0, None))("die", x, die))
+        assert float(gap.min()) > -0.01 * 1.0  # < 1 % of the 1 mm element size
+        assert float(np.abs(gap).min()) < 0.05  # the bar is really on the die
+    ds.close()
+
+    path = shard_path(tiny, "train", 1, 2)
+    before = np.load(path)
+    stamp = os.stat(shard_path(tiny, "train", 0, 2)).st_mtime_ns
+    path.unlink()
+    generate("mbd", tiny, 2, 1, 1, seed=3, workers=1, preset="tiny")
+    after = np.load(path)
+    assert sorted(before.files) == sorted(after.files)
+    for key in before.files:
+        np.testing.assert_array_equal(before[key], after[key])
+    assert os.stat(shard_path(tiny, "train", 0, 2)).st_mtime_ns == stamp
+    with pytest.raises(ValueError, match="made with"):
+        generate("mbd", tiny, 2, 1, 1, seed=4, workers=1, preset="tiny")
+
+
+def test_cli_rejects_unknown_family(capsys, tmp_path):
+    assert main(["nope", "--out", str(tmp_path / "x")]) == 2
+    assert "known: mbd, dp, cg" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family", ["dp", "cg"])
+def test_tet_families_touch_without_penetrating(family, tmp_path):
+    """dp / cg tiny trajectory: the actuator or jaws move, push the body, and never sink into it."""
+    from data_tools.generate import make_trajectory
+    from data_tools.scenes import cg, dp
+
+    traj, info, failures = make_trajectory(family, "tiny", 0, "train", 0, steps=6)
+    assert failures == []
+    nt = traj["node_type"]
+    body = nt != NodeType.OBSTACLE
+    moved = np.linalg.norm(traj["world_pos"][-1] - traj["mesh_pos"], axis=1)
+    assert moved[nt == NodeType.OBSTACLE].min() > 0.0
+    assert moved[nt == NodeType.HANDLE].max() == 0.0
+    assert moved[nt == NodeType.NORMAL].max() > 1e-3  # metres: the body really deforms
+    mod = {"dp": dp, "cg": cg}[family]
+    spec = mod.build(info["params"])
+    x = traj["world_pos"][-1, body].astype(np.float64)
+    edge = traj["mesh_pos"][traj["cells_tet"][:, :2]]
+    h = np.mean(np.linalg.norm(edge[:, 1] - edge[:, 0], axis=-1))
+    for kind, prm in zip([b.kind for b in spec.problem.bodies], spec.bodies(6.0)):
+        with jax.enable_x64(True):
+            gap = np.asarray(jax.vmap(signed_distance, in_axes=(None, 0, None))(kind, x, prm))
+        assert gap.min() > -0.01 * h
+    assert info["max_penetration_over_h"] < 0.01
+    assert ("stress" in traj) == (family == "dp")
