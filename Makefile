@@ -13,6 +13,8 @@ MODEL ?= maven
 DATA ?= data/$(DATASET)
 RUN ?= runs/$(DATASET)-$(MODEL)
 STEPS ?=
+PRESET ?=
+RESUME ?=
 QUICK ?=
 
 # Argument checks run when the Makefile is read, so a typo fails at once (before any install).
@@ -37,6 +39,7 @@ endif
 
 help:
 	@echo "make train DATASET=<$(DATASETS)> [MODEL=<$(MODELS)>] [STEPS=N] [RUN=dir] [DATA=dir]"
+	@echo "           [PRESET=small|tiny|paper] [RESUME=1 to continue RUN from its last checkpoint]"
 	@echo "make test | make data DATASET=... [DATA=dir] | make eval RUN=dir | make bench [QUICK=1]"
 
 .venv: $(STAMP)
@@ -52,7 +55,8 @@ test: $(STAMP)
 
 train: $(STAMP)
 	$(PY) -m experiments.train --dataset $(DATASET) --model $(MODEL) \
-		$(if $(STEPS),--steps $(STEPS)) --run $(RUN) --data $(DATA)
+		$(if $(STEPS),--steps $(STEPS)) $(if $(PRESET),--preset $(PRESET)) \
+		$(if $(RESUME),--resume) --run $(RUN) --data $(DATA)
 
 data: $(STAMP)
 	$(PY) -m data_tools.generate $(DATASET) --out $(DATA) --preset small --workers 2

@@ -1,0 +1,163 @@
+"""All experiment defaults in one place: datasets (paper Table 4), models (paper Table 3), presets.
+
+`get_config(dataset, model, preset)` returns an `ml_collections.ConfigDict`; `apply_overrides`
+applies command-line `--config.a.b=value` strings to it (type-checked by ConfigDict).
+
+Presets:
+- `paper`: the paper's budget (1M steps, batch 8, hidden/layers of Table 3); a GPU-scale run.
+- `small`: what trains to a meaningful result on two CPU cores in about 10-20 minutes on the
+  `small` generated dataset (sizes chosen by measuring, see docs/results.md).
+- `tiny`: seconds; used by the tests (latent 16, 2 layers, a generated `tiny` dataset).
+"""
+
+from __future__ import annotations
+
+import ast
+
+import ml_collections
+
+from maven_jax.contact import DEFAULT_SEARCH
+
+# Paper Table 4 (+ SPEC §3): outputs (besides Δx), inputs, radii, training noise, node types.
+DATASETS = {
+    "mbd": dict(fields=("stress", "peeq"), input_fields=("stress", "peeq"), r_facet=0.3,
+                r_world=1.0, noise_std=0.1, node_types=("NORMAL", "OBSTACLE", "HANDLE")),
+    "dp": dict(fields=("stress",), input_fields=("stress",), r_facet=0.01, r_world=0.03,
+               noise_std=0.003, node_types=("NORMAL", "OBSTACLE", "HANDLE")),
+    "cg": dict(fields=(), input_fields=(), r_facet=0.05, r_world=0.1, noise_std=0.01,
+               node_types=("NORMAL", "OBSTACLE", "HANDLE")),  # cone base held on the table
+}
+
+# Paper Table 3 (SPEC §3: MAVEN hidden 96 x 15 layers, MGN 128 x 15, MLPs of two hidden layers).
+MODELS = {
+    "maven": dict(latent=96, layers=15),
+    "mgn": dict(latent=128, layers=15),
+    "fignet": dict(latent=96, layers=15),
+    "maven_a": dict(latent=96, layers=15),
+    "maven_b": dict(latent=96, layers=15),
+    "maven_c": dict(latent=96, layers=15),
+}
+
+# Per preset: model size as (latent divisor, layers), training and dataset-generation budget.
+PRESETS = {
+    "paper": dict(latent_div=1, layers=15, steps=1_000_000, norm_warmup=1000,
+                  checkpoint_every=10_000, log_every=100, valid_batches=16,
+                  gen=dict(preset="paper", train=800, valid=100, test=100)),
+    "small": dict(latent_div=2, layers=4, steps=400, norm_warmup=20, checkpoint_every=50,
+                  log_every=5, valid_batches=4,
+                  gen=dict(preset="small", train=16, valid=2, test=2)),
+    "tiny": dict(latent_div=6, layers=2, steps=30, norm_warmup=2, checkpoint_every=10,
+                 log_every=1, valid_batches=1,
+                 gen=dict(preset="tiny", train=2, valid=1, test=1)),
+}
+
+
+def known(kind: str) -> tuple[str, ...]:
+    """Known names of `kind` in ("dataset", "model", "preset")."""
+    return tuple({"dataset": DATASETS, "model": MODELS, "preset": PRESETS}[kind])
+
+
+def check_name(kind: str, name: str) -> str:
+    """Return `name` or raise a one-line ValueError listing the known names."""
+    if name not in known(kind):
+        raise ValueError(f"unknown {kind} {name!r}; known: {', '.join(known(kind))}")
+    return name
+
+
+def get_config(dataset: str = "mbd", model: str = "maven",
+               preset: str = "small") -> ml_collections.ConfigDict:
+    """The full configuration of one run (dataset x model x preset)."""
+    spec = DATASETS[check_name("dataset", dataset)]
+    arch = MODELS[check_name("model", model)]
+    p = PRESETS[check_name("preset", preset)]
+    latent = arch["latent"] // p["latent_div"]
+    return ml_collections.ConfigDict({
+        "dataset": dataset,
+        "preset": preset,
+        "model": {
+            "name": model,
+            "latent": latent,
+            "layers": p["layers"],
+            "mlp_layers": 2,
+            "aggregator": "paper",
+            "scan_layers": True,
+            "contact": DEFAULT_SEARCH._asdict(),
+        },
+        "data": dict(spec, contact_factor=2.0),
+        "train": {
+            "steps": p["steps"],
+            "batch_size": 8,
+            "lr_init": 1e-4,
+            "lr_final": 1e-5,
+            "seed": 0,
+            "norm_warmup": p["norm_warmup"],
+            "checkpoint_every": p["checkpoint_every"],
+            "keep": 3,
+            "log_every": p["log_every"],
+            "valid_batches": p["valid_batches"],
+            "prefetch": 2,
+        },
+        "eval": {
+            "split": "test",
+            "max_trajectories": 0,
+            "plot_trajectory": 0,
+            "plot_frames": 4,
+        },
+        "generate": dict(p["gen"], seed=0, workers=2),
+    })
+
+
+# Keys that may change between a checkpoint and a resumed run: they do not affect the result.
+RESUMABLE_KEYS = ("train.checkpoint_every", "train.keep", "train.log_every", "train.prefetch",
+                  "eval", "generate")
+
+
+def _parse_value(text: str):
+    """Python literal if it parses ('3', '1e-4', 'True', '(1, 2)'), else the raw string."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def apply_overrides(config: ml_collections.ConfigDict, overrides) -> ml_collections.ConfigDict:
+    """Apply `a.b=value` strings (the part after `--config.`); unknown keys are an error."""
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"override {item!r}: expected --config.KEY=VALUE")
+        *parents, leaf = key.split(".")
+        node = config
+        for name in parents:
+            if name not in node or not isinstance(node[name], ml_collections.ConfigDict):
+                raise ValueError(f"override {item!r}: unknown config group {name!r}")
+            node = node[name]
+        if leaf not in node:
+            raise ValueError(f"override {item!r}: unknown key {key!r}; "
+                             f"known here: {', '.join(sorted(node.keys()))}")
+        value = _parse_value(text)
+        if isinstance(node[leaf], tuple) and isinstance(value, str):
+            value = tuple(v for v in value.split(",") if v)
+        if isinstance(node[leaf], tuple) and isinstance(value, list):
+            value = tuple(value)
+        node[leaf] = value
+    return config
+
+
+def flatten(config: ml_collections.ConfigDict | dict, prefix: str = "") -> dict:
+    """{"a.b": value} of a nested config (tuples as lists, as in JSON)."""
+    out = {}
+    for key, value in (config.items() if hasattr(config, "items") else []):
+        name = f"{prefix}{key}"
+        if isinstance(value, dict | ml_collections.ConfigDict):
+            out.update(flatten(value, f"{name}."))
+        else:
+            out[name] = list(value) if isinstance(value, tuple | list) else value
+    return out
+
+
+def config_from_dict(d: dict) -> ml_collections.ConfigDict:
+    """Rebuild a config saved as JSON (lists back to tuples where the defaults have tuples)."""
+    base = get_config(d["dataset"], d["model"]["name"], d["preset"])
+    items = [f"{k}={v!r}" for k, v in flatten(d).items()]
+    return apply_overrides(base, items)

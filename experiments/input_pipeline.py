@@ -1,0 +1,213 @@
+"""Host input pipeline: trajectories -> padded scenes -> batches of one size bucket -> device.
+
+Each trajectory of a split is loaded once into an `Episode` (its padded `Scene`, and its
+positions and fields padded to the bucket). A training example is a window (trajectory i, time t)
+with frames t-1, t, t+1 (`Sample`). A batch holds `batch_size` windows of scenes of one `Bucket`,
+stacked along a leading axis for `jax.vmap`. Batch `k` is a pure function of (seed, k), so a
+resumed run sees exactly the batches an uninterrupted run would. `Prefetcher` builds batches and
+puts them on the devices in a background thread while the step runs.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import chex
+import jax
+import numpy as np
+import tqdm
+
+from maven_jax.data import NODE_TYPES, Split
+from maven_jax.mesh import build_topology
+from maven_jax.scene import Bucket, Scene, bucket_for, make_scene, pad_vertices, stack_scenes
+from maven_jax.simulator import DataSpec, Sample
+
+
+class Episode(NamedTuple):
+    """One trajectory on the host, padded to its bucket."""
+
+    scene: Scene
+    world_pos: np.ndarray  # [T,Vp,3] float32
+    fields: np.ndarray  # [T,Vp,nf] float32, DataSpec.fields order
+    num_vertices: int  # real vertices V
+
+    @property
+    def num_frames(self) -> int:
+        return self.world_pos.shape[0]
+
+
+def data_spec(config, dataset_fields: Sequence[str]) -> DataSpec:
+    """DataSpec of a run: the config's fields that the dataset stores (no head for absent ones)."""
+    fields = tuple(f for f in config.data.fields if f in dataset_fields)
+    return DataSpec(
+        fields=fields,
+        input_fields=tuple(f for f in config.data.input_fields if f in fields),
+        r_facet=float(config.data.r_facet),
+        r_world=float(config.data.r_world),
+        noise_std=float(config.data.noise_std),
+    )
+
+
+def _check_node_types(traj: dict, allowed: Sequence[str], where: str) -> None:
+    codes = {NODE_TYPES[n] for n in allowed}
+    found = set(np.unique(traj["node_type"]).tolist())
+    if not found <= codes:
+        names = {v: k for k, v in NODE_TYPES.items()}
+        extra = ", ".join(names[c] for c in sorted(found - codes))
+        raise ValueError(f"{where}: node types {extra} not used by this dataset config "
+                         f"(allowed: {', '.join(allowed)})")
+
+
+def load_episodes(split: Split, spec: DataSpec, node_types: Sequence[str] = tuple(NODE_TYPES),
+                  contact_factor: float = 2.0, limit: int = 0,
+                  progress: bool = True) -> list[Episode]:
+    """Load (up to `limit`, 0 = all) trajectories of a split as padded `Episode`s."""
+    n = len(split) if limit <= 0 else min(limit, len(split))
+    episodes = []
+    for i in tqdm.trange(n, desc=f"load {split.name}", disable=not progress, leave=False):
+        traj = split[i]
+        _check_node_types(traj, node_types, f"split {split.name}: trajectory {i}")
+        num_v = traj["mesh_pos"].shape[0]
+        topo = build_topology(traj["cells_tet"], traj["cells_hex"], traj["obstacle_facets"], num_v)
+        bucket = bucket_for(topo, num_v, contact_factor)
+        scene = make_scene(traj["mesh_pos"], traj["node_type"], bucket=bucket, topology=topo)
+        T = traj["world_pos"].shape[0]
+        fields = (np.concatenate([traj[f] for f in spec.fields], axis=-1) if spec.fields
+                  else np.zeros((T, num_v, 0), np.float32))
+        episodes.append(Episode(
+            scene=scene,
+            world_pos=pad_vertices(traj["world_pos"], bucket.vertices, axis=1),
+            fields=pad_vertices(fields.astype(np.float32), bucket.vertices, axis=1),
+            num_vertices=num_v,
+        ))
+    return episodes
+
+
+def sample_at(episode: Episode, t: int) -> Sample:
+    """The training window at time t (1 <= t <= T-2): frames t-1, t, t+1 and fields t, t+1."""
+    if not 1 <= t <= episode.num_frames - 2:
+        raise ValueError(f"window t={t} outside [1, {episode.num_frames - 2}]")
+    return Sample(world_pos=episode.world_pos[t - 1:t + 2], fields=episode.fields[t:t + 2])
+
+
+class Batch(NamedTuple):
+    """Scenes and samples with a leading batch axis."""
+
+    scene: Scene
+    sample: Sample
+
+
+class BatchSampler:
+    """Deterministic batches of `batch_size` windows whose scenes share one bucket.
+
+    A bucket group is drawn with probability proportional to its number of windows, then windows
+    uniformly (with replacement) inside it, so every window is equally likely.
+    """
+
+    def __init__(self, episodes: Sequence[Episode], batch_size: int, seed: int):
+        self.episodes = list(episodes)
+        self.batch_size = batch_size
+        self.seed = seed
+        groups: dict[Bucket, list[tuple[int, int]]] = {}
+        for i, ep in enumerate(self.episodes):
+            groups.setdefault(ep.scene.bucket, []).extend((i, t) for t in
+                                                          range(1, ep.num_frames - 1))
+        self.groups = [np.asarray(w, np.int64) for w in groups.values() if w]
+        if not self.groups:
+            raise ValueError("no training windows: every trajectory has fewer than 3 frames")
+        sizes = np.array([len(g) for g in self.groups], np.float64)
+        self.weights = sizes / sizes.sum()
+
+    @property
+    def buckets(self) -> list[Bucket]:
+        return [self.episodes[g[0, 0]].scene.bucket for g in self.groups]
+
+    def windows(self, step: int, stream: int = 0) -> np.ndarray:
+        """[batch_size, 2] (trajectory, t) of batch `step`: a pure function of (seed, stream,
+        step); separate streams (training, warm-up, validation) never share draws."""
+        rng = np.random.default_rng([self.seed, stream, step])
+        group = self.groups[rng.choice(len(self.groups), p=self.weights)]
+        return group[rng.integers(0, len(group), self.batch_size)]
+
+    def batch(self, step: int, stream: int = 0) -> Batch:
+        return make_batch(self.episodes, self.windows(step, stream))
+
+
+def make_batch(episodes: Sequence[Episode], windows: np.ndarray) -> Batch:
+    """Stack the scenes and windows [(trajectory, t), ...] (one bucket) into a `Batch`."""
+    scene = stack_scenes([episodes[i].scene for i, _ in windows])
+    samples = [sample_at(episodes[i], int(t)) for i, t in windows]
+    sample = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *samples)
+    chex.assert_tree_shape_prefix(sample, (len(windows),))
+    return Batch(scene=scene, sample=sample)
+
+
+def batch_sharding(devices: Sequence[jax.Device] | None = None) -> jax.sharding.NamedSharding:
+    """Leading (batch) axis split over a 1-D mesh of the local devices; the rest replicated."""
+    mesh = jax.sharding.Mesh(np.asarray(devices or jax.local_devices()), ("batch",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+
+
+def replicated(sharding: jax.sharding.NamedSharding) -> jax.sharding.NamedSharding:
+    """Full replication on the same mesh (parameters, optimiser state)."""
+    return jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
+
+
+class Prefetcher:
+    """Iterate `(step, make(step))` for step in [start, stop), built `depth` ahead in a thread.
+
+    `place` (e.g. `jax.device_put` with a sharding) runs in the thread too, so the copy to the
+    devices overlaps with the running step. An exception in the thread is re-raised here.
+    """
+
+    _END = object()
+
+    def __init__(self, make: Callable[[int], object], start: int, stop: int, depth: int = 2,
+                 place: Callable[[object], object] = lambda x: x):
+        self._queue: queue.Queue = queue.Queue(maxsize=max(1, depth))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(make, place, start, stop),
+                                        daemon=True)
+        self._thread.start()
+
+    def _put(self, item) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _run(self, make, place, start, stop):
+        try:
+            for step in range(start, stop):
+                if not self._put((step, place(make(step)))):
+                    return
+        except BaseException as e:  # handed to the consumer, raised there
+            self._put(e)
+            return
+        self._put(self._END)
+
+    def __iter__(self):
+        while True:
+            item = self._queue.get()
+            if item is self._END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+
+    def close(self) -> None:
+        """Stop the thread (it may be blocked on a full queue) and wait for it."""
+        self._stop.set()
+        self._thread.join()
+
+    def __enter__(self) -> Prefetcher:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,341 @@
+"""Train a learned simulator: `python -m experiments.train --dataset mbd --model maven --run DIR`.
+
+Generates the dataset with the ground-truth generator when `--data` has no `meta.json`, trains
+(one jitted step: value_and_grad of the batch-mean of a vmapped per-scene loss, Adam with an
+exponential decay lr_init -> lr_final over the run, donated state), checkpoints, then evaluates
+on the test split and draws the pictures. Data parallel over all local devices: the batch axis
+is sharded over a 1-D device mesh, the state replicated; XLA inserts the gradient all-reduce.
+
+Before the first step the normalisers are warmed up on `train.norm_warmup` batches (as in
+MeshGraphNets, which accumulates statistics before updating parameters) and then kept fixed.
+Everything a step uses is a pure function of (seed, step), so `--resume` reproduces an
+uninterrupted run exactly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import tqdm
+
+from experiments import input_pipeline as ip
+from experiments.checkpoint import Checkpointer, ConfigMismatch
+from experiments.configs import apply_overrides, check_name, get_config, known
+from maven_jax.contact import SearchConfig
+from maven_jax.data import META_NAME, Dataset
+from maven_jax.simulator import DataSpec, ModelConfig, Simulator
+
+LOG_NAME = "train_log.jsonl"
+CONFIG_NAME = "config.json"
+RUN_NAME = "run.json"
+WARMUP_STREAM, TRAIN_STREAM, VALID_STREAM = 1, 0, 2
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything a resumed run needs: step, parameters, normalisers, optimiser state, RNG key."""
+
+    step: jnp.ndarray  # int32 []
+    params: Any
+    norm: Any
+    opt_state: Any
+    rng: jnp.ndarray  # uint32 [2] raw PRNG key
+
+
+def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
+    """Adam with lr decaying exponentially from lr_init to lr_final over train.steps."""
+    t = config.train
+    schedule = optax.exponential_decay(t.lr_init, transition_steps=max(t.steps, 1),
+                                       decay_rate=t.lr_final / t.lr_init)
+    return optax.adam(schedule)
+
+
+def make_simulator(config: ml_collections.ConfigDict, spec: DataSpec) -> Simulator:
+    model = config.model.to_dict()
+    return Simulator(ModelConfig(**dict(model, contact=SearchConfig(**model["contact"]))), spec)
+
+
+def first_example(batch: ip.Batch) -> tuple:
+    """(scene, sample) of the first element of a batch (for `Simulator.init`)."""
+    return jax.tree_util.tree_map(lambda x: x[0], (batch.scene, batch.sample))
+
+
+def run_keys(seed: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(init, warm-up, train) PRNG keys of a run."""
+    init_rng, warm_rng, train_rng = jax.random.split(jax.random.PRNGKey(seed), 3)
+    return init_rng, warm_rng, train_rng
+
+
+def init_state(sim: Simulator, tx: optax.GradientTransformation, batch: ip.Batch,
+               seed: int) -> TrainState:
+    """Fresh parameters, normalisers and optimiser state from the run seed."""
+    init_rng, _, train_rng = run_keys(seed)
+    variables = jax.jit(sim.init)(init_rng, *first_example(batch))
+    return TrainState(step=jnp.int32(0), params=variables["params"], norm=variables["norm"],
+                      opt_state=tx.init(variables["params"]), rng=train_rng)
+
+
+def _batch_loss(sim: Simulator, params, norm, batch: ip.Batch, rng):
+    """Mean over the batch of the per-scene loss (vmapped), and the batch-mean aux scalars."""
+    keys = jax.random.split(rng, batch.sample.world_pos.shape[0])
+    per_scene = lambda scene, sample, key: sim.loss({"params": params, "norm": norm}, scene,
+                                                    sample, key)
+    losses, aux = jax.vmap(per_scene)(batch.scene, batch.sample, keys)
+    return jnp.mean(losses), jax.tree_util.tree_map(jnp.mean, aux)
+
+
+def make_train_step(sim: Simulator, tx: optax.GradientTransformation):
+    """Jitted (state, batch) -> (state, metrics); the input state's buffers are donated."""
+
+    def step(state: TrainState, batch: ip.Batch):
+        rng = jax.random.fold_in(state.rng, state.step)
+        (loss, aux), grads = jax.value_and_grad(
+            lambda p: _batch_loss(sim, p, state.norm, batch, rng), has_aux=True)(state.params)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), "aux": aux}
+        return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+    return jax.jit(step, donate_argnums=0)
+
+
+def make_warmup_step(sim: Simulator):
+    """Jitted (norm, batch, rng) -> norm: accumulate normaliser statistics over a batch."""
+
+    def warm(norm, batch: ip.Batch, rng):
+        keys = jax.random.split(rng, batch.sample.world_pos.shape[0])
+        body = lambda n, x: (sim.update_normalizers(n, *x), None)
+        return jax.lax.scan(body, norm, (batch.scene, batch.sample, keys))[0]
+
+    return jax.jit(warm)
+
+
+def make_valid_loss(sim: Simulator):
+    """Jitted (state, batch) -> mean one-step loss; `sim` should have noise_std = 0."""
+    return jax.jit(lambda state, batch: _batch_loss(sim, state.params, state.norm, batch,
+                                                    jax.random.PRNGKey(0))[0])
+
+
+def _scalars(metrics: dict) -> dict:
+    """Flat {name: float} of the step metrics (scalar aux leaves only)."""
+    out = {"loss": float(metrics["loss"]), "grad_norm": float(metrics["grad_norm"])}
+    aux = metrics["aux"]
+    if isinstance(aux, dict):
+        out.update({f"aux/{k}": float(v) for k, v in aux.items() if np.ndim(v) == 0})
+    return out
+
+
+class JsonlLog:
+    """Append-only JSONL log; on resume, entries after the restored step are dropped."""
+
+    def __init__(self, path: Path, keep_until: int | None):
+        self.path = path
+        lines = path.read_text().splitlines() if path.exists() and keep_until is not None else []
+        kept = [ln for ln in lines if ln.strip() and json.loads(ln)["step"] <= keep_until]
+        path.write_text("".join(ln + "\n" for ln in kept))
+        self.file = path.open("a")
+
+    def write(self, **entry) -> None:
+        self.file.write(json.dumps(entry) + "\n")
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def read_log(path: str | Path) -> list[dict]:
+    """Entries of a training log (train lines have "loss", validation lines "valid_loss")."""
+    return [json.loads(ln) for ln in Path(path).read_text().splitlines() if ln.strip()]
+
+
+def ensure_dataset(config: ml_collections.ConfigDict, data_dir: Path) -> None:
+    """Generate the config's dataset into `data_dir` with the ground-truth generator if absent."""
+    if (data_dir / META_NAME).exists():
+        return
+    from data_tools.generate import generate
+
+    g = config.generate
+    print(f"no dataset at {data_dir}: generating {config.dataset} ({g.preset} preset, "
+          f"{g.train}/{g.valid}/{g.test} trajectories, {g.workers} workers)", flush=True)
+    generate(config.dataset, str(data_dir), g.train, g.valid, g.test, g.seed, g.workers, g.preset)
+
+
+@dataclasses.dataclass
+class Trainer:
+    """The pieces of one run, built from its config and dataset."""
+
+    config: ml_collections.ConfigDict
+    spec: DataSpec
+    sim: Simulator
+    tx: optax.GradientTransformation
+    sampler: ip.BatchSampler
+    valid: list
+    sharding: jax.sharding.NamedSharding
+
+    @classmethod
+    def build(cls, config, data_dir: Path, devices=None, progress: bool = True) -> Trainer:
+        ds = Dataset(data_dir)
+        spec = ip.data_spec(config, ds.fields)
+        load = lambda split: ip.load_episodes(ds.split(split), spec, config.data.node_types,
+                                              config.data.contact_factor, progress=progress)
+        t = config.train
+        sampler = ip.BatchSampler(load("train"), t.batch_size, t.seed)
+        valid_sampler = ip.BatchSampler(load("valid"), t.batch_size, t.seed)
+        valid = [valid_sampler.batch(k, VALID_STREAM) for k in range(t.valid_batches)]
+        sharding = ip.batch_sharding(devices)
+        n = sharding.mesh.size
+        if t.batch_size % n:
+            raise ValueError(f"train.batch_size {t.batch_size} is not divisible by the {n} "
+                             f"devices of the data-parallel mesh")
+        return cls(config, spec, make_simulator(config, spec), make_optimizer(config), sampler,
+                   valid, sharding)
+
+    def place(self, batch: ip.Batch) -> ip.Batch:
+        return jax.device_put(batch, self.sharding)
+
+    def initial_state(self) -> TrainState:
+        state = init_state(self.sim, self.tx, self.sampler.batch(0), self.config.train.seed)
+        return jax.device_put(state, ip.replicated(self.sharding))
+
+    def warm_up(self, state: TrainState, progress: bool = True) -> TrainState:
+        """Accumulate normaliser statistics on `train.norm_warmup` batches of their own stream."""
+        warm = make_warmup_step(self.sim)
+        norm = state.norm
+        key = run_keys(self.config.train.seed)[1]
+        for k in tqdm.trange(self.config.train.norm_warmup, desc="normaliser warm-up",
+                             disable=not progress, leave=False):
+            batch = self.place(self.sampler.batch(k, WARMUP_STREAM))
+            norm = warm(norm, batch, jax.random.fold_in(key, k))
+        return state.replace(norm=norm)
+
+
+def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str | Path,
+          resume: bool = False, progress: bool = True, devices=None) -> TrainState:
+    """Train one run into `run_dir` (checkpoints, log, config); return the final state."""
+    run_dir, data_dir = Path(run_dir), Path(data_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    t = config.train
+    ckpt = Checkpointer(run_dir / "checkpoints", config.to_dict(), keep=t.keep)
+    latest = ckpt.latest_step()
+    if latest is not None and not resume:
+        raise SystemExit(f"{run_dir} already has checkpoints (last step {latest}); pass --resume "
+                         f"to continue it or choose another --run")
+    if latest is not None:
+        ckpt.check_config(latest)
+    ensure_dataset(config, data_dir)
+    trainer = Trainer.build(config, data_dir, devices, progress)
+    (run_dir / CONFIG_NAME).write_text(config.to_json(indent=2) + "\n")
+    run_info = {"data": str(data_dir.absolute()), "command": sys.argv,
+                "devices": trainer.sharding.mesh.size}
+    (run_dir / RUN_NAME).write_text(json.dumps(run_info, indent=2) + "\n")
+
+    state = trainer.initial_state()
+    if latest is not None:
+        state = ckpt.restore(latest, state)
+        print(f"resumed {run_dir} from step {latest}", flush=True)
+    else:
+        state = trainer.warm_up(state, progress)
+    start = int(state.step)
+    log = JsonlLog(run_dir / LOG_NAME, keep_until=start if latest is not None else None)
+    step_fn = make_train_step(trainer.sim, trainer.tx)
+    valid_sim = make_simulator(config, dataclasses.replace(trainer.spec, noise_std=0.0))
+    valid_fn = make_valid_loss(valid_sim)
+    valid_batches = [trainer.place(b) for b in trainer.valid]
+    lr = optax.exponential_decay(t.lr_init, max(t.steps, 1), t.lr_final / t.lr_init)
+
+    t0, last_t, last_step = time.perf_counter(), time.perf_counter(), start
+    prefetch = ip.Prefetcher(trainer.sampler.batch, start, t.steps, t.prefetch, trainer.place)
+    bar = tqdm.tqdm(total=t.steps, initial=start, desc="train", disable=not progress)
+    with prefetch as batches, bar:
+        for step, batch in batches:
+            state, metrics = step_fn(state, batch)
+            done = step + 1
+            if done % t.log_every == 0 or done == t.steps:
+                scalars = _scalars(jax.device_get(metrics))
+                now = time.perf_counter()
+                rate = (done - last_step) / max(now - last_t, 1e-9)
+                last_t, last_step = now, done
+                log.write(step=done, lr=float(lr(step)), steps_per_s=rate,
+                          elapsed_s=now - t0, **scalars)
+                bar.set_postfix(loss=f"{scalars['loss']:.4g}", steps_per_s=f"{rate:.2f}")
+            if done % t.checkpoint_every == 0 or done == t.steps:
+                valid_loss = float(np.mean([valid_fn(state, b) for b in valid_batches]))
+                log.write(step=done, valid_loss=valid_loss)
+                ckpt.save(done, state, valid_loss)
+            bar.update(1)
+    log.close()
+    if start == t.steps and latest is None:
+        ckpt.save(t.steps, state, float(np.mean([valid_fn(state, b) for b in valid_batches])))
+    ckpt.close()
+    return state
+
+
+def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict]:
+    """CLI -> (args, config). Unknown `--config.KEY=VALUE` arguments are config overrides."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--dataset", default="mbd", help=f"one of {', '.join(known('dataset'))}")
+    p.add_argument("--model", default="maven", help=f"one of {', '.join(known('model'))}")
+    p.add_argument("--preset", default="small", help=f"one of {', '.join(known('preset'))}")
+    p.add_argument("--steps", type=int, default=None, help="training steps (train.steps)")
+    p.add_argument("--run", default=None, help="run folder (default runs/DATASET-MODEL)")
+    p.add_argument("--data", default=None, help="dataset folder (default data/DATASET); "
+                                                "generated when it has no meta.json")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument("--no-eval", action="store_true", help="skip evaluation and pictures")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    args, rest = p.parse_known_args(argv)
+    bad = [a for a in rest if not a.startswith("--config.")]
+    if bad:
+        p.error(f"unrecognised arguments: {' '.join(bad)}")
+    try:
+        check_name("dataset", args.dataset)
+        check_name("model", args.model)
+        config = get_config(args.dataset, args.model, args.preset)
+        apply_overrides(config, [a[len("--config."):] for a in rest])
+    except (ValueError, TypeError) as e:
+        p.error(str(e))
+    if args.steps is not None:
+        config.train.steps = args.steps
+    args.run = Path(args.run or f"runs/{args.dataset}-{args.model}")
+    args.data = Path(args.data or f"data/{args.dataset}")
+    return args, config
+
+
+def enable_compilation_cache() -> None:
+    """Persist compiled programs (resume, evaluate, a second run of the same shapes start fast);
+    `JAX_COMPILATION_CACHE_DIR` chooses the folder."""
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        jax.config.update("jax_compilation_cache_dir",
+                          str(Path.home() / ".cache" / "maven_jax" / "xla"))
+
+
+def main(argv=None) -> None:
+    args, config = parse_args(argv)
+    enable_compilation_cache()
+    try:
+        train(config, args.run, args.data, resume=args.resume, progress=not args.quiet)
+    except ConfigMismatch as e:
+        raise SystemExit(f"error: {e}") from None
+    print(f"checkpoints: {args.run / 'checkpoints'}\ntraining log: {args.run / LOG_NAME}")
+    if args.no_eval:
+        return
+    from experiments import evaluate
+
+    evaluate.evaluate_run(args.run, progress=not args.quiet)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,148 @@
+"""Per-step input features (raw, before normalisation), computed once per step on device.
+
+Everything is relative (differences of positions, lengths, areas, volumes), so a scene shifted as
+a whole gives the same features up to float32 rounding of the differences.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import chex
+import jax.numpy as jnp
+
+from maven_jax import geometry
+from maven_jax.contact import ContactPairs
+from maven_jax.data import NodeType
+from maven_jax.nn import node_type_one_hot, segment_mean
+from maven_jax.scene import Scene
+
+
+class ElementGeometry(NamedTuple):
+    """Geometry of cells and facets at the current positions; element slots sorted by distance
+    to the element centroid (ties by local index, padded slots last)."""
+
+    cell: jnp.ndarray  # [C,4] volume, surface area (current), volume, surface area (rest)
+    facet: jnp.ndarray  # [F,4] area, perimeter (current), area, perimeter (rest)
+    cell_idx: jnp.ndarray  # [C,8] vertex ids, sorted slots
+    cell_vmask: jnp.ndarray  # [C,8]
+    cell_vec: jnp.ndarray  # [C,8,3] centroid -> vertex, sorted, 0 on padded slots
+    facet_idx: jnp.ndarray  # [F,4]
+    facet_vmask: jnp.ndarray  # [F,4]
+    facet_vec: jnp.ndarray  # [F,4,3]
+    facet_centroid: jnp.ndarray  # [F,3]
+    facet_normal: jnp.ndarray  # [F,3] unit (0 for a degenerate facet)
+    cell_facet: jnp.ndarray  # [C,6,6] cell centroid -> facet centroid, facet normal (outward)
+    facet_cell_slot: jnp.ndarray  # [F,2] slot of facet f in cell facet_cells[f,k]
+
+
+def _sorted_slots(idx, vmask, x):
+    centroid, vec = geometry.centroid_vectors(x, vmask)
+    perm = geometry.sort_by_distance(vec, vmask)
+    take = lambda a: jnp.take_along_axis(a, perm if a.ndim == 2 else perm[..., None], axis=1)
+    return centroid, take(idx), take(vmask), take(vec)
+
+
+def element_features(scene: Scene, pos: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Raw cell [C,4] and facet [F,4] features (paper Eq. 2) at positions pos [V,3]."""
+    rest = scene.mesh_pos
+    cx, cr = pos[scene.cells], rest[scene.cells]
+    fx, fr = pos[scene.facets], rest[scene.facets]
+    n = scene.cell_nverts
+    cell = jnp.stack([geometry.cell_volume(cx, n), geometry.cell_surface_area(cx, n),
+                      geometry.cell_volume(cr, n), geometry.cell_surface_area(cr, n)], axis=-1)
+    facet = jnp.stack([geometry.facet_area(fx), geometry.facet_perimeter(fx),
+                       geometry.facet_area(fr), geometry.facet_perimeter(fr)], axis=-1)
+    return (jnp.where(scene.cell_mask[:, None], cell, 0.0),
+            jnp.where(scene.facet_mask[:, None], facet, 0.0))
+
+
+def element_geometry(scene: Scene, pos: jnp.ndarray) -> ElementGeometry:
+    """All element geometry one step needs, shared by every processor layer."""
+    chex.assert_shape(pos, (scene.node_type.shape[0], 3))
+    cell, facet = element_features(scene, pos)
+    cell_c, cell_idx, cell_vmask, cell_vec = _sorted_slots(scene.cells, scene.cell_vmask,
+                                                           pos[scene.cells])
+    fx = pos[scene.facets]
+    facet_c, facet_idx, facet_vmask, facet_vec = _sorted_slots(scene.facets, scene.facet_vmask, fx)
+    normal, _ = geometry.facet_normal(fx)
+    to_facet = facet_c[scene.cell_facets] - cell_c[:, None, :]  # [C,6,3]
+    n_cf = normal[scene.cell_facets]
+    n_cf = n_cf * jnp.where(jnp.sum(n_cf * to_facet, -1, keepdims=True) < 0, -1.0, 1.0)
+    cell_facet = jnp.where(scene.cell_facet_mask[..., None],
+                           jnp.concatenate([to_facet, n_cf], axis=-1), 0.0)
+    own = scene.cell_facets[scene.facet_cells] == jnp.arange(scene.facets.shape[0])[:, None, None]
+    slot = jnp.argmax(own & scene.cell_facet_mask[scene.facet_cells], axis=-1).astype(jnp.int32)
+    return ElementGeometry(cell, facet, cell_idx, cell_vmask, cell_vec, facet_idx, facet_vmask,
+                           facet_vec, facet_c, normal, cell_facet, slot)
+
+
+def vertex_features(scene: Scene, prev_pos, pos, input_fields) -> jnp.ndarray:
+    """[V, 3+3+n_in]: node-type one-hot, x^t - x^{t-1}, input fields (paper Table 4)."""
+    chex.assert_equal_shape((prev_pos, pos))
+    return jnp.concatenate([node_type_one_hot(scene.node_type), pos - prev_pos, input_fields], -1)
+
+
+def is_scripted(scene: Scene) -> jnp.ndarray:
+    """[V] bool: kinematic vertices (OBSTACLE or HANDLE), whose next positions are given."""
+    return scene.vertex_mask & (scene.node_type != int(NodeType.NORMAL))
+
+
+def scripted_features(scene: Scene, pos, next_pos) -> jnp.ndarray:
+    """[V,4]: [1, x^{t+1} - x^t] on kinematic vertices, 0 elsewhere (paper Eq. 4)."""
+    chex.assert_equal_shape((pos, next_pos))
+    s = is_scripted(scene)
+    feat = jnp.concatenate([jnp.ones_like(pos[:, :1]), next_pos - pos], axis=-1)
+    return jnp.where(s[:, None], feat, 0.0)
+
+
+def facet_scripted(geom: ElementGeometry, vertex_scripted) -> jnp.ndarray:
+    """[F,16]: each facet's vertex scripted features in sorted slot order (padded slots 0)."""
+    f = jnp.where(geom.facet_vmask[..., None], vertex_scripted[geom.facet_idx], 0.0)
+    return f.reshape(f.shape[0], -1)
+
+
+def contact_features(geom: ElementGeometry, pairs: ContactPairs) -> jnp.ndarray:
+    """[K,34] face-face edge features: d_rs, |d_rs|, sorted vertex->own-centroid vectors of
+    sender and receiver, both unit normals (paper Eq. 3); 0 on padded pairs."""
+    r, s = pairs.receivers, pairs.senders
+    d = geom.facet_centroid[r] - geom.facet_centroid[s]
+    feat = jnp.concatenate([
+        d, geometry.safe_norm(d, keepdims=True),
+        geom.facet_vec[s].reshape(-1, 12), geom.facet_vec[r].reshape(-1, 12),
+        geom.facet_normal[s], geom.facet_normal[r],
+    ], axis=-1)
+    return jnp.where(pairs.mask[:, None], feat, 0.0)
+
+
+def mesh_edges(scene: Scene) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Directed mesh edges, both ways: (senders [2E], receivers [2E], mask [2E])."""
+    e = scene.edges
+    return (jnp.concatenate([e[:, 0], e[:, 1]]), jnp.concatenate([e[:, 1], e[:, 0]]),
+            jnp.concatenate([scene.edge_mask, scene.edge_mask]))
+
+
+def mesh_edge_features(scene: Scene, pos, senders, receivers, mask) -> jnp.ndarray:
+    """[2E,8] MGN mesh-edge features: world and rest relative positions and their norms."""
+    dx = pos[senders] - pos[receivers]
+    dr = scene.mesh_pos[senders] - scene.mesh_pos[receivers]
+    feat = jnp.concatenate([dx, geometry.safe_norm(dx, keepdims=True),
+                            dr, geometry.safe_norm(dr, keepdims=True)], axis=-1)
+    return jnp.where(mask[:, None], feat, 0.0)
+
+
+def world_edge_features(pos, pairs: ContactPairs) -> jnp.ndarray:
+    """[K,4] MGN world-edge features: relative world position and its norm."""
+    dx = pos[pairs.senders] - pos[pairs.receivers]
+    feat = jnp.concatenate([dx, geometry.safe_norm(dx, keepdims=True)], axis=-1)
+    return jnp.where(pairs.mask[:, None], feat, 0.0)
+
+
+def vertex_geometry(scene: Scene, cell, facet) -> jnp.ndarray:
+    """[V,8]: cell and facet features averaged onto their vertices (Model C's inputs)."""
+    v = scene.node_type.shape[0]
+    c = segment_mean(jnp.repeat(cell, 8, axis=0), scene.cells.reshape(-1), v,
+                     (scene.cell_vmask & scene.cell_mask[:, None]).reshape(-1))
+    f = segment_mean(jnp.repeat(facet, 4, axis=0), scene.facets.reshape(-1), v,
+                     (scene.facet_vmask & scene.facet_mask[:, None]).reshape(-1))
+    return jnp.concatenate([c, f], axis=-1)

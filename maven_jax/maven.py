@@ -1,0 +1,194 @@
+"""MAVEN (paper §3, SPEC §3) and its element-based variants as one flax module.
+
+Vertices, cells and facets are nodes. Per step (once, shared by all layers): encoders of vertex,
+cell, facet, scripted and face-face contact features, and the aggregation weights a_{e,v}
+(geometric aggregator, `paper` or `equivariant` mode) and a_{c,f}. Per layer: vertex -> element
+geometric aggregation, facet stage (contacts, scripted motion, adjacent cells), cell stage
+(its facets), geometric disaggregation to vertices (weighted average) with residual + FFN.
+
+Switches: `geometric_weights=False` is Model A (degree averages instead of learned weights);
+Model B zeroes the cell/facet input features before the call (see `maven_jax.simulator`);
+`use_cells=False` is the FIGNet adaptation (facets only, propagation through vertices).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import chex
+import flax.linen as nn
+import jax.numpy as jnp
+
+from maven_jax.contact import ContactPairs
+from maven_jax.features import ElementGeometry
+from maven_jax.nn import FFN, MLP, Decoder, masked_softmax, segment_sum
+from maven_jax.scene import Scene
+
+AGGREGATORS = ("paper", "equivariant")
+
+
+class MavenInputs(NamedTuple):
+    """Normalised per-step inputs of MAVEN (masked rows are 0)."""
+
+    vertex: jnp.ndarray  # [V,dv]
+    cell: jnp.ndarray  # [C,4]
+    facet: jnp.ndarray  # [F,4]
+    facet_scripted: jnp.ndarray  # [F,16]
+    geom: ElementGeometry  # index tables + scale-normalised element vectors
+    contact: jnp.ndarray | None  # [K,34] or None when the scene cannot touch
+    pairs: ContactPairs | None
+
+
+class _Context(NamedTuple):
+    """What every processor layer reads: encoded elements, weights and index tables."""
+
+    h_cell: jnp.ndarray | None
+    h_facet: jnp.ndarray
+    h_scripted: jnp.ndarray
+    h_contact: jnp.ndarray | None
+    a_cv: jnp.ndarray | None  # [C,8] sorted slots
+    a_fv: jnp.ndarray  # [F,4] sorted slots
+    a_cf: jnp.ndarray | None  # [C,6]
+    a_fc: jnp.ndarray | None  # [F,2]
+    inv_deg: jnp.ndarray  # [V,1] 1 / sum of disaggregation weights
+    geom: ElementGeometry
+    facet_cells: jnp.ndarray
+    cell_facets: jnp.ndarray
+    pairs: ContactPairs | None
+
+
+class ElementWeights(nn.Module):
+    """Aggregation weights a_{e,v} over an element's slots (sum to 1 over real slots).
+
+    `paper`: MLP on the concatenated centroid->vertex vectors in distance order -> K logits.
+    `equivariant`: a shared per-vertex MLP on its own vector and the element's pooled embedding,
+    so permuting the slots permutes the weights and no sort can flip.
+    """
+
+    hidden: int
+    mode: str = "paper"
+    num_hidden: int = 2
+
+    @nn.compact
+    def __call__(self, vec: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+        n, k, _ = vec.shape
+        if self.mode == "paper":
+            logits = MLP(k, self.hidden, self.num_hidden, layer_norm=False)(vec.reshape(n, 3 * k))
+        elif self.mode == "equivariant":
+            emb = MLP(self.hidden, self.hidden, self.num_hidden - 1, layer_norm=False)(vec)
+            m = mask[..., None].astype(vec.dtype)
+            pooled = jnp.sum(emb * m, 1, keepdims=True) / jnp.maximum(jnp.sum(m, 1, keepdims=True),
+                                                                        1.0)
+            logits = MLP(1, self.hidden, 1, layer_norm=False)(
+                nn.relu(emb), jnp.broadcast_to(pooled, emb.shape))[..., 0]
+        else:
+            raise ValueError(f"unknown aggregator {self.mode!r}; known: {', '.join(AGGREGATORS)}")
+        return masked_softmax(logits, mask)
+
+
+def _uniform(mask: jnp.ndarray) -> jnp.ndarray:
+    m = mask.astype(jnp.float32)
+    return m / jnp.maximum(jnp.sum(m, -1, keepdims=True), 1.0)
+
+
+def _gather_sum(weights, h, idx):
+    """sum_k w[n,k] h[idx[n,k]]: weighted aggregation over an index table."""
+    return jnp.einsum("nk,nkh->nh", weights, h[idx])
+
+
+def _scatter_mean(weights, h, idx, inv_deg, num):
+    """sum over (n,k) with idx[n,k] = v of w[n,k] h[n], divided by the weight sum (per vertex)."""
+    msg = (weights[..., None] * h[:, None, :]).reshape(-1, h.shape[-1])
+    return segment_sum(msg, idx.reshape(-1), num) * inv_deg
+
+
+class MavenLayer(nn.Module):
+    """One processor layer (paper Eqs. 7-10; facets only when `use_cells` is False)."""
+
+    latent: int
+    mlp_layers: int
+    use_cells: bool = True
+
+    @nn.compact
+    def __call__(self, h_v: jnp.ndarray, ctx: _Context):
+        mlp = lambda name: MLP(self.latent, self.latent, self.mlp_layers, name=name)
+        g, num_f = ctx.geom, ctx.h_facet.shape[0]
+        h_f = mlp("vertex_to_facet")(ctx.h_facet, _gather_sum(ctx.a_fv, h_v, g.facet_idx))
+        facet_in = [ctx.h_scripted, h_f]
+        if ctx.h_contact is not None:
+            p = ctx.pairs
+            msg = mlp("facet_to_facet")(ctx.h_contact, h_f[p.senders])
+            facet_in.append(segment_sum(msg, p.receivers, num_f, p.mask))
+        if self.use_cells:
+            h_c = mlp("vertex_to_cell")(ctx.h_cell, _gather_sum(ctx.a_cv, h_v, g.cell_idx))
+            facet_in.append(_gather_sum(ctx.a_fc, h_c, ctx.facet_cells))
+            h_f = mlp("facet_update")(*facet_in)
+            h_c = mlp("cell_update")(h_c, _gather_sum(ctx.a_cf, h_f, ctx.cell_facets))
+            back = _scatter_mean(ctx.a_cv, h_c, g.cell_idx, ctx.inv_deg, h_v.shape[0])
+        else:
+            h_f = mlp("facet_update")(*facet_in)
+            back = _scatter_mean(ctx.a_fv, h_f, g.facet_idx, ctx.inv_deg, h_v.shape[0])
+        h_up = mlp("vertex_update")(h_v, back)
+        u = h_v + h_up
+        return u + FFN(self.latent, self.latent, name="ffn")(u), None
+
+
+class Maven(nn.Module):
+    """Encode -> `layers` x MavenLayer -> decode to normalised (Δx [V,3], Δfields [V,nf])."""
+
+    latent: int = 96
+    layers: int = 15
+    mlp_layers: int = 2
+    processor_mlp_layers: int = 1
+    num_fields: int = 0
+    aggregator: str = "paper"
+    scan_layers: bool = True
+    use_cells: bool = True
+    geometric_weights: bool = True
+
+    @nn.compact
+    def __call__(self, scene: Scene, x: MavenInputs):
+        g = x.geom
+        num_v = x.vertex.shape[0]
+        chex.assert_shape(x.facet_scripted, (g.facet_idx.shape[0], 16))
+        mlp = lambda name: MLP(self.latent, self.latent, self.mlp_layers, name=name)
+        weights = lambda name: ElementWeights(self.latent, self.aggregator, self.mlp_layers,
+                                              name=name)
+        fmask = g.facet_vmask & scene.facet_mask[:, None]
+        a_fv = weights("facet_weights")(g.facet_vec, fmask) if self.geometric_weights \
+            else _uniform(fmask)
+        h_cell = a_cv = a_cf = a_fc = None
+        if self.use_cells:
+            cmask = g.cell_vmask & scene.cell_mask[:, None]
+            a_cv = weights("cell_weights")(g.cell_vec, cmask) if self.geometric_weights \
+                else _uniform(cmask)
+            cf_mask = scene.cell_facet_mask & scene.cell_mask[:, None]
+            a_cf = masked_softmax(MLP(1, self.latent, self.mlp_layers, layer_norm=False,
+                                      name="cell_facet_weights")(g.cell_facet)[..., 0], cf_mask) \
+                if self.geometric_weights else _uniform(cf_mask)
+            a_fc = jnp.take_along_axis(a_cf[scene.facet_cells], g.facet_cell_slot[..., None],
+                                       axis=-1)[..., 0] * scene.facet_cell_mask
+            h_cell = mlp("cell_encoder")(x.cell)
+            deg = segment_sum(a_cv.reshape(-1), g.cell_idx.reshape(-1), num_v)
+        else:
+            deg = segment_sum(a_fv.reshape(-1), g.facet_idx.reshape(-1), num_v)
+        ctx = _Context(
+            h_cell=h_cell,
+            h_facet=mlp("facet_encoder")(x.facet),
+            h_scripted=mlp("scripted_encoder")(x.facet_scripted),
+            h_contact=None if x.contact is None else mlp("contact_encoder")(x.contact),
+            a_cv=a_cv, a_fv=a_fv, a_cf=a_cf, a_fc=a_fc,
+            inv_deg=jnp.where(deg > 0, 1.0 / jnp.where(deg > 0, deg, 1.0), 0.0)[:, None],
+            geom=g, facet_cells=scene.facet_cells, cell_facets=scene.cell_facets, pairs=x.pairs,
+        )
+        h = mlp("vertex_encoder")(x.vertex)
+        layer_args = dict(latent=self.latent, mlp_layers=self.processor_mlp_layers,
+                          use_cells=self.use_cells)
+        if self.scan_layers:
+            stack = nn.scan(MavenLayer, variable_axes={"params": 0}, split_rngs={"params": True},
+                            in_axes=nn.broadcast, length=self.layers)
+            h, _ = stack(name="processor", **layer_args)(h, ctx)
+        else:
+            for i in range(self.layers):
+                h, _ = MavenLayer(name=f"processor_{i}", **layer_args)(h, ctx)
+        return Decoder(self.latent, self.num_fields, self.mlp_layers, name="decoder")(h)

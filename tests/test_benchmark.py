@@ -1,0 +1,139 @@
+"""Smoke test of the benchmark harness and the speed-vs-error report: JSON schema, Markdown,
+FLOP counting against analytic and unrolled references, scene sizes. Never asserts a time."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import benchmark as bench
+from experiments import pareto
+from maven_jax import data
+from maven_jax.mesh import build_topology
+from maven_jax.simulator import Simulator, model_config
+
+TINY = dict(cells=(1, 2, 3), size=(2.0, 6.0, 15.0))
+
+
+def _positive(x) -> bool:
+    return isinstance(x, int | float) and math.isfinite(x) and x > 0
+
+
+@pytest.mark.slow
+def test_smoke_run_writes_every_record_field(tmp_path):
+    opts = bench.Options(jobs=(("mgn", "mbd"),), rollout_steps=2, repeats=1,
+                         train_steps=1, fem_steps=0, latent=8, layers=2)
+    out_json, out_md = tmp_path / "b.json", tmp_path / "b.md"
+    result = bench.run(opts, out_json, out_md, "smoke",
+                       scenes={"mbd": bench.mbd_scene(opts.rollout_steps + 2, **TINY)})
+    stored = json.loads(out_json.read_text())
+    assert stored["records"] == json.loads(json.dumps(bench._jsonable(result["records"])))
+    assert [(r["model"], r["scene"]) for r in stored["records"]] == [("mgn", "mbd")]
+    rec = stored["records"][0]
+    assert set(bench.RECORD_KEYS) <= set(rec)
+    for key in ("ms_per_step", "compile_s", "peak_mem_mb", "gflops_per_step", "achieved_gflops",
+                "matmul_gflops", "train_steps_per_s"):
+        assert _positive(rec[key]), key
+    assert rec["matmul_gflops"] == stored["matmul_gflops"][bench.LIMIT_PROBE]
+    assert rec["device"] == stored["device"] and rec["device"]
+    assert rec["fem_s_per_step"] is None and rec["speedup_vs_fem"] is None
+    assert (rec["latent"], rec["layers"]) == (8, 2)
+    assert rec["achieved_gflops"] == pytest.approx(rec["gflops_per_step"]
+                                                   / (rec["ms_per_step"] / 1e3))
+    assert set(rec["split_ms"]) == {"geometry", "contact", "message_passing"}
+    assert rec["rollout_finite"] is True
+    md = out_md.read_text()
+    assert "no GPU figure was measured" in md and "`smoke`" in md
+    assert md.count("| mgn | mbd |") == 2  # the main table and the split table
+
+
+@pytest.mark.slow
+def test_flops_extrapolated_from_one_and_two_layers_match_an_unrolled_compile():
+    """XLA counts a scanned layer once; F(1) + (L-1)(F(2) - F(1)) must equal the FLOPs of the
+    same step with L = 3 layers unrolled."""
+    spec = bench.data_spec("mbd")
+    sim = Simulator(model_config("mgn", latent=8, layers=3), spec)
+    ep = bench.episode(bench.mbd_scene(4, **TINY), spec)
+    variables = bench.init_variables(sim, ep)
+    estimate = bench.step_flops(sim, variables, ep, 3)
+    unrolled = Simulator(sim.config._replace(scan_layers=False), spec)
+    state = bench.ev.initial_state(ep)
+    exact = bench.compile_fn(unrolled.step, bench.unrolled_variables(variables, 3), ep.scene,
+                             state, ep.world_pos[2]).flops
+    scanned = bench.compile_fn(sim.step, variables, ep.scene, state, ep.world_pos[2]).flops
+    assert estimate == pytest.approx(exact, rel=1e-6)
+    assert scanned < exact  # the reason for the extrapolation
+
+
+def test_cost_and_memory_analysis_of_a_matmul_match_the_analytic_values():
+    m, k, n = 64, 48, 32
+    a, w = jnp.ones((m, k), jnp.float32), jnp.ones((k, n), jnp.float32)
+    c = bench.compile_fn(lambda a, w: a @ w, a, w)
+    assert c.flops == 2 * m * k * n
+    assert c.peak_mem_mb * 2**20 >= 4 * (m * k + k * n + m * n)
+    assert np.allclose(c.fn(a, w), k)
+
+
+@pytest.mark.parametrize("name", list(bench.SCENES))
+def test_paper_size_scenes(name):
+    """Sizes of SPEC §6 / the paper's datasets, valid trajectories, two or more bodies."""
+    scene = bench.SCENES[name](3)
+    traj = data.validate_trajectory(scene.traj, name)
+    num_v = traj["mesh_pos"].shape[0]
+    topo = build_topology(traj["cells_tet"], traj["cells_hex"], traj["obstacle_facets"], num_v)
+    kinematic = traj["node_type"] == data.NodeType.OBSTACLE
+    if name == "mbd":  # 615 bar + 205 die vertices, 320 hexes, 1,368 facets
+        assert (num_v - kinematic.sum(), kinematic.sum()) == (615, 205)
+        assert (len(traj["cells_hex"]), topo.num_facets) == (320, 1368)
+    elif name == "dp":
+        assert 950 <= num_v - kinematic.sum() <= 1100 and len(traj["cells_tet"]) > 0
+    else:
+        assert 1350 <= num_v <= 1450 and len(traj["cells_tet"]) > 0
+    assert topo.vertex_body.max() >= 1
+    assert np.isfinite(traj["world_pos"]).all()
+
+
+def test_cli_jobs_and_unknown_model(capsys):
+    opts, _ = bench.parse_args(["--models", "maven,mgn@32x3", "--scenes", "mbd,cg", "--quick"])
+    assert opts.jobs == (("maven", "mbd"), ("mgn@32x3", "mbd"), ("maven", "cg"), ("mgn@32x3", "cg"))
+    assert opts.rollout_steps == bench.QUICK["rollout_steps"]
+    assert bench.parse_model("mgn@32x3") == ("mgn", (32, 3))
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--models", "maven,nope"])
+    err = capsys.readouterr().err
+    assert "unknown model 'nope'" in err and "maven, mgn" in err
+
+
+def _write_run(root, name, model, latent, ms, rmse):
+    run = root / name
+    run.mkdir(parents=True)
+    metrics = {"dataset": "mbd", "model": model, "num_params": 1000 * latent,
+               "rmse_50": {"pos": rmse / 2}, "rmse_all": {"pos": rmse}, "ms_per_step": ms,
+               "device": "cpu (1 device)", "preset": "small"}
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    (run / "config.json").write_text(json.dumps({"model": {"latent": latent, "layers": 2},
+                                                 "train": {"steps": 10}}))
+    return run
+
+
+def test_pareto_front_table_and_plot_from_run_metrics(tmp_path):
+    runs = [_write_run(tmp_path / "runs", *a) for a in
+            [("a", "maven", 16, 10.0, 5.0), ("b", "maven", 32, 20.0, 3.0),
+             ("c", "mgn", 32, 25.0, 4.0), ("d", "maven", 64, 40.0, 3.0)]]
+    out = tmp_path / "docs"
+    paths = pareto.main([*map(str, runs), "--out", str(out)])
+    points = json.loads(paths["json"].read_text())["points"]
+    # brute force: a point is dominated if another is no worse in both and better in one
+    xy = [(p["ms_per_step"], p["rmse_all_pos"]) for p in points]
+    brute = [not any(q[0] <= p[0] and q[1] <= p[1] and q != p for q in xy) for p in xy]
+    assert [p["front"] for p in points] == brute == [True, True, False, False]
+    assert paths["png"].stat().st_size > 0
+    table = paths["md"].read_text()
+    assert table.count("| mbd |") == 4 and "16 x 2" in table
+    again = tmp_path / "again"
+    pareto.main(["--from", str(paths["json"]), "--out", str(again)])
+    assert (again / "pareto.md").read_text() == table

@@ -1,0 +1,134 @@
+"""Input pipeline: episodes equal the stored trajectories, batches share a bucket and are a pure
+function of (seed, stream, step), every window is drawn, the prefetch thread is transparent."""
+
+import itertools
+import threading
+
+import numpy as np
+import pytest
+
+from experiments import input_pipeline as ip
+from experiments.configs import get_config
+from maven_jax import data
+from maven_jax.meshgen import hex_box
+
+
+def box_trajectory(num_frames: int, seed: int) -> dict:
+    """A 2x2x3 hex box (bottom clamped) squeezed by a kinematic plate; stress grows with time."""
+    rng = np.random.default_rng(seed)
+    pts, hexes = hex_box((2, 2, 3), size=(1.0, 1.0, 1.5))
+    n = len(pts)
+    plate = np.array([[-0.5, -0.5, 1.6], [1.5, -0.5, 1.6], [1.5, 1.5, 1.6], [-0.5, 1.5, 1.6]])
+    mesh = np.concatenate([pts, plate])
+    node_type = np.zeros(len(mesh), np.int32)
+    node_type[:n][pts[:, 2] == 0] = data.NodeType.HANDLE
+    node_type[n:] = data.NodeType.OBSTACLE
+    s = np.linspace(0.0, rng.uniform(0.05, 0.15), num_frames)[:, None]
+    world = np.repeat(mesh[None], num_frames, 0)
+    world[:, :n, 2] *= 1.0 - s
+    world[:, n:, 2] -= 1.6 * s
+    return {
+        "mesh_pos": mesh, "world_pos": world, "node_type": node_type, "cells_hex": hexes,
+        "obstacle_facets": np.array([[n, n + 1, n + 2, n + 3]]),
+        "stress": np.repeat(100.0 * s[:, :, None], len(mesh), 1),
+    }
+
+
+@pytest.fixture
+def two_bucket_dataset(tmp_path, make_trajectory, make_meta):
+    """train: 3 small mixed scenes (19 vertices, T=4..6) + 2 hex boxes (40 vertices, T=5, 8)."""
+    root = tmp_path / "ds"
+    train = [make_trajectory(4 + k, seed=k) for k in range(3)]
+    train += [box_trajectory(5, 0), box_trajectory(8, 1)]
+    data.write_shard(root, "train", 0, 1, train)
+    meta = make_meta({"train": len(train)}, {"train": 1})
+    meta["element_types"] = ["tet4", "hex8"]
+    data.write_meta(root, meta)
+    return data.Dataset(root)
+
+
+def _episodes(ds, dataset="mbd"):
+    spec = ip.data_spec(get_config(dataset, "maven", "tiny"), ds.fields)
+    return spec, ip.load_episodes(ds.split("train"), spec, progress=False)
+
+
+def test_episodes_equal_stored_trajectories(two_bucket_dataset):
+    spec, episodes = _episodes(two_bucket_dataset)
+    assert spec.fields == ("stress",) and spec.input_fields == ("stress",)  # no peeq stored
+    split = two_bucket_dataset.split("train")
+    assert len(episodes) == len(split) == 5
+    assert len({ep.scene.bucket for ep in episodes}) == 2
+    for ep, traj in zip(episodes, split):
+        v = traj["mesh_pos"].shape[0]
+        assert ep.num_vertices == v and int(ep.scene.vertex_mask.sum()) == v
+        np.testing.assert_array_equal(ep.world_pos[:, :v], traj["world_pos"])
+        np.testing.assert_array_equal(ep.fields[:, :v], traj["stress"])
+        assert not ep.world_pos[:, v:].any() and not ep.fields[:, v:].any()
+        sample = ip.sample_at(ep, 2)
+        np.testing.assert_array_equal(sample.world_pos[:, :v], traj["world_pos"][1:4])
+        np.testing.assert_array_equal(sample.fields[:, :v], traj["stress"][2:4])
+    with pytest.raises(ValueError, match="outside"):
+        ip.sample_at(episodes[0], episodes[0].num_frames - 1)
+
+
+def test_batches_share_a_bucket_and_are_reproducible(two_bucket_dataset):
+    _, episodes = _episodes(two_bucket_dataset)
+    split = two_bucket_dataset.split("train")
+    sampler = ip.BatchSampler(episodes, batch_size=8, seed=3)
+    again = ip.BatchSampler(episodes, batch_size=8, seed=3)
+    for step in range(20):
+        windows = sampler.windows(step)
+        assert len({episodes[i].scene.bucket for i, _ in windows}) == 1
+        np.testing.assert_array_equal(windows, again.windows(step))
+        batch = sampler.batch(step)
+        assert batch.scene.node_type.shape[0] == 8 and batch.sample.world_pos.shape[:2] == (8, 3)
+        for b, (i, t) in enumerate(windows):
+            v = split[int(i)]["mesh_pos"].shape[0]
+            np.testing.assert_array_equal(batch.sample.world_pos[b, :, :v],
+                                          split[int(i)]["world_pos"][t - 1:t + 2])
+    streams = [sampler.windows(0, stream) for stream in range(3)]
+    assert not all(np.array_equal(streams[0], s) for s in streams[1:])
+    assert not np.array_equal(sampler.windows(0), ip.BatchSampler(episodes, 8, 4).windows(0))
+
+
+def test_every_window_is_drawn_in_proportion(two_bucket_dataset):
+    _, episodes = _episodes(two_bucket_dataset)
+    frames = [t["world_pos"].shape[0] for t in two_bucket_dataset.split("train")]
+    want = {(i, t) for i, n in enumerate(frames) for t in range(1, n - 1)}
+    sampler = ip.BatchSampler(episodes, batch_size=8, seed=0)
+    drawn = np.concatenate([sampler.windows(s) for s in range(400)])
+    assert {tuple(map(int, w)) for w in drawn} == want
+    small = sum(n - 2 for n in frames[:3]) / len(want)  # share of windows in the small bucket
+    assert np.mean(drawn[:, 0] < 3) == pytest.approx(small, abs=0.06)
+
+
+def test_node_types_outside_the_dataset_config_are_refused(two_bucket_dataset):
+    spec, _ = _episodes(two_bucket_dataset)
+    with pytest.raises(ValueError, match="trajectory 0: node types HANDLE"):
+        ip.load_episodes(two_bucket_dataset.split("train"), spec, ("NORMAL", "OBSTACLE"),
+                         progress=False)
+
+
+def test_prefetcher_yields_in_order_and_reraises():
+    with ip.Prefetcher(lambda s: s * s, 3, 10, depth=2, place=lambda x: -x) as it:
+        assert list(it) == [(s, -s * s) for s in range(3, 10)]
+
+    def broken(step):
+        if step == 5:
+            raise RuntimeError("bad shard")
+        return step
+
+    with ip.Prefetcher(broken, 3, 10) as it:
+        got = []
+        with pytest.raises(RuntimeError, match="bad shard"):
+            for item in it:
+                got.append(item)
+        assert got == [(3, 3), (4, 4)]
+
+
+def test_prefetcher_close_stops_the_thread_early():
+    before = threading.active_count()
+    it = ip.Prefetcher(lambda s: s, 0, 10**9, depth=2)
+    assert [s for s, _ in itertools.islice(iter(it), 3)] == [0, 1, 2]
+    it.close()
+    assert not it._thread.is_alive() and threading.active_count() == before

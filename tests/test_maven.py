@@ -1,0 +1,117 @@
+"""MAVEN and its element variants: output shapes (jitted = not jitted), aggregation weights,
+vertex relabelling invariance (equivariant exactly, paper mode without sort ties), scan =
+unrolled layers, and what the ablation switches remove."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_simulator import (
+    SMALL,
+    SPEC,
+    _state,
+    jitted,
+    make_case,
+    tiny_trajectory,
+    trained_variables,
+)
+
+from maven_jax.maven import ElementWeights
+from maven_jax.simulator import Simulator, model_config
+
+
+class MavenShapes(chex.TestCase):
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_module_outputs(self):
+        sim = Simulator(model_config("maven", **SMALL), SPEC)
+        scene, sample = make_case(tiny_trajectory())
+        variables = trained_variables(sim)
+        wp = sample.world_pos
+        raw, extra = sim._raw(scene, wp[0], wp[1], wp[2], sample.fields[0])
+        args = sim._model_inputs(variables["norm"], scene, raw, extra)
+        dx, df = self.variant(sim.model.apply)({"params": variables["params"]}, *args)
+        v = scene.node_type.shape[0]
+        chex.assert_shape([dx, df], [(v, 3), (v, 1)])
+        chex.assert_type([dx, df], [jnp.float32, jnp.float32])
+        chex.assert_tree_all_finite((dx, df))
+
+
+@pytest.mark.parametrize("mode", ["paper", "equivariant"])
+def test_element_weights_are_a_partition_of_unity(mode):
+    rng = np.random.default_rng(0)
+    vec = jnp.asarray(rng.standard_normal((6, 8, 3)).astype(np.float32))
+    mask = jnp.asarray(np.arange(8)[None] < np.array([4, 8, 8, 4, 6, 8])[:, None])
+    vec = jnp.where(mask[..., None], vec, 0.0)
+    module = ElementWeights(16, mode)
+    params = module.init(jax.random.PRNGKey(0), vec, mask)
+    w = module.apply(params, vec, mask)
+    np.testing.assert_allclose(jnp.sum(w, -1), 1.0, atol=1e-6)
+    assert bool(jnp.all(w >= 0)) and bool(jnp.all(jnp.where(mask, True, w == 0)))
+    perm = np.r_[rng.permutation(4), 4 + rng.permutation(4)]
+    wp = module.apply(params, vec[1:3, perm], mask[1:3, perm])
+    if mode == "equivariant":  # permuting slots permutes the weights
+        np.testing.assert_allclose(wp, w[1:3, perm], atol=1e-6)
+    else:  # paper mode is order dependent (hence the sort by distance in features.py)
+        assert not np.allclose(wp, w[1:3, perm], atol=1e-4)
+
+
+@pytest.mark.parametrize("mode", ["paper", "equivariant"])
+def test_vertex_relabelling_permutes_the_prediction(mode):
+    sim = Simulator(model_config("maven", **SMALL, aggregator=mode), SPEC)
+    variables = trained_variables(sim)
+    traj = tiny_trajectory()
+    n = len(traj["mesh_pos"])
+    perm = np.random.default_rng(5).permutation(n)
+    out = []
+    for tr in (traj, tiny_trajectory(perm=perm)):
+        scene, sample = make_case(tr)
+        state, info = jitted(sim, "step")(variables, scene, _state(sample), sample.world_pos[2])
+        out.append((np.asarray(state.pos)[:n], np.asarray(state.fields)[:n],
+                    int(info.num_contacts)))
+    (p0, f0, c0), (p1, f1, c1) = out
+    assert c0 == c1 > 0
+    np.testing.assert_allclose(p1[perm], p0, atol=2e-5)
+    np.testing.assert_allclose(f1[perm], f0, atol=2e-4)
+
+
+def test_scan_equals_unrolled_layers():
+    scanned = Simulator(model_config("maven", **SMALL), SPEC)
+    unrolled = Simulator(model_config("maven", **SMALL, scan_layers=False), SPEC)
+    variables = trained_variables(scanned)
+    stack = variables["params"]["processor"]
+    params = {k: v for k, v in variables["params"].items() if k != "processor"}
+    for i in range(SMALL["layers"]):
+        params[f"processor_{i}"] = jax.tree_util.tree_map(lambda x, i=i: x[i], stack)
+    scene, sample = make_case(tiny_trajectory())
+    state = _state(sample)
+    a, _ = jitted(scanned, "step")(variables, scene, state, sample.world_pos[2])
+    b, _ = jax.jit(unrolled.step)({"params": params, "norm": variables["norm"]}, scene, state,
+                                  sample.world_pos[2])
+    np.testing.assert_allclose(a.pos, b.pos, atol=1e-5)
+    np.testing.assert_allclose(a.fields, b.fields, atol=1e-4)
+
+
+def test_ablation_switches():
+    scene, sample = make_case(tiny_trajectory())
+    names = ("maven", "maven_a", "maven_b", "fignet")
+    trees = {n: jax.eval_shape(Simulator(model_config(n, **SMALL), SPEC)._init,
+                               jax.random.PRNGKey(0), scene, sample)["params"] for n in names}
+    weights = {"cell_weights", "facet_weights", "cell_facet_weights"}
+    assert weights <= set(trees["maven"]) and not weights & set(trees["maven_a"])
+    assert "cell_encoder" not in trees["fignet"] and "vertex_to_cell" not in \
+        trees["fignet"]["processor"]
+    # Model B ignores the cell/facet geometric features: changing the rest mesh (which only
+    # enters through them) leaves its prediction unchanged, while MAVEN's changes
+    traj = tiny_trajectory()
+    other = {**traj, "mesh_pos": traj["mesh_pos"] * 1.3}
+    variables = trained_variables(Simulator(model_config("maven", **SMALL), SPEC))
+    for name, same in (("maven_b", True), ("maven", False)):
+        sim = Simulator(model_config(name, **SMALL), SPEC)  # same parameter tree as maven
+        preds = []
+        for tr in (traj, other):
+            sc, sa = make_case(tr)
+            preds.append(jitted(sim, "step")(variables, sc, _state(sa), sa.world_pos[2])[0].pos)
+        assert np.allclose(preds[0], preds[1], atol=1e-6) == same, name

@@ -1,0 +1,72 @@
+"""MeshGraphNets baseline and Model C: exact vertex relabelling equivariance, scan = unrolled,
+world edges carry the contact, and Model C's vertex geometry against a numpy average."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from test_simulator import (
+    SMALL,
+    SPEC,
+    _state,
+    jitted,
+    make_case,
+    tiny_trajectory,
+    trained_variables,
+)
+
+from maven_jax import features as feat
+from maven_jax.simulator import Simulator, model_config
+
+
+def test_vertex_relabelling_permutes_the_prediction():
+    sim = Simulator(model_config("mgn", **SMALL), SPEC)
+    variables = trained_variables(sim)
+    traj = tiny_trajectory()
+    n = len(traj["mesh_pos"])
+    perm = np.random.default_rng(7).permutation(n)
+    out = []
+    for tr in (traj, tiny_trajectory(perm=perm)):
+        scene, sample = make_case(tr)
+        state, info = jitted(sim, "step")(variables, scene, _state(sample), sample.world_pos[2])
+        out.append((np.asarray(state.pos)[:n], int(info.num_contacts)))
+    (p0, c0), (p1, c1) = out
+    assert c0 == c1 > 0
+    np.testing.assert_allclose(p1[perm], p0, atol=2e-5)
+
+
+def test_scan_equals_unrolled_layers_and_world_edges_matter():
+    scanned = Simulator(model_config("mgn", **SMALL), SPEC)
+    unrolled = Simulator(model_config("mgn", **SMALL, scan_layers=False), SPEC)
+    variables = trained_variables(scanned)
+    stack = variables["params"]["processor"]
+    params = {k: v for k, v in variables["params"].items() if k != "processor"}
+    for i in range(SMALL["layers"]):
+        params[f"processor_{i}"] = jax.tree_util.tree_map(lambda x, i=i: x[i], stack)
+    scene, sample = make_case(tiny_trajectory())
+    state = _state(sample)
+    a, ia = jitted(scanned, "step")(variables, scene, state, sample.world_pos[2])
+    b, _ = jax.jit(unrolled.step)({"params": params, "norm": variables["norm"]}, scene, state,
+                                  sample.world_pos[2])
+    np.testing.assert_allclose(a.pos, b.pos, atol=1e-5)
+    # without world edges (radius 0) the prediction near the plate changes
+    blind = Simulator(scanned.config, SPEC.__class__(**{**SPEC.__dict__, "r_world": 0.0}))
+    c, ic = jax.jit(blind.step)(variables, scene, state, sample.world_pos[2])
+    assert int(ia.num_contacts) > 0 and int(ic.num_contacts) == 0
+    assert not np.allclose(np.asarray(a.pos), np.asarray(c.pos), atol=1e-6)
+
+
+def test_model_c_vertex_geometry_is_the_incident_average():
+    traj = tiny_trajectory()
+    scene, sample = make_case(traj)
+    cell, facet = feat.element_features(scene, sample.world_pos[1])
+    got = np.asarray(feat.vertex_geometry(scene, cell, facet))
+    cells, cmask = np.asarray(scene.cells), np.asarray(scene.cell_vmask & scene.cell_mask[:, None])
+    facets = np.asarray(scene.facets)
+    fmask = np.asarray(scene.facet_vmask & scene.facet_mask[:, None])
+    for v in range(len(traj["mesh_pos"])):
+        c = np.nonzero(np.any((cells == v) & cmask, 1))[0]
+        f = np.nonzero(np.any((facets == v) & fmask, 1))[0]
+        ref_c = np.asarray(cell)[c].mean(0) if len(c) else np.zeros(4)
+        np.testing.assert_allclose(got[v, :4], ref_c, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(got[v, 4:], np.asarray(facet)[f].mean(0), rtol=1e-5)

@@ -1,0 +1,114 @@
+"""Shared network pieces against independent numpy references (jitted and not, chex.variants)."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from maven_jax import nn
+from maven_jax.data import NodeType
+
+
+class NNTest(chex.TestCase):
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_mlp_shapes_and_concat_equivalence(self):
+        mlp = nn.MLP(5, 7, 2)
+        a, b = jnp.ones((4, 3)), jnp.arange(8.0).reshape(4, 2)
+        params = mlp.init(jax.random.PRNGKey(0), a, b)
+        out = self.variant(mlp.apply)(params, a, b)
+        chex.assert_shape(out, (4, 5))
+        chex.assert_type(out, jnp.float32)
+        # LayerNorm output: zero mean, unit variance per row
+        np.testing.assert_allclose(np.mean(out, -1), 0, atol=1e-5)
+        np.testing.assert_allclose(np.var(out, -1), 1, atol=1e-3)
+        # the split first layer is a Dense on the concatenation
+        p = params["params"]
+        x = np.concatenate([a, b], -1)
+        w = np.concatenate([p["in_0"]["kernel"], p["in_1"]["kernel"]], 0)
+        h = np.maximum(x @ w + p["in_bias"], 0)
+        h = np.maximum(h @ p["dense_0"]["kernel"] + p["dense_0"]["bias"], 0)
+        h = h @ p["dense_1"]["kernel"] + p["dense_1"]["bias"]
+        h = (h - h.mean(-1, keepdims=True)) / np.sqrt(h.var(-1, keepdims=True) + 1e-6)
+        np.testing.assert_allclose(out, h * p["norm"]["scale"] + p["norm"]["bias"], atol=1e-4)
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_segment_sum_and_mean_ignore_masked_rows(self):
+        rng = np.random.default_rng(0)
+        data = rng.standard_normal((20, 3)).astype(np.float32)
+        ids = rng.integers(0, 6, 20)
+        mask = rng.uniform(size=20) > 0.4
+        ref_sum = np.zeros((6, 3), np.float32)
+        np.add.at(ref_sum, ids[mask], data[mask])
+        cnt = np.bincount(ids[mask], minlength=6)
+        got = self.variant(nn.segment_sum, static_argnums=2)(data, ids, 6, mask)
+        np.testing.assert_allclose(got, ref_sum, atol=1e-6)
+        mean = self.variant(nn.segment_mean, static_argnums=2)(data, ids, 6, mask)
+        np.testing.assert_allclose(mean, ref_sum / np.maximum(cnt, 1)[:, None], atol=1e-6)
+        # garbage in masked rows changes nothing
+        noisy = np.where(mask[:, None], data, 1e6)
+        np.testing.assert_allclose(nn.segment_sum(noisy, ids, 6, mask), ref_sum, atol=1e-6)
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_masked_softmax(self):
+        logits = jnp.array([[1.0, 2.0, 3.0, 50.0], [0.5, -1.0, 9.0, 9.0], [1.0, 1.0, 1.0, 1.0]])
+        mask = jnp.array([[True, True, True, False], [True, False, True, True], [False] * 4])
+        w = self.variant(nn.masked_softmax)(logits, mask)
+        e = np.exp(np.array([1.0, 2.0, 3.0]) - 3.0)
+        np.testing.assert_allclose(w[0], np.r_[e / e.sum(), 0], atol=1e-6)
+        np.testing.assert_allclose(w[1].sum(), 1, atol=1e-6)
+        assert float(w[1, 1]) == 0.0 and np.all(np.asarray(w[2]) == 0)
+        g = jax.grad(lambda x: jnp.sum(nn.masked_softmax(x, mask) * jnp.arange(4.0)))(logits)
+        assert bool(jnp.all(jnp.isfinite(g)))
+
+
+def test_node_type_one_hot():
+    codes = jnp.array([NodeType.NORMAL, NodeType.HANDLE, NodeType.OBSTACLE, NodeType.NORMAL])
+    np.testing.assert_array_equal(
+        nn.node_type_one_hot(codes), [[1, 0, 0], [0, 0, 1], [0, 1, 0], [1, 0, 0]])
+
+
+def test_normalizer_accumulates_exact_statistics():
+    rng = np.random.default_rng(1)
+    chunks = [(rng.normal(3.0, 2.0, (n, 4)).astype(np.float32), rng.uniform(size=n) > 0.3)
+              for n in (50, 7, 200)]
+    stats = nn.norm_init(4)
+    update = jax.jit(nn.norm_update)
+    for x, m in chunks:
+        stats = update(stats, x, m)
+    rows = np.concatenate([x[m] for x, m in chunks])
+    assert float(stats.count) == len(rows)
+    np.testing.assert_allclose(stats.mean, rows.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(nn.norm_std(stats), rows.std(0), rtol=1e-4)
+    y = nn.normalize(stats, jnp.asarray(rows))
+    np.testing.assert_allclose(np.mean(y, 0), 0, atol=1e-4)
+    np.testing.assert_allclose(np.std(y, 0), 1, atol=1e-4)
+    np.testing.assert_allclose(nn.denormalize(stats, y), rows, atol=1e-4)
+    # masked rows normalise to 0
+    assert np.all(np.asarray(nn.normalize(stats, jnp.ones((3, 4)), jnp.zeros(3, bool))) == 0)
+
+
+def test_normalizer_floors():
+    empty = nn.norm_init(2)
+    x = jnp.array([[2.0, -1.0]])
+    np.testing.assert_array_equal(nn.normalize(empty, x), x)  # identity before any data
+    const = nn.norm_update(empty, jnp.array([[5.0, 0.0]] * 10))
+    std = np.asarray(nn.norm_std(const))
+    # a constant column gets a relative floor, an all-zero column the identity scale
+    np.testing.assert_allclose(std, [nn.REL_EPSILON * 5.0, 1.0], rtol=1e-6)
+
+
+def test_noise_and_target_correction():
+    rng = np.random.default_rng(2)
+    frames = jnp.asarray(rng.standard_normal((3, 500, 3)).astype(np.float32))
+    normal = jnp.asarray(rng.uniform(size=500) > 0.2)
+    noise = nn.position_noise(jax.random.PRNGKey(0), frames[1], normal, 0.1)
+    assert np.all(np.asarray(noise)[~np.asarray(normal)] == 0)
+    np.testing.assert_allclose(np.std(np.asarray(noise)[np.asarray(normal)]), 0.1, rtol=0.1)
+    noisy, target = nn.noisy_inputs(frames, noise)
+    np.testing.assert_array_equal(noisy[0], frames[0])
+    np.testing.assert_array_equal(noisy[2], frames[2])
+    np.testing.assert_allclose(noisy[1], frames[1] + noise, atol=1e-6)
+    # integrating the corrected target from the noisy state lands on the clean next frame
+    np.testing.assert_allclose(noisy[1] + target, frames[2], atol=1e-5)

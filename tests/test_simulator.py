@@ -1,0 +1,300 @@
+"""The simulator contract: padding invariance, translation invariance, no contact path without
+anything to touch, no stress head without stress, finite gradients, overfitting one scene,
+rollout semantics (scripted / clamped / jit / vmap) and the README's Python API example."""
+
+from __future__ import annotations
+
+import functools
+import re
+from pathlib import Path
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from maven_jax.data import NodeType
+from maven_jax.meshgen import hex_box, tet_box
+from maven_jax.scene import Bucket, make_scene, pad_vertices, stack_scenes
+from maven_jax.simulator import DataSpec, Sample, Simulator, State, model_config
+
+SPEC = DataSpec(fields=("stress",), input_fields=("stress",), r_facet=0.1, r_world=0.25,
+                noise_std=0.01)
+SMALL = dict(latent=16, layers=2)
+
+
+def tiny_trajectory(seed: int = 0, frames: int = 4, plate: bool = True, tets: bool = True,
+                    perm=None) -> dict:
+    """A 2x2x2 hex box and a 1x1x1 Kuhn tet box (rest positions jittered, so no element has
+    distance ties), top layer of the hex box HANDLE, and a kinematic quad plate 0.05 below both
+    that rises rigidly. Dataset trajectory format; `perm` relabels all vertices."""
+    rng = np.random.default_rng(seed)
+    hp, hc = hex_box((2, 2, 2))
+    tp, tc = tet_box((1, 1, 1), size=(0.6, 0.6, 0.6), origin=(1.2, 0.0, 0.0))
+    if not tets:
+        tp, tc = np.zeros((0, 3)), np.zeros((0, 4), np.int64)
+    rest = np.concatenate([hp, tp])
+    rest = rest + 0.04 * rng.uniform(-1, 1, rest.shape)
+    nd = len(rest)
+    node_type = np.zeros(nd, np.int32)
+    node_type[: len(hp)][hp[:, 2] == 1.0] = int(NodeType.HANDLE)
+    motion = 0.01 * rng.standard_normal((frames, nd, 3)).cumsum(0)
+    motion[:, node_type == int(NodeType.HANDLE)] = 0.0
+    world = rest + motion
+    cells_tet, cells_hex, obstacle = tc + len(hp), hc, np.zeros((0, 4), np.int64)
+    if plate:
+        quad = np.array([[-0.5, -0.5, -0.05], [2.5, -0.5, -0.05], [2.5, 1.5, -0.05],
+                         [-0.5, 1.5, -0.05]])
+        rise = 0.01 * np.arange(frames)[:, None, None] * [0, 0, 1]
+        rest = np.concatenate([rest, quad])
+        world = np.concatenate([world, quad + rise], axis=1)
+        node_type = np.r_[node_type, np.full(4, int(NodeType.OBSTACLE), np.int32)]
+        obstacle = nd + np.arange(4)[None]
+    stress = rng.uniform(0, 1, (frames, len(rest), 1))
+    traj = {"mesh_pos": rest, "world_pos": world, "node_type": node_type,
+            "cells_tet": cells_tet, "cells_hex": cells_hex, "obstacle_facets": obstacle,
+            "stress": stress}
+    if perm is not None:
+        inv = np.argsort(perm)  # new id of old vertex i is perm[i]; old of new j is inv[j]
+        for k in ("mesh_pos", "node_type"):
+            traj[k] = traj[k][inv]
+        for k in ("world_pos", "stress"):
+            traj[k] = traj[k][:, inv]
+        for k in ("cells_tet", "cells_hex", "obstacle_facets"):
+            traj[k] = np.where(traj[k] >= 0, perm[np.maximum(traj[k], 0)], -1)
+    return {k: (np.asarray(v, np.float32) if np.asarray(v).dtype.kind == "f" else
+                np.asarray(v, np.int32)) for k, v in traj.items()}
+
+
+def make_case(traj: dict, t: int = 1, bucket: Bucket | None = None, fields=("stress",)):
+    """(scene, sample) of frame t of a trajectory, padded to `bucket`."""
+    scene = make_scene(traj["mesh_pos"], traj["node_type"], traj["cells_tet"], traj["cells_hex"],
+                       traj["obstacle_facets"], bucket=bucket)
+    v = scene.node_type.shape[0]
+    wp = pad_vertices(traj["world_pos"][t - 1: t + 2], v, axis=1)
+    f = traj["stress"][t: t + 2] if fields else np.zeros((2, len(traj["mesh_pos"]), 0), np.float32)
+    return scene, Sample(jnp.asarray(wp), jnp.asarray(pad_vertices(f, v, axis=1)))
+
+
+@functools.cache
+def jitted(sim: Simulator, method: str):
+    """One jitted wrapper per (simulator, method), shared by the tests (compiles are the cost)."""
+    return jax.jit(getattr(sim, method))
+
+
+@functools.cache
+def trained_variables(sim: Simulator, seed: int = 0):
+    """init + normaliser statistics accumulated over `tiny_trajectory(seed)` with noise."""
+    traj = tiny_trajectory(seed)
+    scene, sample = make_case(traj)
+    variables = sim.init(jax.random.PRNGKey(seed), scene, sample)
+    norm = variables["norm"]
+    for t in range(1, traj["world_pos"].shape[0] - 1):
+        for k in range(2):
+            key = jax.random.PRNGKey(10 * t + k)
+            norm = jitted(sim, "update_normalizers")(norm, *make_case(traj, t), key)
+    return {"params": variables["params"], "norm": norm}
+
+
+def _state(sample: Sample) -> State:
+    return State(sample.world_pos[0], sample.world_pos[1], sample.fields[0])
+
+
+@pytest.mark.parametrize("name", ["maven", "mgn"])
+def test_padding_invariance(name):
+    sim = Simulator(model_config(name, **SMALL), SPEC)
+    variables = trained_variables(sim)
+    traj = tiny_trajectory()
+    scene, sample = make_case(traj)
+    b = scene.bucket
+    big = Bucket(b.vertices * 2, b.cells * 2, b.facets + 16, b.edges * 2, b.contacts * 2,
+                 b.world_edges * 2)
+    scene2, sample2 = make_case(traj, bucket=big)
+    step = jitted(sim, "step")
+    s1, i1 = step(variables, scene, _state(sample), sample.world_pos[2])
+    s2, i2 = step(variables, scene2, _state(sample2), sample2.world_pos[2])
+    n = len(traj["mesh_pos"])
+    assert int(i1.num_contacts) == int(i2.num_contacts) > 0
+    np.testing.assert_allclose(s1.pos[:n], s2.pos[:n], atol=1e-5)
+    np.testing.assert_allclose(s1.fields[:n], s2.fields[:n], atol=1e-4)
+    # the noise draw depends on V, so the loss is compared without training noise
+    quiet = Simulator(sim.config, DataSpec(**{**SPEC.__dict__, "noise_std": 0.0}))
+    key = jax.random.PRNGKey(3)
+    l1, l2 = (jitted(quiet, "loss")(variables, sc, sa, key)[0]
+              for sc, sa in ((scene, sample), (scene2, sample2)))
+    np.testing.assert_allclose(l1, l2, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["maven", "mgn"])
+def test_translation_invariance(name):
+    """Shifting everything by 1e3 leaves Δx unchanged up to float32 input quantisation: at 1e3 a
+    float32 coordinate is only known to 6e-5, so we allow 2 % of the largest |Δx| (~1e-2 here)."""
+    sim = Simulator(model_config(name, **SMALL), SPEC)
+    variables = trained_variables(sim)
+    traj = tiny_trajectory()
+    shifted = {**traj, "mesh_pos": traj["mesh_pos"] + 1e3, "world_pos": traj["world_pos"] + 1e3}
+    out = []
+    for tr in (traj, shifted):
+        scene, sample = make_case(tr)
+        s, info = jitted(sim, "step")(variables, scene, _state(sample), sample.world_pos[2])
+        out.append((np.asarray(s.pos - sample.world_pos[1]), int(info.num_contacts)))
+    n = len(traj["mesh_pos"])
+    (d0, c0), (d1, c1) = out
+    assert c0 == c1 and c0 > 0
+    assert np.max(np.abs(d0[:n] - d1[:n])) <= 2e-2 * np.max(np.abs(d0[:n]))
+
+
+@pytest.mark.parametrize("name", ["maven", "mgn"])
+def test_no_contact_path_without_anything_to_touch(name):
+    sim = Simulator(model_config(name, **SMALL), SPEC)
+    texts = {}
+    for plate in (True, False):
+        scene, sample = make_case(tiny_trajectory(plate=plate, tets=plate))
+        variables = jax.eval_shape(sim._init, jax.random.PRNGKey(0), scene, sample)
+        assert scene.has_contact == plate
+        texts[plate] = str(jax.make_jaxpr(sim.loss)(variables, scene, sample,
+                                                    jax.random.PRNGKey(0)))
+    fn = "find_world_edges" if name == "mgn" else "find_facet_contacts"
+    assert fn in texts[True] and fn not in texts[False]
+
+
+def test_no_stress_head_without_stress():
+    traj = tiny_trajectory()
+    for name in ("maven", "mgn"):
+        heads = {}
+        for spec in (SPEC, DataSpec(r_facet=0.1, r_world=0.25)):
+            sim = Simulator(model_config(name, **SMALL), spec)
+            scene, sample = make_case(traj, fields=spec.fields)
+            v = jax.eval_shape(sim._init, jax.random.PRNGKey(0), scene, sample)
+            heads[spec.fields] = set(v["params"]["decoder"])
+            traj_out, _ = jax.eval_shape(sim.rollout, v, scene, _state(sample),
+                                         sample.world_pos[1:])
+            assert traj_out.fields.shape == (2, scene.node_type.shape[0], len(spec.fields))
+        assert heads[("stress",)] == {"pos_head", "field_head"} and heads[()] == {"pos_head"}
+
+
+def _batch(seeds=(0, 1)):
+    cases = [make_case(tiny_trajectory(seed=s)) for s in seeds]
+    assert len({c[0].bucket for c in cases}) == 1
+    samples = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[c[1] for c in cases])
+    return cases, stack_scenes([c[0] for c in cases]), samples
+
+
+@pytest.mark.parametrize("name", ["maven", "mgn"])
+def test_gradients_finite_on_a_batch(name):
+    sim = Simulator(model_config(name, latent=8, layers=1), SPEC)
+    cases, scenes, samples = _batch()
+    variables = sim.init(jax.random.PRNGKey(0), *cases[0])
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+
+    def batch_loss(v):
+        norm = sim.update_normalizers_batch(v["norm"], scenes, samples, keys)
+        v = {"params": v["params"], "norm": norm}
+        return jnp.mean(jax.vmap(sim.loss, in_axes=(None, 0, 0, 0))(v, scenes, samples, keys)[0])
+
+    loss, grads = jax.jit(jax.value_and_grad(batch_loss))(variables)
+    assert np.isfinite(float(loss))
+    for leaf in jax.tree_util.tree_leaves(grads):
+        assert bool(jnp.all(jnp.isfinite(leaf)))
+    assert float(optax.global_norm(grads["params"])) > 0
+
+
+def test_update_normalizers_batch_equals_serial():
+    sim = Simulator(model_config("maven", **SMALL), SPEC)
+    cases, scenes, samples = _batch()
+    norm0 = trained_variables(sim)["norm"]
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    serial = norm0
+    for (scene, sample), k in zip(cases, keys):
+        serial = jitted(sim, "update_normalizers")(serial, scene, sample, k)
+    batched = jax.jit(sim.update_normalizers_batch)(norm0, scenes, samples, keys)
+    chex.assert_trees_all_close(serial, batched, rtol=1e-5, atol=1e-6)
+    assert float(serial["vertex"].count) > float(norm0["vertex"].count)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["maven", "mgn"])
+def test_overfit_one_scene(name):
+    """100 Adam steps on one sample drive the one-step loss down >= 10x."""
+    spec = DataSpec(**{**SPEC.__dict__, "noise_std": 0.0})
+    sim = Simulator(model_config(name, **SMALL), spec)
+    variables = trained_variables(Simulator(sim.config, SPEC))
+    scene, sample = make_case(tiny_trajectory())
+    opt = optax.adam(3e-3)
+    key = jax.random.PRNGKey(0)
+    loss_fn = lambda p: sim.loss({"params": p, "norm": variables["norm"]}, scene, sample, key)[0]
+
+    @jax.jit
+    def update(params, state):
+        loss, g = jax.value_and_grad(loss_fn)(params)
+        u, state = opt.update(g, state, params)
+        return optax.apply_updates(params, u), state, loss
+
+    params, state = variables["params"], opt.init(variables["params"])
+    first = None
+    for _ in range(100):
+        params, state, loss = update(params, state)
+        first = float(loss) if first is None else first
+    final = float(jax.jit(loss_fn)(params))
+    assert final <= first / 10, (first, final)
+
+
+def test_rollout_semantics():
+    sim = Simulator(model_config("maven", **SMALL), SPEC)
+    variables = trained_variables(sim)
+    traj = tiny_trajectory()
+    scene, sample = make_case(traj)
+    v = scene.node_type.shape[0]
+    kin = jnp.asarray(pad_vertices(traj["world_pos"][2:], v, axis=1))  # frames 2..3
+    out, info = jitted(sim, "rollout")(variables, scene, _state(sample), kin)
+    chex.assert_shape(out.pos, (2, v, 3))
+    chex.assert_shape(out.fields, (2, v, 1))
+    chex.assert_type([out.pos, out.fields, info.contact_overflow, info.num_contacts],
+                     [jnp.float32, jnp.float32, jnp.int32, jnp.int32])
+    assert bool(jnp.all(info.finite)) and bool(jnp.all(info.num_contacts > 0))
+    nt, real = np.asarray(scene.node_type), np.asarray(scene.vertex_mask)
+    scripted = real & (nt != int(NodeType.NORMAL))
+    np.testing.assert_array_equal(np.asarray(out.pos)[:, scripted], np.asarray(kin)[:, scripted])
+    handle = real & (nt == int(NodeType.HANDLE))
+    np.testing.assert_array_equal(np.asarray(out.pos)[:, handle],
+                                  np.stack([np.asarray(sample.world_pos[1])[handle]] * 2))
+    assert np.all(np.asarray(out.pos)[:, ~real] == 0)
+    # the scan equals stepping by hand
+    state = _state(sample)
+    for t in range(2):
+        state, _ = jitted(sim, "step")(variables, scene, state, kin[t])
+        np.testing.assert_allclose(out.pos[t], state.pos, atol=1e-5)
+    # vmap over two initial states equals two rollouts
+    moved = _state(sample)._replace(pos=sample.world_pos[1] + 0.01 * scene.vertex_mask[:, None])
+    states = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), _state(sample), moved)
+    batch, _ = jax.jit(jax.vmap(sim.rollout, in_axes=(None, None, 0, None)))(
+        variables, scene, states, kin)
+    np.testing.assert_allclose(batch.pos[0], out.pos, atol=1e-5)
+    other, _ = jitted(sim, "rollout")(variables, scene, moved, kin)
+    np.testing.assert_allclose(batch.pos[1], other.pos, atol=1e-5)
+
+
+def test_parameter_counts_near_paper():
+    """Full-size configurations (hidden 96 / 128, 15 layers), counted with eval_shape only."""
+    scene, sample = make_case(tiny_trajectory())
+    spec = DataSpec(fields=("stress", "peeq"), input_fields=("stress", "peeq"), r_facet=0.1,
+                    r_world=0.25)
+    sample = sample._replace(fields=jnp.concatenate([sample.fields] * 2, -1))
+    for name, paper in (("maven", 3.1e6), ("mgn", 3.85e6)):
+        sim = Simulator(model_config(name), spec)
+        n = sim.num_params(jax.eval_shape(sim._init, jax.random.PRNGKey(0), scene, sample))
+        assert abs(n - paper) <= 0.1 * paper, (name, n)
+
+
+def test_readme_python_api_example():
+    """The ```python block of README.md's `## Python API` section runs as user code."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = re.search(r"^## Python API\n(.*?)(?=^## |\Z)", readme, re.S | re.M)
+    assert section, "README.md has no '## Python API' section"
+    block = re.search(r"```python\n(.*?)```", section.group(1), re.S)
+    assert block, "the Python API section has no ```python block"
+    namespace: dict = {}
+    exec(compile(block.group(1), "README.md:Python API", "exec"), namespace)
+    assert "traj" in namespace and bool(jnp.all(namespace["info"].finite))

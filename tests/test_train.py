@@ -1,0 +1,192 @@
+"""Training end to end on a tiny generated dataset (real MAVEN, latent 16, 2 layers, 30 steps).
+
+One reference run (generation + training + evaluation, as `make train` does) is shared by the
+tests below (across pytest-xdist workers too). Against it:
+- a run killed with SIGKILL mid-training and resumed reaches the same parameters and losses;
+- the same run data-parallel over 2 CPU devices gives the same loss curve;
+- a resume with a different config is refused, naming the key.
+"""
+
+import fcntl
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import train
+from experiments.checkpoint import Checkpointer
+from experiments.configs import get_config
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "experiments.train", "--dataset", "mbd", "--model", "maven",
+       "--preset", "tiny", "--quiet"]
+# 2 devices vs 1: the batch mean is reduced in another order. Measured over 30 steps: loss
+# curves within 3e-7 relative. Parameters: within 2e-5 absolute, the largest gap in a bias that
+# feeds a softmax (its gradient is zero up to round-off, which Adam's normalisation scales up to
+# lr-sized steps); everything else within 1e-6.
+DP_LOSS_RTOL = 1e-5
+DP_PARAM_ATOL = 5e-5
+
+
+def _env(cache: Path, devices: int = 1) -> dict:
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache), PYTHONUNBUFFERED="1",
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PLATFORMS="cpu")
+    if devices > 1:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    return env
+
+
+def _run(args, cache, devices=1, timeout=600) -> subprocess.CompletedProcess:
+    return subprocess.run(CLI + args, cwd=ROOT, env=_env(cache, devices), capture_output=True,
+                          text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="session")
+def shared(tmp_path_factory) -> Path:
+    """A folder shared by all xdist workers of this session (or this process without xdist)."""
+    base = tmp_path_factory.getbasetemp()
+    return (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "train_shared"
+
+
+@pytest.fixture(scope="session")
+def reference(shared) -> dict:
+    """The uninterrupted reference run: generates data/, trains run/, evaluates; once."""
+    shared.mkdir(parents=True, exist_ok=True)
+    with open(shared / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        record = shared / "reference.json"
+        if not record.exists():
+            proc = _run(["--run", str(shared / "run"), "--data", str(shared / "data")],
+                        shared / "xla")
+            record.write_text(json.dumps({"rc": proc.returncode, "out": proc.stdout,
+                                          "err": proc.stderr[-5000:]}))
+    out = json.loads(record.read_text())
+    assert out["rc"] == 0, out["err"]
+    return dict(out, run=shared / "run", data=shared / "data", cache=shared / "xla")
+
+
+def _train_losses(run: Path) -> dict[int, float]:
+    return {e["step"]: e["loss"] for e in train.read_log(run / train.LOG_NAME) if "loss" in e}
+
+
+def _final_state(run: Path):
+    config = json.loads((run / train.CONFIG_NAME).read_text())
+    with Checkpointer(run / "checkpoints", config) as ck:
+        return ck.latest_step(), ck.restore_raw(ck.latest_step())
+
+
+def test_cli_rejects_unknown_names(capsys):
+    for args, known in ((["--dataset", "xyz"], "mbd, dp, cg"),
+                        (["--model", "gnn"], "maven, mgn, fignet, maven_a, maven_b, maven_c"),
+                        (["--config.train.stepz=3"], "unknown key 'train.stepz'")):
+        with pytest.raises(SystemExit):
+            train.parse_args(args)
+        assert known in capsys.readouterr().err
+    args, config = train.parse_args(["--steps", "7", "--config.model.latent=24"])
+    assert (config.train.steps, config.model.latent) == (7, 24)
+    assert args.run == Path("runs/mbd-maven") and args.data == Path("data/mbd")
+
+
+def test_learning_rate_decays_from_1e_4_to_1e_5():
+    """With a constant gradient every Adam step has size lr(t) (bias-corrected m/sqrt(v) = 1)."""
+    config = get_config("mbd", "maven", "tiny")
+    tx = train.make_optimizer(config)
+    params = np.zeros(1, np.float32)
+    state = tx.init(params)
+    sizes = []
+    for _ in range(config.train.steps + 1):
+        update, state = tx.update(np.ones(1, np.float32), state, params)
+        sizes.append(-float(update[0]))
+    assert sizes[0] == pytest.approx(1e-4, rel=1e-4)
+    assert sizes[-1] == pytest.approx(1e-5, rel=1e-4)
+    assert all(a > b for a, b in zip(sizes, sizes[1:]))
+
+
+@pytest.mark.slow
+def test_end_to_end_generates_trains_and_evaluates(reference):
+    run = reference["run"]
+    assert "generating mbd" in reference["out"] and "metrics:" in reference["out"]
+    assert (reference["data"] / "meta.json").exists()
+    m = json.loads((run / "metrics.json").read_text())
+    for key in ("dataset", "model", "num_params", "rmse_50", "rmse_all", "ms_per_step",
+                "device"):
+        assert key in m
+    assert (m["dataset"], m["model"]) == ("mbd", "maven")
+    assert set(m["rmse_50"]) == set(m["rmse_all"]) == {"pos", "stress", "peeq"}
+    values = [*m["rmse_50"].values(), *m["rmse_all"].values(), m["ms_per_step"]]
+    assert all(math.isfinite(v) and v > 0 for v in values)
+    assert m["num_params"] > 0 and m["nonfinite_rollouts"] == 0
+    losses = _train_losses(run)
+    assert sorted(losses) == list(range(1, 31)) and all(map(math.isfinite, losses.values()))
+    assert sorted(int(p.name) for p in (run / "checkpoints").iterdir()) == [10, 20, 30]
+    for name in ("plots/loss.png", "plots/error_test_0000.png", "rollouts/test_0000.xdmf"):
+        assert (run / name).stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_matches_uninterrupted_run(reference, tmp_path):
+    run = tmp_path / "run"
+    args = ["--run", str(run), "--data", str(reference["data"]), "--no-eval",
+            "--config.train.checkpoint_every=5"]
+    proc = subprocess.Popen(CLI + args, cwd=ROOT, env=_env(reference["cache"]),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 400
+    while not (run / "checkpoints" / "5").exists() and proc.poll() is None:
+        assert time.time() < deadline, "no checkpoint within the time limit"
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    _, err = proc.communicate()
+    assert proc.returncode == -signal.SIGKILL, err.decode()[-3000:]
+    killed_at, _ = _final_state(run)
+    assert killed_at < 30
+
+    resumed = _run(args + ["--resume"], reference["cache"])
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert f"resumed {run} from step {killed_at}" in resumed.stdout
+    step, state = _final_state(run)
+    ref_step, ref_state = _final_state(reference["run"])
+    assert step == ref_step == 30
+    # Same seed, same batches, same compiled step: identical up to float32 round-off.
+    flat, ref_flat = (jax.tree_util.tree_leaves(s) for s in (state, ref_state))
+    assert len(flat) == len(ref_flat)
+    for a, b in zip(flat, ref_flat):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    assert _train_losses(run) == pytest.approx(_train_losses(reference["run"]), rel=1e-6)
+
+
+@pytest.mark.slow
+def test_two_devices_give_the_single_device_loss_curve(reference, tmp_path):
+    run = tmp_path / "run2dev"
+    proc = _run(["--run", str(run), "--data", str(reference["data"]), "--no-eval"],
+                reference["cache"], devices=2)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads((run / train.RUN_NAME).read_text())["devices"] == 2
+    two, one = _train_losses(run), _train_losses(reference["run"])
+    assert sorted(two) == sorted(one)
+    np.testing.assert_allclose([two[s] for s in sorted(two)], [one[s] for s in sorted(one)],
+                               rtol=DP_LOSS_RTOL)
+    _, state = _final_state(run)
+    _, ref_state = _final_state(reference["run"])
+    for a, b in zip(jax.tree_util.tree_leaves(state["params"]),
+                    jax.tree_util.tree_leaves(ref_state["params"])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=DP_PARAM_ATOL)
+
+
+@pytest.mark.slow
+def test_resume_refuses_another_config_or_a_missing_flag(reference, tmp_path):
+    run = tmp_path / "copy"
+    subprocess.run(["cp", "-r", str(reference["run"]), str(run)], check=True)
+    proc = _run(["--run", str(run), "--data", str(reference["data"]), "--resume",
+                 "--config.model.latent=8"], reference["cache"])
+    assert proc.returncode != 0
+    assert "model.latent: checkpoint 16, now 8" in proc.stderr
+    proc = _run(["--run", str(run), "--data", str(reference["data"])], reference["cache"])
+    assert proc.returncode != 0 and "pass --resume" in proc.stderr
