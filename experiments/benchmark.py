@@ -345,7 +345,7 @@ def geometry_features(sim: Simulator) -> Callable:
     """The per-step geometry of the model: element geometry (cells, facets, sorted vectors,
     normals) for element models, mesh-edge geometry for node models (+ element features for C)."""
     if not sim.node_based:
-        return lambda s, p: features.element_geometry(s, p)
+        return lambda s, p: features.step_geometry(s, p)
 
     def node_geometry(s, p):
         out = [features.mesh_edge_features(s, p, *features.mesh_edges(s))]

@@ -18,7 +18,7 @@ from maven_jax.nn import node_type_one_hot, segment_mean
 from maven_jax.scene import Scene
 
 
-class ElementGeometry(NamedTuple):
+class StepGeometry(NamedTuple):
     """Geometry of cells and facets at the current positions; element slots sorted by distance
     to the element centroid (ties by local index, padded slots last)."""
 
@@ -57,7 +57,7 @@ def element_features(scene: Scene, pos: jnp.ndarray) -> tuple[jnp.ndarray, jnp.n
             jnp.where(scene.facet_mask[:, None], facet, 0.0))
 
 
-def element_geometry(scene: Scene, pos: jnp.ndarray) -> ElementGeometry:
+def step_geometry(scene: Scene, pos: jnp.ndarray) -> StepGeometry:
     """All element geometry one step needs, shared by every processor layer."""
     chex.assert_shape(pos, (scene.node_type.shape[0], 3))
     cell, facet = element_features(scene, pos)
@@ -73,7 +73,7 @@ def element_geometry(scene: Scene, pos: jnp.ndarray) -> ElementGeometry:
                            jnp.concatenate([to_facet, n_cf], axis=-1), 0.0)
     own = scene.cell_facets[scene.facet_cells] == jnp.arange(scene.facets.shape[0])[:, None, None]
     slot = jnp.argmax(own & scene.cell_facet_mask[scene.facet_cells], axis=-1).astype(jnp.int32)
-    return ElementGeometry(cell, facet, cell_idx, cell_vmask, cell_vec, facet_idx, facet_vmask,
+    return StepGeometry(cell, facet, cell_idx, cell_vmask, cell_vec, facet_idx, facet_vmask,
                            facet_vec, facet_c, normal, cell_facet, slot)
 
 
@@ -96,13 +96,13 @@ def scripted_features(scene: Scene, pos, next_pos) -> jnp.ndarray:
     return jnp.where(s[:, None], feat, 0.0)
 
 
-def facet_scripted(geom: ElementGeometry, vertex_scripted) -> jnp.ndarray:
+def facet_scripted(geom: StepGeometry, vertex_scripted) -> jnp.ndarray:
     """[F,16]: each facet's vertex scripted features in sorted slot order (padded slots 0)."""
     f = jnp.where(geom.facet_vmask[..., None], vertex_scripted[geom.facet_idx], 0.0)
     return f.reshape(f.shape[0], -1)
 
 
-def contact_features(geom: ElementGeometry, pairs: ContactPairs) -> jnp.ndarray:
+def contact_features(geom: StepGeometry, pairs: ContactPairs) -> jnp.ndarray:
     """[K,34] face-face edge features: d_rs, |d_rs|, sorted vertex->own-centroid vectors of
     sender and receiver, both unit normals (paper Eq. 3); 0 on padded pairs."""
     r, s = pairs.receivers, pairs.senders

@@ -20,7 +20,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from maven_jax.contact import ContactPairs
-from maven_jax.features import ElementGeometry
+from maven_jax.features import StepGeometry
 from maven_jax.nn import FFN, MLP, Decoder, masked_softmax, segment_sum
 from maven_jax.scene import Scene
 
@@ -34,7 +34,7 @@ class MavenInputs(NamedTuple):
     cell: jnp.ndarray  # [C,4]
     facet: jnp.ndarray  # [F,4]
     facet_scripted: jnp.ndarray  # [F,16]
-    geom: ElementGeometry  # index tables + scale-normalised element vectors
+    geom: StepGeometry  # index tables + scale-normalised element vectors
     contact: jnp.ndarray | None  # [K,34] or None when the scene cannot touch
     pairs: ContactPairs | None
 
@@ -51,7 +51,7 @@ class _Context(NamedTuple):
     a_cf: jnp.ndarray | None  # [C,6]
     a_fc: jnp.ndarray | None  # [F,2]
     inv_deg: jnp.ndarray  # [V,1] 1 / sum of disaggregation weights
-    geom: ElementGeometry
+    geom: StepGeometry
     facet_cells: jnp.ndarray
     cell_facets: jnp.ndarray
     pairs: ContactPairs | None

@@ -185,7 +185,7 @@ class Simulator:
             if pairs is not None:
                 raw["world_edge"] = (feat.world_edge_features(pos, pairs), pairs.mask)
             return raw, (s, r, m, pairs)
-        geom = feat.element_geometry(scene, pos)
+        geom = feat.step_geometry(scene, pos)
         raw = {
             "vertex": (vertex, vmask),
             "scripted": (scripted, feat.is_scripted(scene)),

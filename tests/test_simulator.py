@@ -184,14 +184,12 @@ def _batch(seeds=(0, 1)):
 
 @pytest.mark.parametrize("name", ["maven", "mgn"])
 def test_gradients_finite_on_a_batch(name):
-    sim = Simulator(model_config(name, latent=8, layers=1), SPEC)
-    cases, scenes, samples = _batch()
-    variables = sim.init(jax.random.PRNGKey(0), *cases[0])
+    sim = Simulator(model_config(name, **SMALL), SPEC)
+    _, scenes, samples = _batch()
+    variables = trained_variables(sim)
     keys = jax.random.split(jax.random.PRNGKey(1), 2)
 
     def batch_loss(v):
-        norm = sim.update_normalizers_batch(v["norm"], scenes, samples, keys)
-        v = {"params": v["params"], "norm": norm}
         return jnp.mean(jax.vmap(sim.loss, in_axes=(None, 0, 0, 0))(v, scenes, samples, keys)[0])
 
     loss, grads = jax.jit(jax.value_and_grad(batch_loss))(variables)

@@ -28,6 +28,7 @@ from experiments import input_pipeline as ip
 from experiments import train
 from maven_jax import features, geometry
 from maven_jax import scene as scene_lib
+from maven_jax.contact import facet_distance, find_facet_contacts
 from maven_jax.simulator import Simulator, State, model_config
 
 pytestmark = pytest.mark.slow  # one brief training run shared by the module (~1 min)
@@ -177,7 +178,7 @@ def test_slivers_and_nearly_inverted_hex_give_finite_geometry_and_predictions(tr
     ep = trained.episode
     pos = _degenerate_positions(ep)
     assert _finite_tree(geometry.element_geometry(jnp.asarray(pos), ep.scene))
-    geom = jax.jit(features.element_geometry)(ep.scene, jnp.asarray(pos))
+    geom = jax.jit(features.step_geometry)(ep.scene, jnp.asarray(pos))
     assert _finite_tree(geom)
     volume = np.asarray(geom.cell)[0, 0]
     assert abs(volume) < 1e-5 * float(np.asarray(geom.cell)[0, 2]), "hex 0 is not degenerate"
@@ -286,3 +287,30 @@ def test_float32_and_float64_rollouts_agree(trained, rollout, tmp_path):
     moved = np.abs(pos64[-1] - ep.world_pos[1])[real].max()
     assert moved > 1e-2 * SIZE[0], "the rollout should move the bar"
     assert err < 2.5e-3 * SIZE[0], f"float32 vs float64 differ by {err} within {n} steps"
+
+
+def test_contact_search_on_a_paper_size_scene_matches_a_numpy_broad_phase():
+    """MBD size (1,368 facets, a few hundred pairs near the die's apex): the on-device search finds
+    exactly the pairs of a numpy AABB broad phase over eligible receivers x senders followed by
+    the exact facet distance, in (receiver, sender) order, with no overflow."""
+    traj = bench.mbd_scene(4).traj
+    scene = scene_lib.scene_from_trajectory(traj)
+    pos = scene_lib.pad_vertices(traj["world_pos"][3], scene.bucket.vertices)
+    radius = bench.data_spec("mbd").r_facet
+    got = find_facet_contacts(scene, jnp.asarray(pos), radius, scene.contact_capacity)
+    x = pos[np.asarray(scene.facets)]
+    lo, hi = x.min(1), x.max(1)
+    eligible = np.asarray(scene.facet_mask & scene.facet_contact)
+    recv = np.nonzero(eligible & ~np.asarray(scene.facet_kinematic))[0]
+    send = np.nonzero(eligible)[0]
+    body = np.asarray(scene.facet_body)
+    r, s = np.meshgrid(recv, send, indexing="ij")
+    box = np.all((lo[r] <= hi[s] + radius) & (lo[s] <= hi[r] + radius), -1) & (body[r] != body[s])
+    r, s = r[box], s[box]
+    d = np.asarray(facet_distance(jnp.asarray(x[r]), jnp.asarray(x[s])))
+    want = sorted(zip(r[d <= radius].tolist(), s[d <= radius].tolist()))
+    mask = np.asarray(got.mask)
+    found = list(zip(np.asarray(got.receivers)[mask].tolist(),
+                     np.asarray(got.senders)[mask].tolist()))
+    assert int(got.overflow) == 0 and len(want) > 100
+    assert found == want
