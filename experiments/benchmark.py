@@ -583,7 +583,9 @@ STABILITY = (
     "A nearly inverted hex (top face at 1e-6 of its height, one vertex through) and a facet "
     "collapsed to a point give finite geometry, unit-or-zero normals and finite predictions; "
     "gradients of the training step stay finite for these plus a 1e3 jump and stress 1e6.",
-    "Zero contacts and a contact-capacity overflow are reported in `RolloutInfo`, not crashed.",
+    "Zero contacts and a contact-capacity overflow are reported in `RolloutInfo`, not crashed; "
+    "a rollout that goes non-finite reports its first bad step and vertex "
+    "(`RolloutInfo.first_bad_vertex`, `simulator.first_nonfinite`).",
     "float32 and float64 rollouts agree over 6 steps to 2.5e-3 of the bar thickness; the "
     "float32 error starts at the velocity input (a difference of positions ~1e4 x larger) and "
     "this briefly trained model roughly doubles it every 1-2 steps (measured 0.11 mm after 16).",
@@ -701,17 +703,17 @@ def write_outputs(result: dict, out_json: Path, out_md: Path) -> None:
     out_md.write_text(markdown(result))
 
 
-# --quick: the paper-size models that matter most, every figure, short repeats (~5 min).
+# --quick: every figure for the paper-size models that matter most, short repeats (~5-7 min).
 QUICK = dict(rollout_steps=5, repeats=3, train_steps=1, fem_steps=10,
-             jobs=(("maven", "mbd"), ("mgn", "mbd"), ("fignet", "mbd"), ("maven@48x4", "mbd"),
-                   ("maven", "dp"), ("mgn", "dp"), ("maven", "cg"), ("mgn", "cg")))
+             jobs=(("maven", "mbd"), ("maven@48x4", "mbd"), ("mgn", "mbd"), ("maven", "dp"),
+                   ("mgn", "dp"), ("maven", "cg")))
 
 
 def parse_args(argv: Sequence[str] | None = None) -> tuple[Options, argparse.Namespace]:
     p = argparse.ArgumentParser(description="Speed benchmark of the learned simulators.")
     p.add_argument("--quick", action="store_true",
-                   help="~5 minutes: MAVEN and MGN on every scene, FIGNet and MAVEN 48x4 on mbd, "
-                        "short repeats")
+                   help="~5-7 minutes: MAVEN on every scene, MGN on mbd and dp, MAVEN 48x4 on "
+                        "mbd, short repeats")
     p.add_argument("--models", help="comma list of NAME or NAME@LATENTxLAYERS (e.g. maven@48x4); "
                                     "with --scenes replaces the default (model, scene) jobs")
     p.add_argument("--scenes", help=f"comma list among {', '.join(SCENES)}")

@@ -160,6 +160,7 @@ def _pair_ok(lo, hi, body, recv_ok, send_ok, r, s, radius):
 
 
 _BLOCK = 64
+_COMPACT_ABOVE = 1024  # elements; smaller scenes keep the plain all-pairs table (exact count)
 
 
 def _first(valid_flat, size):
@@ -184,14 +185,23 @@ def _first(valid_flat, size):
     return jnp.where(mask, idx, 0), mask, count
 
 
-def _dense_candidates(lo, hi, body, recv_ok, send_ok, radius, size) -> _Candidates:
+def _dense_candidates(lo, hi, body, recv_ok, send_ok, radius, size, slots) -> _Candidates:
+    """Masked all-pairs by broadcasting. Above `_COMPACT_ABOVE` elements the eligible receivers
+    and senders are first compacted (in index order) to `slots` entries each, so the pair table
+    is [slots, slots] instead of [n, n] (DP/CG-size scenes: 10^5-10^8 entries less); eligible
+    elements beyond `slots` are counted in the overflow."""
     n = lo.shape[0]
-    box = jnp.all((lo[:, None, :] <= hi[None, :, :] + radius)
-                  & (lo[None, :, :] <= hi[:, None, :] + radius), axis=-1)
-    valid = box & recv_ok[:, None] & send_ok[None, :] & (body[:, None] != body[None, :])
+    slots = n if n <= _COMPACT_ABOVE else min(n, slots)
+    ri, rm, r_count = _first(recv_ok, slots)
+    si, sm, s_count = _first(send_ok, slots)
+    lr, hr, ls, hs = lo[ri], hi[ri], lo[si], hi[si]
+    box = jnp.all((lr[:, None, :] <= hs[None, :, :] + radius)
+                  & (ls[None, :, :] <= hr[:, None, :] + radius), axis=-1)
+    valid = box & rm[:, None] & sm[None, :] & (body[ri][:, None] != body[si][None, :])
     idx, mask, count = _first(valid.reshape(-1), size)
-    return _Candidates(jnp.where(mask, idx // n, 0), jnp.where(mask, idx % n, 0), mask, count,
-                       jnp.maximum(count - size, 0))
+    dropped = jnp.maximum(r_count - slots, 0) + jnp.maximum(s_count - slots, 0)
+    return _Candidates(jnp.where(mask, ri[idx // slots], 0), jnp.where(mask, si[idx % slots], 0),
+                       mask, count, jnp.maximum(count - size, 0) + dropped)
 
 
 def _hash(cell):
@@ -236,7 +246,7 @@ def _search(lo, hi, body, recv_ok, send_ok, radius, capacity, config: SearchConf
         raise ValueError(f"unknown contact method {config.method!r}; known: {', '.join(METHODS)}")
     size = capacity * config.candidate_factor
     if config.method == "dense":
-        cand = _dense_candidates(lo, hi, body, recv_ok, send_ok, radius, size)
+        cand = _dense_candidates(lo, hi, body, recv_ok, send_ok, radius, size, capacity)
     else:
         cand = _grid_candidates(lo, hi, body, recv_ok, send_ok, radius, size, config.cell_slots)
     hit = cand.mask & (exact(cand.receivers, cand.senders) <= radius)

@@ -17,6 +17,7 @@ from typing import Any, NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from maven_jax import features as feat
 from maven_jax.contact import (
@@ -110,6 +111,8 @@ class RolloutInfo(NamedTuple):
     finite: jnp.ndarray  # [T] bool: every real vertex position and field finite
     contact_overflow: jnp.ndarray  # [T] int32 contact pairs that did not fit (0 = exact)
     num_contacts: jnp.ndarray  # [T] int32 contact pairs found
+    first_bad_vertex: jnp.ndarray  # [T] int32 first real vertex with a non-finite position or
+    #                                field at that step, -1 when the step is finite
 
 
 Raw = dict[str, tuple[jnp.ndarray, jnp.ndarray]]  # feature name -> (values [...,D], mask [...])
@@ -118,6 +121,16 @@ Raw = dict[str, tuple[jnp.ndarray, jnp.ndarray]]  # feature name -> (values [...
 def _frozen(variables) -> dict[str, NormStats]:
     """Normaliser statistics without gradient: they are accumulated, never trained."""
     return jax.lax.stop_gradient(variables["norm"])
+
+
+def first_nonfinite(info: RolloutInfo) -> tuple[int, int] | None:
+    """(step, vertex) where a rollout first went non-finite, from its `RolloutInfo` (host);
+    None when every step is finite."""
+    finite = np.asarray(info.finite)
+    if finite.all():
+        return None
+    step = int(np.argmin(finite))
+    return step, int(np.asarray(info.first_bad_vertex)[step])
 
 
 def _normal(scene: Scene) -> jnp.ndarray:
@@ -291,11 +304,12 @@ class Simulator:
         pos = jnp.where(normal, state.pos + delta[:, :3],
                         jnp.where(scripted, next_kinematic, state.pos))
         fields = jnp.where(normal, state.fields + delta[:, 3:], state.fields)
-        real = scene.vertex_mask[:, None]
-        finite = jnp.all(jnp.isfinite(pos) | ~real) & jnp.all(jnp.isfinite(fields) | ~real)
-        info = RolloutInfo(finite,
+        bad = scene.vertex_mask & ~(jnp.all(jnp.isfinite(pos), -1)
+                                    & jnp.all(jnp.isfinite(fields), -1))
+        info = RolloutInfo(~jnp.any(bad),
                            jnp.int32(0) if pairs is None else pairs.overflow,
-                           jnp.int32(0) if pairs is None else pairs.count)
+                           jnp.int32(0) if pairs is None else pairs.count,
+                           jnp.where(jnp.any(bad), jnp.argmax(bad), -1).astype(jnp.int32))
         return State(state.pos, pos, fields), info
 
     def rollout(self, variables, scene: Scene, initial_state: State,

@@ -29,7 +29,8 @@ from experiments import train
 from maven_jax import features, geometry
 from maven_jax import scene as scene_lib
 from maven_jax.contact import facet_distance, find_facet_contacts
-from maven_jax.simulator import Simulator, State, model_config
+from maven_jax.data import NodeType
+from maven_jax.simulator import Simulator, State, first_nonfinite, model_config
 
 pytestmark = pytest.mark.slow  # one brief training run shared by the module (~1 min)
 
@@ -314,3 +315,21 @@ def test_contact_search_on_a_paper_size_scene_matches_a_numpy_broad_phase():
                      np.asarray(got.senders)[mask].tolist()))
     assert int(got.overflow) == 0 and len(want) > 100
     assert found == want
+
+
+def test_nonfinite_rollout_reports_first_bad_step_and_vertex(trained, rollout):
+    """A die vertex whose scripted position is NaN from step K on: the rollout reports step K
+    and the lowest-index bad vertex, as recomputed on the host from the trajectory (a vertex
+    next to the die may go bad in the same step); a finite rollout reports None."""
+    ep = trained.episode
+    die = int(np.nonzero(np.asarray(ep.scene.node_type) == int(NodeType.OBSTACLE))[0][0])
+    k = 3
+    world = ep.world_pos.copy()
+    world[2 + k:, die] = np.nan  # frame 2 + t is the script of step t
+    traj, info = rollout(trained.variables, ep._replace(world_pos=world))
+    real = _real(ep)
+    bad = real & ~(np.isfinite(np.asarray(traj.pos)).all(-1)
+                   & np.isfinite(np.asarray(traj.fields)).all(-1))
+    assert not bad[:k].any() and bad[k, die]
+    assert first_nonfinite(info) == (k, int(np.argmax(bad[k])))
+    assert first_nonfinite(rollout(trained.variables, ep)[1]) is None
