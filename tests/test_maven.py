@@ -17,6 +17,7 @@ from test_simulator import (
     make_case,
     tiny_trajectory,
     trained_variables,
+    unstack_layers,
 )
 
 from maven_jax.maven import ElementWeights
@@ -81,10 +82,7 @@ def test_scan_equals_unrolled_layers():
     scanned = Simulator(model_config("maven", **SMALL), SPEC)
     unrolled = Simulator(model_config("maven", **SMALL, scan_layers=False), SPEC)
     variables = trained_variables(scanned)
-    stack = variables["params"]["processor"]
-    params = {k: v for k, v in variables["params"].items() if k != "processor"}
-    for i in range(SMALL["layers"]):
-        params[f"processor_{i}"] = jax.tree_util.tree_map(lambda x, i=i: x[i], stack)
+    params = unstack_layers(variables["params"], SMALL["layers"])
     scene, sample = make_case(tiny_trajectory())
     state = _state(sample)
     a, _ = jitted(scanned, "step")(variables, scene, state, sample.world_pos[2])

@@ -84,6 +84,14 @@ def jitted(sim: Simulator, method: str):
     return jax.jit(getattr(sim, method))
 
 
+def unstack_layers(params, layers: int):
+    """Scanned processor parameters [L,...] as the unrolled model's processor_0..L-1."""
+    out = {k: v for k, v in params.items() if k != "processor"}
+    for i in range(layers):
+        out[f"processor_{i}"] = jax.tree_util.tree_map(lambda x, i=i: x[i], params["processor"])
+    return out
+
+
 @functools.cache
 def trained_variables(sim: Simulator, seed: int = 0):
     """init + normaliser statistics accumulated over `tiny_trajectory(seed)` with noise."""
