@@ -52,6 +52,9 @@ METHOD = (
     "each jitted alone on the first step's inputs.",
     "train steps/s: the training pipeline's jitted step (value_and_grad of the vmapped loss over "
     "8 scenes, Adam, state donated), median after one warm-up step.",
+    "Contact pair slots: sized from the scene's own frames as training sizes them from the "
+    "training split (`input_pipeline.fit_capacity`: 1.25 x the most pairs, bucketed); the bucket "
+    "column `contacts` of the JSON records them.",
     "FEM s/step: `data_tools.bench_generate.seconds_per_load_step` on the generator's own scene "
     "of the family (compile excluded), in the same run; speed-up = FEM s/step / model s/step.",
 )
@@ -371,13 +374,8 @@ def step_flops(sim: Simulator, variables: dict, ep: ip.Episode, layers: int) -> 
 def network_inputs(sim: Simulator, variables: dict, ep: ip.Episode):
     """The normalised model arguments of the first rollout step (what the network consumes)."""
     state, nxt = ev.initial_state(ep), ep.world_pos[2]
-
-    def inputs(norm, scene, prev, pos, nxt, fields):
-        raw, extra = sim._raw(scene, prev, pos, nxt, fields)
-        return sim._model_inputs(norm, scene, raw, extra)
-
-    return jax.jit(inputs)(variables["norm"], ep.scene, state.prev_pos, state.pos, nxt,
-                           state.fields)
+    inputs = lambda v, scene, *a: sim.network_inputs(v, scene, *a)[0]
+    return jax.jit(inputs)(variables, ep.scene, state.prev_pos, state.pos, nxt, state.fields)
 
 
 def split_ms(sim: Simulator, variables: dict, ep: ip.Episode, repeats: int) -> dict[str, float]:
@@ -430,6 +428,8 @@ def bench_record(model: str, bench: BenchScene, opts: Options, matmul_gflops: fl
                  "layers": size[1] if size else opts.layers}
     sim = Simulator(model_config(name, **{k: v for k, v in overrides.items() if v}), spec)
     ep = episode(bench, spec)
+    capacity = ip.fit_capacity([ep], spec, sim.node_based, sim.config.contact, progress=False)
+    ep = ip.with_capacity([ep], capacity)[0]  # pair slots sized from the data, as training does
     phase, t0 = {}, time.perf_counter()
 
     def lap(part: str) -> None:
@@ -508,11 +508,17 @@ def targets(records: Sequence[dict]) -> dict:
     rec = next((r for r in records if r["variant"] == "maven" and r["scene"] == "mbd"), None)
     if rec is None:
         return {}
+    fem = rec["fem_s_per_step"]
     return {
         "maven_mbd_matmul_fraction": rec["matmul_fraction"],
         "maven_mbd_matmul_fraction_target": 0.5,
         "maven_mbd_speedup_vs_fem": rec["speedup_vs_fem"],
         "maven_mbd_speedup_target": 10.0,
+        # the 10x target's step budget, and the fastest step this machine allows for the
+        # model's FLOPs (every FLOP at the square-matmul probe's rate)
+        "maven_mbd_budget_ms": None if fem is None else 1e3 * fem / 10.0,
+        "maven_mbd_gflops_per_step": rec["gflops_per_step"],
+        "maven_mbd_flop_floor_ms": 1e3 * rec["gflops_per_step"] / rec["matmul_gflops"],
     }
 
 
@@ -596,6 +602,28 @@ def _ms_share(ms: float, share: float) -> str:
     return f"{_f(ms, '.1f')} ({_f(100 * share, '.0f')}%)"
 
 
+def target_lines(t: dict) -> list[str]:
+    """The Markdown bullets of `targets(...)`: both targets, met or not, and the 10x budget
+    against the model's FLOP floor on this machine."""
+    if not t:
+        return ["- MAVEN on mbd was not part of this run."]
+    frac, speed = t["maven_mbd_matmul_fraction"], t["maven_mbd_speedup_vs_fem"]
+    lines = [
+        f"- Share of the measured matmul throughput: {_f(100 * frac, '.0f')}% "
+        f"(target >= 50%: {'met' if frac >= 0.5 else 'not met'}).",
+        f"- Speed-up over the ground-truth solver per step: {_f(speed, '.1f')}x "
+        f"(target >= 10x: {'n/a' if speed is None else 'met' if speed >= 10 else 'not met'}).",
+    ]
+    if t.get("maven_mbd_budget_ms") is not None:
+        budget, floor = t["maven_mbd_budget_ms"], t["maven_mbd_flop_floor_ms"]
+        verdict = ("so no implementation reaches 10x at this model size on this machine"
+                   if floor > budget else "so 10x is possible in principle here")
+        lines.append(f"- 10x needs <= {_f(budget)} ms/step. MAVEN's "
+                     f"{_f(t['maven_mbd_gflops_per_step'], '.2f')} GFLOP/step take at least "
+                     f"{_f(floor)} ms even at 100 % of the measured matmul limit, {verdict}.")
+    return lines
+
+
 def markdown(result: dict) -> str:
     """docs/benchmarks.md: how it was made, the matmul probe, one row per (model, scene)."""
     mm = result["matmul_gflops"]
@@ -655,18 +683,8 @@ def markdown(result: dict) -> str:
         lines.append(f"| {r['variant']} | {r['scene']} | {' | '.join(cells)} "
                      f"| {_ms_share(other, other / r['ms_per_step'])} "
                      f"| {r['num_contacts_first_step']} |")
-    t = result["targets"]
-    lines += ["", "## Targets (issue 7, MAVEN on the MBD-size scene)", ""]
-    if t:
-        frac, speed = t["maven_mbd_matmul_fraction"], t["maven_mbd_speedup_vs_fem"]
-        lines += [
-            f"- Share of the measured matmul throughput: {_f(100 * frac, '.0f')}% "
-            f"(target >= 50%: {'met' if frac >= 0.5 else 'not met'}).",
-            f"- Speed-up over the ground-truth solver per step: {_f(speed, '.1f')}x "
-            f"(target >= 10x: {'n/a' if speed is None else 'met' if speed >= 10 else 'not met'}).",
-        ]
-    else:
-        lines.append("- MAVEN on mbd was not part of this run.")
+    lines += ["", "## Targets (issue 7, MAVEN on the MBD-size scene)", "",
+              *target_lines(result["targets"])]
     lines += ["", "## Paper reference (ms/step, RTX 3090, Table 'inference time')", "",
               "| model | cg | dp | mbd |", "| --- | ---: | ---: | ---: |",
               *[f"| {m} | {v['cg']} | {v['dp']} | {v['mbd']} |" for m, v in PAPER_MS.items()],

@@ -117,7 +117,8 @@ def load_run(run_dir: Path, step: int | None = None):
     if step is None:
         raise SystemExit(f"{run_dir}: no checkpoint to evaluate")
     template_eps = ip.load_episodes(ds.split("train"), spec, config.data.node_types,
-                                    config.data.contact_factor, limit=1, progress=False)
+                                    config.data.contact_factor, limit=1, progress=False,
+                                    capacity=config.data.contact_capacity)
     template = ip.make_batch(template_eps, np.array([[0, 1]]))
     state = ckpt.restore(step, init_state(sim, make_optimizer(config), template,
                                           config.train.seed))
@@ -131,7 +132,7 @@ def evaluate_run(run_dir: str | Path, step: int | None = None, progress: bool = 
     config, ds, spec, sim, variables, step = load_run(run_dir, step)
     episodes = ip.load_episodes(ds.split(config.eval.split), spec, config.data.node_types,
                                 config.data.contact_factor, limit=config.eval.max_trajectories,
-                                progress=progress)
+                                progress=progress, capacity=config.data.contact_capacity)
     horizon = max(ep.num_frames for ep in episodes) - 2
     rollout = jax.jit(sim.rollout)
     compiled, compile_s = {}, 0.0

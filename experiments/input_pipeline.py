@@ -10,6 +10,7 @@ puts them on the devices in a background thread while the step runs.
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 from collections.abc import Callable, Sequence
@@ -20,10 +21,21 @@ import jax
 import numpy as np
 import tqdm
 
+from maven_jax.contact import DEFAULT_SEARCH, SearchConfig, find_facet_contacts, find_world_edges
 from maven_jax.data import NODE_TYPES, Split
 from maven_jax.mesh import build_topology
-from maven_jax.scene import Bucket, Scene, bucket_for, make_scene, pad_vertices, stack_scenes
+from maven_jax.scene import (
+    Bucket,
+    Scene,
+    bucket_for,
+    bucket_size,
+    make_scene,
+    pad_vertices,
+    stack_scenes,
+)
 from maven_jax.simulator import DataSpec, Sample
+
+CAPACITY_MARGIN = 1.25
 
 
 class Episode(NamedTuple):
@@ -62,9 +74,11 @@ def _check_node_types(traj: dict, allowed: Sequence[str], where: str) -> None:
 
 
 def load_episodes(split: Split, spec: DataSpec, node_types: Sequence[str] = tuple(NODE_TYPES),
-                  contact_factor: float = 2.0, limit: int = 0,
-                  progress: bool = True) -> list[Episode]:
-    """Load (up to `limit`, 0 = all) trajectories of a split as padded `Episode`s."""
+                  contact_factor: float = 2.0, limit: int = 0, progress: bool = True,
+                  capacity: int = 0) -> list[Episode]:
+    """Load (up to `limit`, 0 = all) trajectories of a split as padded `Episode`s; `capacity` > 0
+    sets the contact pair slots of every scene that can touch (`fit_capacity`), else they are
+    `contact_factor` x its deformable contact facets."""
     n = len(split) if limit <= 0 else min(limit, len(split))
     episodes = []
     for i in tqdm.trange(n, desc=f"load {split.name}", disable=not progress, leave=False):
@@ -72,7 +86,9 @@ def load_episodes(split: Split, spec: DataSpec, node_types: Sequence[str] = tupl
         _check_node_types(traj, node_types, f"split {split.name}: trajectory {i}")
         num_v = traj["mesh_pos"].shape[0]
         topo = build_topology(traj["cells_tet"], traj["cells_hex"], traj["obstacle_facets"], num_v)
-        bucket = bucket_for(topo, num_v, contact_factor)
+        bucket = bucket_for(topo, num_v, contact_factor, node_type=traj["node_type"])
+        if capacity and bucket.contacts:
+            bucket = bucket._replace(contacts=capacity, world_edges=capacity)
         scene = make_scene(traj["mesh_pos"], traj["node_type"], bucket=bucket, topology=topo)
         T = traj["world_pos"].shape[0]
         fields = (np.concatenate([traj[f] for f in spec.fields], axis=-1) if spec.fields
@@ -84,6 +100,58 @@ def load_episodes(split: Split, spec: DataSpec, node_types: Sequence[str] = tupl
             num_vertices=num_v,
         ))
     return episodes
+
+
+def max_contacts(episodes: Sequence[Episode], spec: DataSpec, node_based: bool,
+                 config: SearchConfig = DEFAULT_SEARCH, progress: bool = True,
+                 chunk: int = 16) -> tuple[int, int, int]:
+    """(most pairs, most broad-phase candidates of any frame, searches that overflowed) of the
+    model's contact search (world edges for node models, facet pairs otherwise) at each scene's
+    own capacity; frames go through in chunks of `chunk` (the last one repeats the final frame)."""
+
+    def counts(scene, frames):
+        def one(pos):
+            if node_based:
+                c = find_world_edges(scene, pos, spec.r_world, scene.world_capacity, config)
+            else:
+                c = find_facet_contacts(scene, pos, spec.r_facet, scene.contact_capacity, config)
+            return c.count, c.candidates, c.overflow > 0
+        return jax.lax.map(one, frames)
+
+    counts = jax.jit(counts)
+    pairs, cands, over = 0, 0, 0
+    for ep in tqdm.tqdm(episodes, desc="contact pairs", disable=not progress, leave=False):
+        if not (ep.scene.world_capacity if node_based else ep.scene.has_contact):
+            continue
+        frames = ep.world_pos[np.minimum(np.arange(-(-ep.num_frames // chunk) * chunk),
+                                         ep.num_frames - 1)]  # whole chunks: one compile
+        for part in frames.reshape(-1, chunk, *frames.shape[1:]):
+            n, c, o = jax.device_get(counts(ep.scene, part))
+            pairs, cands, over = max(pairs, int(n.max())), max(cands, int(c.max())), over + o.sum()
+    return pairs, cands, int(over)
+
+
+def fit_capacity(episodes: Sequence[Episode], spec: DataSpec, node_based: bool,
+                 config: SearchConfig = DEFAULT_SEARCH, margin: float = CAPACITY_MARGIN,
+                 progress: bool = True) -> int:
+    """Contact pair slots sized from the data: `margin` x the most pairs (and x the most
+    broad-phase candidates / `config.candidate_factor`) of any frame of `episodes`, bucketed.
+    The default capacity is 1.3-60x the real count, and every processor layer pays for every
+    slot. 0 when no scene can touch; the scenes' own capacity if a search at it overflowed (the
+    counts are then only lower bounds)."""
+    pairs, cands, over = max_contacts(episodes, spec, node_based, config, progress)
+    if over:
+        return max(ep.scene.world_capacity if node_based else ep.scene.contact_capacity
+                   for ep in episodes)
+    need = max(pairs, cands / config.candidate_factor)
+    return bucket_size(math.ceil(margin * need)) if pairs else 0
+
+
+def with_capacity(episodes: Sequence[Episode], capacity: int) -> list[Episode]:
+    """The episodes with `capacity` contact pair slots in every scene that can touch."""
+    return [ep._replace(scene=ep.scene.replace(contact_capacity=capacity,
+                                               world_capacity=capacity))
+            if capacity and ep.scene.has_contact else ep for ep in episodes]
 
 
 def sample_at(episode: Episode, t: int) -> Sample:

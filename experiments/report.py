@@ -66,10 +66,13 @@ def compare(a: dict, b: dict, name_a: str, name_b: str) -> list[str]:
             x, y = a[key].get(f), b[key].get(f)
             if x is None or y is None:
                 continue
-            lower, higher = (name_a, name_b) if x < y else (name_b, name_a)
+            both = f"({name_a} {x:,.2f} vs {name_b} {y:,.2f})"
+            if x == y:
+                out.append(f"- {label} {f}: equal {both}.")
+                continue
+            lower = name_a if x < y else name_b
             gap = abs(x - y) / max(x, y) * 100
-            out.append(f"- {label} {f}: {lower} lower by {gap:.1f} % "
-                       f"({name_a} {x:,.2f} vs {name_b} {y:,.2f}).")
+            out.append(f"- {label} {f}: {lower} lower by {gap:.1f} % {both}.")
     return out
 
 
@@ -123,6 +126,11 @@ def render(rows: list[dict], commands: list[str], data: Path, steps: int) -> str
     if len(rows) == 2:
         a, b = rows[0]["metrics"], rows[1]["metrics"]
         lines += ["", "What the numbers show:", *compare(a, b, a["model"], b["model"])]
+    for r in rows:
+        m = r["metrics"]
+        cv = {"rmse_50": m["baseline_rmse_50"], "rmse_all": m["baseline_rmse_all"]}
+        lines += ["", f"{m['model']} against constant velocity (no model):",
+                  *compare(m, cv, m["model"], "constant velocity")]
     lines += [
         "",
         "This is a small-budget comparison on a few generated trajectories, far from the "

@@ -189,19 +189,26 @@ class Trainer:
     def build(cls, config, data_dir: Path, devices=None, progress: bool = True) -> Trainer:
         ds = Dataset(data_dir)
         spec = ip.data_spec(config, ds.fields)
-        load = lambda split: ip.load_episodes(ds.split(split), spec, config.data.node_types,
-                                              config.data.contact_factor, progress=progress)
+        sim = make_simulator(config, spec)
+        load = lambda split, cap: ip.load_episodes(ds.split(split), spec, config.data.node_types,
+                                                   config.data.contact_factor, progress=progress,
+                                                   capacity=cap)
         t = config.train
-        sampler = ip.BatchSampler(load("train"), t.batch_size, t.seed)
-        valid_sampler = ip.BatchSampler(load("valid"), t.batch_size, t.seed)
+        train_eps = load("train", config.data.contact_capacity)
+        if not config.data.contact_capacity:
+            config.data.contact_capacity = ip.fit_capacity(train_eps, spec, sim.node_based,
+                                                           sim.config.contact, progress=progress)
+            train_eps = ip.with_capacity(train_eps, config.data.contact_capacity)
+        sampler = ip.BatchSampler(train_eps, t.batch_size, t.seed)
+        valid_sampler = ip.BatchSampler(load("valid", config.data.contact_capacity),
+                                        t.batch_size, t.seed)
         valid = [valid_sampler.batch(k, VALID_STREAM) for k in range(t.valid_batches)]
         sharding = ip.batch_sharding(devices)
         n = sharding.mesh.size
         if t.batch_size % n:
             raise ValueError(f"train.batch_size {t.batch_size} is not divisible by the {n} "
                              f"devices of the data-parallel mesh")
-        return cls(config, spec, make_simulator(config, spec), make_optimizer(config), sampler,
-                   valid, sharding)
+        return cls(config, spec, sim, make_optimizer(config), sampler, valid, sharding)
 
     def place(self, batch: ip.Batch) -> ip.Batch:
         return jax.device_put(batch, self.sharding)
@@ -228,6 +235,8 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
     run_dir, data_dir = Path(run_dir), Path(data_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     t = config.train
+    ensure_dataset(config, data_dir)
+    trainer = Trainer.build(config, data_dir, devices, progress)  # fills data.contact_capacity
     ckpt = Checkpointer(run_dir / "checkpoints", config.to_dict(), keep=t.keep)
     latest = ckpt.latest_step()
     if latest is not None and not resume:
@@ -235,8 +244,6 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
                          f"to continue it or choose another --run")
     if latest is not None:
         ckpt.check_config(latest)
-    ensure_dataset(config, data_dir)
-    trainer = Trainer.build(config, data_dir, devices, progress)
     (run_dir / CONFIG_NAME).write_text(config.to_json(indent=2) + "\n")
     run_info = {"data": str(data_dir.absolute()), "command": sys.argv,
                 "devices": trainer.sharding.mesh.size}

@@ -12,9 +12,11 @@ pair on coarse meshes (MBD facets are 3x5 mm, r_F = 0.3 mm).
 
 Pipeline, all static shapes: broad phase on axis-aligned boxes grown by r (conservative), the
 first `candidates` survivors in (receiver, sender) order, the exact test on those, the first
-`capacity` pairs in the same order. Two broad phases agree exactly: `dense` (masked all-pairs,
-fine up to a few thousand elements) and `grid` (spatial hash of box centres on cells of size
-max-box-extent + r, 27 neighbour cells, `cell_slots` entries per cell). Anything that does not fit
+`capacity` pairs in the same order. Who may receive and who may send is static, so the scene
+carries host-built tables of both (`maven_jax.scene.search_tables`). Two broad phases agree
+exactly: `dense` (every receiver against every sender of the tables: [R, S] boxes) and `grid`
+(spatial hash of box centres on cells of size max-box-extent + r, 27 neighbour cells,
+`cell_slots` entries per cell). Anything that does not fit
 (candidates, pairs, grid cell entries) is counted in `overflow`, never silently dropped.
 """
 
@@ -27,9 +29,6 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from maven_jax.data import NodeType
-from maven_jax.geometry import cross
 
 METHODS = ("dense", "grid")
 _TINY = 1e-30
@@ -46,6 +45,7 @@ class ContactPairs(NamedTuple):
     mask: jnp.ndarray  # [K] bool
     count: jnp.ndarray  # [] int32 pairs found (may exceed K)
     overflow: jnp.ndarray  # [] int32 pairs or candidates that did not fit (0 = exact result)
+    candidates: jnp.ndarray  # [] int32 broad-phase survivors (K x candidate_factor slots)
 
 
 class SearchConfig(NamedTuple):
@@ -59,32 +59,39 @@ class SearchConfig(NamedTuple):
 DEFAULT_SEARCH = SearchConfig()
 
 # ---------------------------------------------------------------- exact polygon distance
+# Points are component-first ([3, ...]): every helper is then plain elementwise arithmetic over
+# wide arrays, which XLA fuses and vectorises (a trailing size-3 axis does not vectorise on CPU).
 
 
 def _dot(a, b):
-    return jnp.sum(a * b, axis=-1)
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b):
+    return jnp.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                      a[0] * b[1] - a[1] * b[0]])
 
 
 def _point_segment_sq(p, a, b):
     ab = b - a
     t = jnp.clip(_dot(p - a, ab) / jnp.maximum(_dot(ab, ab), _TINY), 0.0, 1.0)
-    d = p - a - t[..., None] * ab
+    d = p - a - t * ab
     return _dot(d, d)
 
 
 def _inside(p, a, b, c, n):
     """p (on the plane of abc) lies in the closed triangle abc with normal n."""
-    return ((_dot(cross(b - a, p - a), n) >= 0) & (_dot(cross(c - b, p - b), n) >= 0)
-            & (_dot(cross(a - c, p - c), n) >= 0))
+    return ((_dot(_cross(b - a, p - a), n) >= 0) & (_dot(_cross(c - b, p - b), n) >= 0)
+            & (_dot(_cross(a - c, p - c), n) >= 0))
 
 
 def _point_triangle_sq(p, a, b, c):
     """Squared distance from points p to triangles abc (degenerate triangles: their edges)."""
-    n = cross(b - a, c - a)
+    n = _cross(b - a, c - a)
     nn = _dot(n, n)
     h = _dot(p - a, n)
     plane = h * h / jnp.maximum(nn, _TINY)
-    foot = p - (h / jnp.maximum(nn, _TINY))[..., None] * n
+    foot = p - (h / jnp.maximum(nn, _TINY)) * n
     inside = (nn > _TINY) & _inside(foot, a, b, c, n)
     edges = jnp.minimum(jnp.minimum(_point_segment_sq(p, a, b), _point_segment_sq(p, b, c)),
                         _point_segment_sq(p, c, a))
@@ -105,17 +112,17 @@ def _segment_segment_sq(p1, q1, p2, q2):
     s = (b * f - c * e) / jnp.where(ok, den, 1.0)
     t = (a * f - b * c) / jnp.where(ok, den, 1.0)
     ok = ok & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
-    w = r + s[..., None] * d1 - t[..., None] * d2
+    w = r + s * d1 - t * d2
     return jnp.where(ok, jnp.minimum(_dot(w, w), ends), ends)
 
 
 def _pierces(p, q, a, b, c):
     """Segment pq crosses the interior of triangle abc (strict sign change across its plane)."""
-    n = cross(b - a, c - a)
+    n = _cross(b - a, c - a)
     dp, dq = _dot(p - a, n), _dot(q - a, n)
     cut = dp * dq < 0
     t = dp / jnp.where(cut, dp - dq, 1.0)
-    x = p + t[..., None] * (q - p)
+    x = p + t * (q - p)
     return cut & (_dot(n, n) > _TINY) & _inside(x, a, b, c, n)
 
 
@@ -126,18 +133,18 @@ _EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0]])
 def facet_distance(xa: jnp.ndarray, xb: jnp.ndarray) -> jnp.ndarray:
     """Closest-point distance between facets xa, xb [...,4,3] (width-4 rows, see module doc)."""
     chex.assert_equal_shape((xa, xb))
+    xa, xb = jnp.moveaxis(xa, -1, 0), jnp.moveaxis(xb, -1, 0)  # [3,...,4]
+    lead = xa.shape[:-1]
     # each facet's 4 vertices and 4 edges against the other's 2 triangles, both directions at once
-    pts = jnp.concatenate([xa, xb], axis=-2)[..., :, None, :]  # [...,8,1,3]
-    shape = (*xa.shape[:-2], 4, 2, 3, 3)
-    tri = jnp.concatenate([jnp.broadcast_to(xb[..., None, _TRIS, :], shape),
-                           jnp.broadcast_to(xa[..., None, _TRIS, :], shape)], axis=-4)
-    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]  # [...,8,2,3]
+    pts = jnp.concatenate([xa, xb], axis=-1)[..., None]  # [3,...,8,1]
+    tri = jnp.concatenate([jnp.broadcast_to(xb[..., None, _TRIS], (*lead, 4, 2, 3)),
+                           jnp.broadcast_to(xa[..., None, _TRIS], (*lead, 4, 2, 3))], axis=-3)
+    a, b, c = tri[..., 0], tri[..., 1], tri[..., 2]  # [3,...,8,2]
     d_pt = jnp.min(_point_triangle_sq(pts, a, b, c), axis=(-2, -1))
-    edges = jnp.concatenate([xa[..., _EDGES, :], xb[..., _EDGES, :]], axis=-3)[..., :, None, :, :]
-    cut = jnp.any(_pierces(edges[..., 0, :], edges[..., 1, :], a, b, c), axis=(-2, -1))
-    ea = xa[..., _EDGES, :][..., :, None, :, :]
-    eb = xb[..., _EDGES, :][..., None, :, :, :]
-    d_ee = jnp.min(_segment_segment_sq(ea[..., 0, :], ea[..., 1, :], eb[..., 0, :], eb[..., 1, :]),
+    edges = jnp.concatenate([xa[..., _EDGES], xb[..., _EDGES]], axis=-2)[..., None, :]
+    cut = jnp.any(_pierces(edges[..., 0], edges[..., 1], a, b, c), axis=(-2, -1))
+    ea, eb = xa[..., _EDGES][..., :, None, :], xb[..., _EDGES][..., None, :, :]  # [3,...,4,4,2]
+    d_ee = jnp.min(_segment_segment_sq(ea[..., 0], ea[..., 1], eb[..., 0], eb[..., 1]),
                    axis=(-2, -1))
     d2 = jnp.minimum(d_pt, d_ee)
     return jnp.where(cut, 0.0, jnp.sqrt(jnp.maximum(d2, 0.0)))
@@ -160,7 +167,6 @@ def _pair_ok(lo, hi, body, recv_ok, send_ok, r, s, radius):
 
 
 _BLOCK = 64
-_COMPACT_ABOVE = 1024  # elements; smaller scenes keep the plain all-pairs table (exact count)
 
 
 def _first(valid_flat, size):
@@ -185,23 +191,27 @@ def _first(valid_flat, size):
     return jnp.where(mask, idx, 0), mask, count
 
 
-def _dense_candidates(lo, hi, body, recv_ok, send_ok, radius, size, slots) -> _Candidates:
-    """Masked all-pairs by broadcasting. Above `_COMPACT_ABOVE` elements the eligible receivers
-    and senders are first compacted (in index order) to `slots` entries each, so the pair table
-    is [slots, slots] instead of [n, n] (DP/CG-size scenes: 10^5-10^8 entries less); eligible
-    elements beyond `slots` are counted in the overflow."""
-    n = lo.shape[0]
-    slots = n if n <= _COMPACT_ABOVE else min(n, slots)
-    ri, rm, r_count = _first(recv_ok, slots)
-    si, sm, s_count = _first(send_ok, slots)
+class Tables(NamedTuple):
+    """The scene's host-built receiver and sender ids with their masks (`scene.search_tables`)."""
+
+    receivers: jnp.ndarray  # [R] int32
+    receiver_mask: jnp.ndarray  # [R] bool
+    senders: jnp.ndarray  # [S] int32
+    sender_mask: jnp.ndarray  # [S] bool
+
+
+def _dense_candidates(lo, hi, body, tables: Tables, radius, size) -> _Candidates:
+    """Box test of every (receiver, sender) of the tables by broadcasting: [R, S] entries
+    (MBD 512 x 160, not F x F), in (receiver, sender) order."""
+    ri, rm, si, sm = tables
     lr, hr, ls, hs = lo[ri], hi[ri], lo[si], hi[si]
     box = jnp.all((lr[:, None, :] <= hs[None, :, :] + radius)
                   & (ls[None, :, :] <= hr[:, None, :] + radius), axis=-1)
     valid = box & rm[:, None] & sm[None, :] & (body[ri][:, None] != body[si][None, :])
     idx, mask, count = _first(valid.reshape(-1), size)
-    dropped = jnp.maximum(r_count - slots, 0) + jnp.maximum(s_count - slots, 0)
-    return _Candidates(jnp.where(mask, ri[idx // slots], 0), jnp.where(mask, si[idx % slots], 0),
-                       mask, count, jnp.maximum(count - size, 0) + dropped)
+    n = si.shape[0]
+    return _Candidates(jnp.where(mask, ri[idx // n], 0), jnp.where(mask, si[idx % n], 0),
+                       mask, count, jnp.maximum(count - size, 0))
 
 
 def _hash(cell):
@@ -240,14 +250,17 @@ def _grid_candidates(lo, hi, body, recv_ok, send_ok, radius, size, slots) -> _Ca
                        jnp.maximum(count - size, 0) + grid_over)
 
 
-def _search(lo, hi, body, recv_ok, send_ok, radius, capacity, config: SearchConfig, exact):
+def _search(lo, hi, body, tables: Tables, radius, capacity, config: SearchConfig, exact):
     """Broad phase -> candidates -> `exact(r, s)` distance test -> first `capacity` pairs."""
     if config.method not in METHODS:
         raise ValueError(f"unknown contact method {config.method!r}; known: {', '.join(METHODS)}")
     size = capacity * config.candidate_factor
     if config.method == "dense":
-        cand = _dense_candidates(lo, hi, body, recv_ok, send_ok, radius, size, capacity)
+        cand = _dense_candidates(lo, hi, body, tables, radius, size)
     else:
+        n = lo.shape[0]
+        recv_ok = jnp.zeros(n, bool).at[tables.receivers].max(tables.receiver_mask)
+        send_ok = jnp.zeros(n, bool).at[tables.senders].max(tables.sender_mask)
         cand = _grid_candidates(lo, hi, body, recv_ok, send_ok, radius, size, config.cell_slots)
     hit = cand.mask & (exact(cand.receivers, cand.senders) <= radius)
     idx, mask, count = _first(hit, capacity)
@@ -257,6 +270,7 @@ def _search(lo, hi, body, recv_ok, send_ok, radius, capacity, config: SearchConf
         mask=mask,
         count=count,
         overflow=(jnp.maximum(count - capacity, 0) + cand.overflow).astype(jnp.int32),
+        candidates=cand.count.astype(jnp.int32),
     )
 
 
@@ -267,10 +281,11 @@ def find_facet_contacts(scene, pos: jnp.ndarray, radius, capacity: int,
     closest-point distance is <= radius, at vertex positions pos [V,3]."""
     chex.assert_shape(pos, (scene.node_type.shape[0], 3))
     x = pos[scene.facets]  # [F,4,3]; padded slots repeat a real vertex
-    eligible = scene.facet_mask & scene.facet_contact
+    tables = Tables(scene.contact_receivers, scene.contact_receiver_mask, scene.contact_senders,
+                    scene.contact_sender_mask)
     exact = lambda r, s: facet_distance(x[r], x[s])
-    return _search(jnp.min(x, axis=1), jnp.max(x, axis=1), scene.facet_body,
-                   eligible & ~scene.facet_kinematic, eligible, radius, capacity, config, exact)
+    return _search(jnp.min(x, axis=1), jnp.max(x, axis=1), scene.facet_body, tables, radius,
+                   capacity, config, exact)
 
 
 @functools.partial(jax.jit, static_argnames=("capacity", "config"))
@@ -279,7 +294,7 @@ def find_world_edges(scene, pos: jnp.ndarray, radius, capacity: int,
     """Vertex pairs (receiver: contact vertex of a deformable body, sender: contact vertex of
     another body) at Euclidean distance <= radius: the world edges of the node baselines."""
     chex.assert_shape(pos, (scene.node_type.shape[0], 3))
-    eligible = scene.vertex_mask & scene.vertex_contact
-    recv = eligible & (scene.node_type != int(NodeType.OBSTACLE))
+    tables = Tables(scene.world_receivers, scene.world_receiver_mask, scene.world_senders,
+                    scene.world_sender_mask)
     exact = lambda r, s: jnp.sqrt(jnp.sum(jnp.square(pos[r] - pos[s]), axis=-1))
-    return _search(pos, pos, scene.vertex_body, recv, eligible, radius, capacity, config, exact)
+    return _search(pos, pos, scene.vertex_body, tables, radius, capacity, config, exact)

@@ -20,11 +20,13 @@ import flax.struct
 import jax
 import numpy as np
 
+from maven_jax.data import NodeType
 from maven_jax.mesh import MAX_CELL_FACETS, Topology, build_topology, contact_vertices
 
 
 class Bucket(NamedTuple):
-    """Padded sizes: vertices, cells, facets, mesh edges, facet contact pairs, world edges."""
+    """Padded sizes: vertices, cells, facets, mesh edges, facet contact pairs, world edges, and
+    the contact search tables (receiver / sender facets and vertices; 0 when nothing can touch)."""
 
     vertices: int
     cells: int
@@ -32,6 +34,10 @@ class Bucket(NamedTuple):
     edges: int
     contacts: int
     world_edges: int
+    contact_receivers: int = 0
+    contact_senders: int = 0
+    world_receivers: int = 0
+    world_senders: int = 0
 
 
 def bucket_size(n: int, minimum: int = 8) -> int:
@@ -61,11 +67,40 @@ def contact_capacity(topology: Topology, factor: float = 2.0, self_contact: bool
     return bucket_size(factor * n)
 
 
+def search_tables(eligible: np.ndarray, receiver: np.ndarray,
+                  body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Host-side contact search tables (SPEC §2): receiver ids (eligible elements of deformable
+    bodies) and sender ids (eligible elements of a body that differs from some receiver's body;
+    with one deformable body these are only the other bodies' elements), both in index order, so
+    the broad phase tests [R, S] boxes instead of every element against every element."""
+    recv = np.flatnonzero(eligible & receiver)
+    bodies = np.unique(body[recv])
+    if len(bodies) == 1:
+        send = eligible & (body != bodies[0])
+    else:  # several deformable bodies: every eligible element faces another body; none: no one
+        send = eligible if len(bodies) > 1 else np.zeros_like(eligible)
+    return recv.astype(np.int32), np.flatnonzero(send).astype(np.int32)
+
+
+def _tables(topology: Topology, node_type: np.ndarray) -> dict[str, np.ndarray]:
+    """Facet and vertex search tables of a topology (unpadded)."""
+    fr, fs = search_tables(topology.facet_contact, ~topology.facet_kinematic, topology.facet_body)
+    vr, vs = search_tables(contact_vertices(topology, len(node_type)),
+                           node_type != int(NodeType.OBSTACLE), topology.vertex_body)
+    return {"contact_receivers": fr, "contact_senders": fs, "world_receivers": vr,
+            "world_senders": vs}
+
+
 def bucket_for(
-    topology: Topology, num_vertices: int, contact_factor: float = 2.0, self_contact: bool = False
+    topology: Topology, num_vertices: int, contact_factor: float = 2.0, self_contact: bool = False,
+    node_type: np.ndarray | None = None,
 ) -> Bucket:
-    """The bucket of one scene: each count rounded up by `bucket_size`."""
+    """The bucket of one scene: each count rounded up by `bucket_size`. The vertex search tables
+    need `node_type` (OBSTACLE vertices only send); without it every contact vertex may receive."""
     cap = contact_capacity(topology, contact_factor, self_contact)
+    types = np.full(num_vertices, int(NodeType.NORMAL)) if node_type is None else node_type
+    tables = {k: bucket_size(len(v)) if cap else 0
+              for k, v in _tables(topology, np.asarray(types)).items()}
     return Bucket(
         vertices=bucket_size(num_vertices),
         cells=bucket_size(topology.num_cells),
@@ -73,6 +108,7 @@ def bucket_for(
         edges=bucket_size(len(topology.edges)),
         contacts=cap,
         world_edges=cap,
+        **tables,
     )
 
 
@@ -106,6 +142,14 @@ class Scene:
     facet_body: np.ndarray  # [F] int32
     edges: np.ndarray  # [E,2] int32 undirected mesh edges
     edge_mask: np.ndarray  # [E] bool
+    contact_receivers: np.ndarray  # [R] int32 facet ids (`search_tables`)
+    contact_receiver_mask: np.ndarray  # [R] bool
+    contact_senders: np.ndarray  # [S] int32 facet ids
+    contact_sender_mask: np.ndarray  # [S] bool
+    world_receivers: np.ndarray  # [Rw] int32 vertex ids
+    world_receiver_mask: np.ndarray  # [Rw] bool
+    world_senders: np.ndarray  # [Sw] int32 vertex ids
+    world_sender_mask: np.ndarray  # [Sw] bool
     contact_capacity: int = flax.struct.field(pytree_node=False, default=0)
     world_capacity: int = flax.struct.field(pytree_node=False, default=0)
 
@@ -123,6 +167,10 @@ class Scene:
             self.edges.shape[-2],
             self.contact_capacity,
             self.world_capacity,
+            self.contact_receivers.shape[-1],
+            self.contact_senders.shape[-1],
+            self.world_receivers.shape[-1],
+            self.world_senders.shape[-1],
         )
 
 
@@ -158,10 +206,17 @@ def make_scene(
     node_type = np.asarray(node_type, np.int32)
     chex.assert_shape(node_type, (num_v,))
     topo = topology or build_topology(cells_tet, cells_hex, obstacle_facets, num_v)
-    own = bucket_for(topo, num_v, contact_factor, self_contact)
+    own = bucket_for(topo, num_v, contact_factor, self_contact, node_type)
     bucket = bucket or own
     if own.contacts and not bucket.contacts:
         raise ValueError("bucket has no contact capacity but the scene can touch")
+    tables = {}
+    ids = _tables(topo, node_type) if bucket.contacts else {}
+    for name in ("contact_receiver", "contact_sender", "world_receiver", "world_sender"):
+        found = ids.get(name + "s", np.zeros(0, np.int32))
+        size = getattr(bucket, name + "s") if bucket.contacts else 0
+        tables[name + "s"] = _pad(found, size, 0, name + "s")
+        tables[name + "_mask"] = _pad(np.ones(len(found), bool), size, False, name + "s")
     cells, cell_vmask = (
         _fill_slots(topo.cells)
         if topo.num_cells
@@ -197,6 +252,7 @@ def make_scene(
         facet_body=_pad(topo.facet_body.astype(np.int32), F, 0, "facets"),
         edges=_pad(topo.edges.astype(np.int32), E, 0, "edges"),
         edge_mask=_pad(np.ones(len(topo.edges), bool), E, False, "edges"),
+        **tables,
         contact_capacity=bucket.contacts,
         world_capacity=bucket.world_edges,
     )
@@ -223,7 +279,8 @@ def trajectory_bucket(traj: dict, **kwargs) -> Bucket:
         traj.get("obstacle_facets"),
         traj["mesh_pos"].shape[0],
     )
-    return bucket_for(topo, traj["mesh_pos"].shape[0], **kwargs)
+    return bucket_for(topo, traj["mesh_pos"].shape[0], node_type=np.asarray(traj["node_type"]),
+                      **kwargs)
 
 
 def pad_vertices(a: np.ndarray, num_vertices: int, axis: int = 0) -> np.ndarray:

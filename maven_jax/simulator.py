@@ -228,12 +228,17 @@ class Simulator:
                                       feat.facet_scripted(geom, n["scripted"]), geom,
                                       n.get("contact"), pairs)
 
+    def network_inputs(self, variables, scene: Scene, prev_pos, pos, next_pos, fields):
+        """(the `model.apply` arguments of one step, its contact pairs): features, contact search
+        and normalisation, i.e. everything of a step before the network."""
+        raw, extra = self._raw(scene, prev_pos, pos, next_pos, fields)
+        return self._model_inputs(_frozen(variables), scene, raw, extra), extra[-1]
+
     def _forward(self, variables, scene: Scene, prev_pos, pos, next_pos, fields):
         """Normalised prediction [V, 3+nf] of one step and its contact pairs."""
-        raw, extra = self._raw(scene, prev_pos, pos, next_pos, fields)
-        args = self._model_inputs(_frozen(variables), scene, raw, extra)
+        args, pairs = self.network_inputs(variables, scene, prev_pos, pos, next_pos, fields)
         dx, df = self.model.apply({"params": variables["params"]}, *args)
-        return jnp.concatenate([dx, df], -1), extra[-1]
+        return jnp.concatenate([dx, df], -1), pairs
 
     # ------------------------------------------------------------ public API
 

@@ -137,3 +137,20 @@ def test_pareto_front_table_and_plot_from_run_metrics(tmp_path):
     again = tmp_path / "again"
     pareto.main(["--from", str(paths["json"]), "--out", str(again)])
     assert (again / "pareto.md").read_text() == table
+
+
+def test_targets_state_the_step_budget_and_the_flop_floor():
+    rec = {"variant": "maven", "scene": "mbd", "matmul_fraction": 0.4, "speedup_vs_fem": 0.8,
+           "fem_s_per_step": 0.08, "gflops_per_step": 6.0, "matmul_gflops": 150.0}
+    t = bench.targets([rec])
+    assert t["maven_mbd_budget_ms"] == pytest.approx(8.0)  # 10x faster than 80 ms
+    assert t["maven_mbd_flop_floor_ms"] == pytest.approx(40.0)  # 6 GFLOP at 150 GFLOP/s
+    lines = bench.target_lines(t)
+    assert "- Speed-up over the ground-truth solver per step: 0.8x (target >= 10x: not met)." \
+        in lines
+    assert any("<= 8.00 ms/step" in ln and "at least 40.00 ms" in ln
+               and "no implementation reaches 10x" in ln for ln in lines)
+    small = bench.targets([{**rec, "gflops_per_step": 0.6}])
+    assert small["maven_mbd_flop_floor_ms"] == pytest.approx(4.0)
+    assert "possible in principle" in bench.target_lines(small)[-1]
+    assert bench.targets([{**rec, "variant": "mgn"}]) == {}

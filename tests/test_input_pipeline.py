@@ -10,6 +10,7 @@ import pytest
 from experiments import input_pipeline as ip
 from experiments.configs import get_config
 from maven_jax import data
+from maven_jax import scene as scene_lib
 from maven_jax.meshgen import hex_box
 
 
@@ -132,3 +133,44 @@ def test_prefetcher_close_stops_the_thread_early():
     assert [s for s, _ in itertools.islice(iter(it), 3)] == [0, 1, 2]
     it.close()
     assert not it._thread.is_alive() and threading.active_count() == before
+
+
+def _reference_max_pairs(episodes, spec, node_based):
+    """(most pairs, most candidates) over every frame by a plain per-frame loop at a capacity far
+    above any count (a second path: no lax.map, no chunking)."""
+    import jax
+
+    from maven_jax.contact import find_facet_contacts, find_world_edges
+
+    top, cands = 0, 0
+    for ep in episodes:
+        if not ep.scene.has_contact:
+            continue
+        for pos in ep.world_pos:
+            if node_based:
+                c = find_world_edges(ep.scene, pos, spec.r_world, 4096)
+            else:
+                c = find_facet_contacts(ep.scene, pos, spec.r_facet, 4096)
+            assert int(c.overflow) == 0
+            top, cands = max(top, int(jax.device_get(c.count))), max(cands, int(c.candidates))
+    return top, cands
+
+
+@pytest.mark.parametrize("node_based", [False, True])
+def test_capacity_fitted_to_the_data(two_bucket_dataset, node_based):
+    spec, episodes = _episodes(two_bucket_dataset)
+    top, cands = _reference_max_pairs(episodes, spec, node_based)
+    assert cands >= top > 0
+    assert ip.max_contacts(episodes, spec, node_based, progress=False) == (top, cands, 0)
+    cap = ip.fit_capacity(episodes, spec, node_based, progress=False)
+    need = max(top, cands / ip.DEFAULT_SEARCH.candidate_factor)
+    assert cap == scene_lib.bucket_size(int(np.ceil(ip.CAPACITY_MARGIN * need)))
+    if not node_based:  # 2 x the deformable contact facets is far more than the data needs
+        assert cap < min(ep.scene.contact_capacity for ep in episodes if ep.scene.has_contact)
+    fitted = ip.with_capacity(episodes, cap)
+    assert all(ep.scene.contact_capacity == cap for ep in fitted if ep.scene.has_contact)
+    assert ip.max_contacts(fitted, spec, node_based, progress=False) == (top, cands, 0)
+    # a capacity below the data's count overflows, and fitting then keeps the scenes' own
+    tight = ip.with_capacity(episodes, max(top // 2, 1))
+    assert ip.max_contacts(tight, spec, node_based, progress=False)[2] > 0
+    assert ip.fit_capacity(tight, spec, node_based, progress=False) == max(top // 2, 1)

@@ -86,3 +86,42 @@ def test_trajectory_helpers():
     world = np.ones((5, len(pts), 3))
     padded = scene.pad_vertices(world, sc.bucket.vertices, axis=1)
     assert padded.shape == (5, sc.bucket.vertices, 3) and padded[:, len(pts) :].sum() == 0
+
+
+def _ids(ids, mask):
+    return set(np.asarray(ids)[np.asarray(mask)].tolist())
+
+
+def test_search_tables_follow_the_contact_rules():
+    pts, nt, hexes, obstacle = _bar_with_plate()
+    sc = scene.make_scene(pts, nt, None, hexes, obstacle)
+    n = int(sc.facet_mask.sum())
+    eligible = np.flatnonzero(sc.facet_contact[:n])
+    kinematic = set(np.flatnonzero(sc.facet_kinematic[:n]).tolist())
+    # one deformable body: its boundary facets receive, only the plate's two triangles send
+    assert _ids(sc.contact_receivers, sc.contact_receiver_mask) == set(eligible) - kinematic
+    assert _ids(sc.contact_senders, sc.contact_sender_mask) == kinematic == {n - 2, n - 1}
+    # vertices: the bar's boundary vertices receive, the plate's OBSTACLE vertices only send
+    bar = set(range(len(pts) - 4))
+    assert _ids(sc.world_receivers, sc.world_receiver_mask) == bar
+    assert _ids(sc.world_senders, sc.world_sender_mask) == set(range(len(pts) - 4, len(pts)))
+    # padded table entries point at 0 with mask False, and the sizes are buckets
+    b = sc.bucket
+    assert b.contact_receivers == scene.bucket_size(len(eligible) - 2)
+    assert not sc.contact_sender_mask[2:].any() and np.all(sc.contact_senders[2:] == 0)
+    # two deformable bodies: every eligible facet both receives and sends
+    box, hx = meshgen.hex_box((1, 1, 1))
+    two = np.concatenate([box, box + [1.5, 0, 0]])
+    sc2 = scene.make_scene(two, np.zeros(len(two)), None, np.concatenate([hx, hx + len(box)]))
+    both = set(np.flatnonzero(sc2.facet_contact & sc2.facet_mask).tolist())
+    assert len(both) == 12
+    assert _ids(sc2.contact_receivers, sc2.contact_receiver_mask) == both
+    assert _ids(sc2.contact_senders, sc2.contact_sender_mask) == both
+
+
+def test_untouchable_scene_has_empty_tables():
+    pts, hexes = meshgen.hex_box((2, 2, 2))
+    sc = scene.make_scene(pts, np.zeros(len(pts)), None, hexes, None)
+    b = sc.bucket
+    assert (b.contact_receivers, b.contact_senders, b.world_receivers, b.world_senders) == (0,) * 4
+    assert sc.contact_receivers.shape == (0,) and sc.world_sender_mask.shape == (0,)

@@ -117,8 +117,9 @@ def test_padding_invariance(name):
     traj = tiny_trajectory()
     scene, sample = make_case(traj)
     b = scene.bucket
-    big = Bucket(b.vertices * 2, b.cells * 2, b.facets + 16, b.edges * 2, b.contacts * 2,
-                 b.world_edges * 2)
+    big = b._replace(vertices=b.vertices * 2, cells=b.cells * 2, facets=b.facets + 16,
+                     edges=b.edges * 2, contacts=b.contacts * 2, world_edges=b.world_edges * 2,
+                     contact_receivers=b.contact_receivers * 2, world_senders=b.world_senders * 2)
     scene2, sample2 = make_case(traj, bucket=big)
     step = jitted(sim, "step")
     s1, i1 = step(variables, scene, _state(sample), sample.world_pos[2])

@@ -39,15 +39,18 @@ MODELS = {
 }
 
 # Per preset: model size as (latent divisor, layers), training and dataset-generation budget.
+# Learning rate: Adam, exponential decay lr[0] -> lr[1] over the run (paper: 1e-4 -> 1e-5 over
+# 1M steps). The 1200-step `small` run starts 10x higher: at 1e-4 it is still far from converged
+# when it stops (docs/results.md).
 PRESETS = {
-    "paper": dict(latent_div=1, layers=15, steps=1_000_000, norm_warmup=1000,
+    "paper": dict(latent_div=1, layers=15, steps=1_000_000, lr=(1e-4, 1e-5), norm_warmup=1000,
                   checkpoint_every=10_000, log_every=100, valid_batches=16,
                   gen=dict(preset="paper", train=800, valid=100, test=100)),
-    "small": dict(latent_div=2, layers=4, steps=400, norm_warmup=20, checkpoint_every=50,
-                  log_every=5, valid_batches=4,
+    "small": dict(latent_div=2, layers=4, steps=1200, lr=(1e-3, 1e-4), norm_warmup=20,
+                  checkpoint_every=100, log_every=10, valid_batches=4,
                   gen=dict(preset="small", train=16, valid=2, test=2)),
-    "tiny": dict(latent_div=6, layers=2, steps=30, norm_warmup=2, checkpoint_every=10,
-                 log_every=1, valid_batches=1,
+    "tiny": dict(latent_div=6, layers=2, steps=30, lr=(1e-4, 1e-5), norm_warmup=2,
+                 checkpoint_every=10, log_every=1, valid_batches=1,
                  gen=dict(preset="tiny", train=2, valid=1, test=1)),
 }
 
@@ -83,12 +86,12 @@ def get_config(dataset: str = "mbd", model: str = "maven",
             "scan_layers": True,
             "contact": DEFAULT_SEARCH._asdict(),
         },
-        "data": dict(spec, contact_factor=2.0),
+        "data": dict(spec, contact_factor=2.0, contact_capacity=0),
         "train": {
             "steps": p["steps"],
             "batch_size": 8,
-            "lr_init": 1e-4,
-            "lr_final": 1e-5,
+            "lr_init": p["lr"][0],
+            "lr_final": p["lr"][1],
             "seed": 0,
             "norm_warmup": p["norm_warmup"],
             "checkpoint_every": p["checkpoint_every"],
