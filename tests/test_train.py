@@ -190,3 +190,22 @@ def test_resume_refuses_another_config_or_a_missing_flag(reference, tmp_path):
     assert "model.latent: checkpoint 16, now 8" in proc.stderr
     proc = _run(["--run", str(run), "--data", str(reference["data"])], reference["cache"])
     assert proc.returncode != 0 and "pass --resume" in proc.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dataset", ["dp", "cg"])
+def test_dp_and_cg_train_end_to_end_like_mbd(tmp_path, dataset):
+    """`make train DATASET=dp|cg` works the same way: generate, fit the contact capacity, train,
+    checkpoint, evaluate (tiny preset, 4 steps)."""
+    args = ["--dataset", dataset, "--steps", "4", "--run", str(tmp_path / "run"), "--data",
+            str(tmp_path / "data")]
+    proc = subprocess.run([*CLI[:3], "--model", "maven", "--preset", "tiny", "--quiet", *args],
+                          cwd=ROOT, env=_env(tmp_path / "xla"), capture_output=True, text=True,
+                          timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["dataset"] == dataset and m["nonfinite_rollouts"] == 0
+    assert all(math.isfinite(v) for v in m["rmse_all"].values())
+    assert ("stress" in m["rmse_all"]) == (dataset == "dp")  # cg has no field head
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["data"]["contact_capacity"] > 0  # fitted from the generated training data
