@@ -397,11 +397,12 @@ def split_ms(sim: Simulator, variables: dict, ep: ip.Episode, repeats: int) -> d
     return out
 
 
-def train_rate(sim: Simulator, variables: dict, ep: ip.Episode,
-               steps: int) -> tuple[float, float]:
+def train_rate(sim: Simulator, variables: dict, ep: ip.Episode, steps: int,
+               batch: int = BATCH) -> tuple[float, float]:
     """(steps/s, seconds of the first step = compile + one run) of the pipeline's jitted
-    training step at batch 8 (state donated), from `variables` (no second init compile)."""
-    windows = np.array([[0, 1 + t % (ep.num_frames - 2)] for t in range(BATCH)])
+    training step at `batch` windows of `ep` (state donated), from `variables` (no second init
+    compile)."""
+    windows = np.array([[0, 1 + t % (ep.num_frames - 2)] for t in range(batch)])
     batch = jax.device_put(ip.make_batch([ep], windows))
     tx = optax.adam(1e-4)
     v = jax.tree_util.tree_map(jnp.copy, variables)  # the step donates its state
