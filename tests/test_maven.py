@@ -15,9 +15,10 @@ from test_simulator import (
     _state,
     jitted,
     make_case,
+    relabelled_steps,
+    scanned_and_unrolled_steps,
     tiny_trajectory,
     trained_variables,
-    unstack_layers,
 )
 
 from maven_jax.maven import ElementWeights
@@ -62,32 +63,14 @@ def test_element_weights_are_a_partition_of_unity(mode):
 @pytest.mark.parametrize("mode", ["paper", "equivariant"])
 def test_vertex_relabelling_permutes_the_prediction(mode):
     sim = Simulator(model_config("maven", **SMALL, aggregator=mode), SPEC)
-    variables = trained_variables(sim)
-    traj = tiny_trajectory()
-    n = len(traj["mesh_pos"])
-    perm = np.random.default_rng(5).permutation(n)
-    out = []
-    for tr in (traj, tiny_trajectory(perm=perm)):
-        scene, sample = make_case(tr)
-        state, info = jitted(sim, "step")(variables, scene, _state(sample), sample.world_pos[2])
-        out.append((np.asarray(state.pos)[:n], np.asarray(state.fields)[:n],
-                    int(info.num_contacts)))
-    (p0, f0, c0), (p1, f1, c1) = out
+    perm, ((p0, f0, c0), (p1, f1, c1)) = relabelled_steps(sim, seed=5)
     assert c0 == c1 > 0
     np.testing.assert_allclose(p1[perm], p0, atol=2e-5)
     np.testing.assert_allclose(f1[perm], f0, atol=2e-4)
 
 
 def test_scan_equals_unrolled_layers():
-    scanned = Simulator(model_config("maven", **SMALL), SPEC)
-    unrolled = Simulator(model_config("maven", **SMALL, scan_layers=False), SPEC)
-    variables = trained_variables(scanned)
-    params = unstack_layers(variables["params"], SMALL["layers"])
-    scene, sample = make_case(tiny_trajectory())
-    state = _state(sample)
-    a, _ = jitted(scanned, "step")(variables, scene, state, sample.world_pos[2])
-    b, _ = jax.jit(unrolled.step)({"params": params, "norm": variables["norm"]}, scene, state,
-                                  sample.world_pos[2])
+    *_, (a, _), b = scanned_and_unrolled_steps("maven")
     np.testing.assert_allclose(a.pos, b.pos, atol=1e-5)
     np.testing.assert_allclose(a.fields, b.fields, atol=1e-4)
 

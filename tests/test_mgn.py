@@ -8,12 +8,10 @@ import numpy as np
 from test_simulator import (
     SMALL,
     SPEC,
-    _state,
-    jitted,
     make_case,
+    relabelled_steps,
+    scanned_and_unrolled_steps,
     tiny_trajectory,
-    trained_variables,
-    unstack_layers,
 )
 
 from maven_jax import features as feat
@@ -22,34 +20,17 @@ from maven_jax.simulator import Simulator, model_config
 
 def test_vertex_relabelling_permutes_the_prediction():
     sim = Simulator(model_config("mgn", **SMALL), SPEC)
-    variables = trained_variables(sim)
-    traj = tiny_trajectory()
-    n = len(traj["mesh_pos"])
-    perm = np.random.default_rng(7).permutation(n)
-    out = []
-    for tr in (traj, tiny_trajectory(perm=perm)):
-        scene, sample = make_case(tr)
-        state, info = jitted(sim, "step")(variables, scene, _state(sample), sample.world_pos[2])
-        out.append((np.asarray(state.pos)[:n], int(info.num_contacts)))
-    (p0, c0), (p1, c1) = out
+    perm, ((p0, _, c0), (p1, _, c1)) = relabelled_steps(sim, seed=7)
     assert c0 == c1 > 0
     np.testing.assert_allclose(p1[perm], p0, atol=2e-5)
 
 
 def test_scan_equals_unrolled_layers_and_world_edges_matter():
-    scanned = Simulator(model_config("mgn", **SMALL), SPEC)
-    unrolled = Simulator(model_config("mgn", **SMALL, scan_layers=False), SPEC)
-    variables = trained_variables(scanned)
-    params = unstack_layers(variables["params"], SMALL["layers"])
-    scene, sample = make_case(tiny_trajectory())
-    state = _state(sample)
-    a, ia = jitted(scanned, "step")(variables, scene, state, sample.world_pos[2])
-    b, _ = jax.jit(unrolled.step)({"params": params, "norm": variables["norm"]}, scene, state,
-                                  sample.world_pos[2])
+    scanned, variables, scene, state, nxt, (a, ia), b = scanned_and_unrolled_steps("mgn")
     np.testing.assert_allclose(a.pos, b.pos, atol=1e-5)
     # without world edges (radius 0) the prediction near the plate changes
     blind = Simulator(scanned.config, SPEC.__class__(**{**SPEC.__dict__, "r_world": 0.0}))
-    c, ic = jax.jit(blind.step)(variables, scene, state, sample.world_pos[2])
+    c, ic = jax.jit(blind.step)(variables, scene, state, nxt)
     assert int(ia.num_contacts) > 0 and int(ic.num_contacts) == 0
     assert not np.allclose(np.asarray(a.pos), np.asarray(c.pos), atol=1e-6)
 

@@ -92,6 +92,36 @@ def unstack_layers(params, layers: int):
     return out
 
 
+def relabelled_steps(sim: Simulator, seed: int):
+    """One step on `tiny_trajectory()` and on the same scene with its vertices relabelled by a
+    random permutation: (perm, [(pos [n,3], fields [n,nf], contacts)] for both)."""
+    variables = trained_variables(sim)
+    traj = tiny_trajectory()
+    n = len(traj["mesh_pos"])
+    perm = np.random.default_rng(seed).permutation(n)
+    out = []
+    for tr in (traj, tiny_trajectory(perm=perm)):
+        scene, sample = make_case(tr)
+        state, info = jitted(sim, "step")(variables, scene, _state(sample), sample.world_pos[2])
+        out.append((np.asarray(state.pos)[:n], np.asarray(state.fields)[:n],
+                    int(info.num_contacts)))
+    return perm, out
+
+
+def scanned_and_unrolled_steps(name: str):
+    """One step of `name` with scanned layers and with the same parameters unrolled:
+    (scanned sim, variables, scene, state, next kinematic, (scanned state, info), unrolled)."""
+    scanned = Simulator(model_config(name, **SMALL), SPEC)
+    unrolled = Simulator(model_config(name, **SMALL, scan_layers=False), SPEC)
+    variables = trained_variables(scanned)
+    params = unstack_layers(variables["params"], SMALL["layers"])
+    scene, sample = make_case(tiny_trajectory())
+    state, nxt = _state(sample), sample.world_pos[2]
+    a = jitted(scanned, "step")(variables, scene, state, nxt)
+    b, _ = jax.jit(unrolled.step)({"params": params, "norm": variables["norm"]}, scene, state, nxt)
+    return scanned, variables, scene, state, nxt, a, b
+
+
 @functools.cache
 def trained_variables(sim: Simulator, seed: int = 0):
     """init + normaliser statistics accumulated over `tiny_trajectory(seed)` with noise."""
