@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from maven_jax.contact import ContactPairs
 from maven_jax.features import StepGeometry
-from maven_jax.nn import FFN, MLP, Decoder, masked_softmax, segment_sum
+from maven_jax.nn import FFN, MLP, Decoder, layer_stack, masked_softmax, segment_sum
 from maven_jax.scene import Scene
 
 AGGREGATORS = ("paper", "equivariant")
@@ -182,13 +182,6 @@ class Maven(nn.Module):
             geom=g, facet_cells=scene.facet_cells, cell_facets=scene.cell_facets, pairs=x.pairs,
         )
         h = mlp("vertex_encoder")(x.vertex)
-        layer_args = dict(latent=self.latent, mlp_layers=self.processor_mlp_layers,
-                          use_cells=self.use_cells)
-        if self.scan_layers:
-            stack = nn.scan(MavenLayer, variable_axes={"params": 0}, split_rngs={"params": True},
-                            in_axes=nn.broadcast, length=self.layers)
-            h, _ = stack(name="processor", **layer_args)(h, ctx)
-        else:
-            for i in range(self.layers):
-                h, _ = MavenLayer(name=f"processor_{i}", **layer_args)(h, ctx)
+        h = layer_stack(MavenLayer, self.layers, self.scan_layers, h, ctx, latent=self.latent,
+                        mlp_layers=self.processor_mlp_layers, use_cells=self.use_cells)
         return Decoder(self.latent, self.num_fields, self.mlp_layers, name="decoder")(h)

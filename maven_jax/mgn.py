@@ -14,7 +14,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from maven_jax.contact import ContactPairs
-from maven_jax.nn import MLP, Decoder, segment_sum
+from maven_jax.nn import MLP, Decoder, layer_stack, segment_sum
 
 
 class MgnInputs(NamedTuple):
@@ -64,12 +64,6 @@ class MeshGraphNet(nn.Module):
         mlp = lambda name: MLP(self.latent, self.latent, self.mlp_layers, name=name)
         carry = (mlp("vertex_encoder")(x.vertex), mlp("mesh_edge_encoder")(x.mesh_edge),
                  None if x.world_edge is None else mlp("world_edge_encoder")(x.world_edge))
-        args = dict(latent=self.latent, mlp_layers=self.mlp_layers)
-        if self.scan_layers:
-            stack = nn.scan(MgnLayer, variable_axes={"params": 0}, split_rngs={"params": True},
-                            in_axes=nn.broadcast, length=self.layers)
-            carry, _ = stack(name="processor", **args)(carry, x)
-        else:
-            for i in range(self.layers):
-                carry, _ = MgnLayer(name=f"processor_{i}", **args)(carry, x)
+        carry = layer_stack(MgnLayer, self.layers, self.scan_layers, carry, x,
+                            latent=self.latent, mlp_layers=self.mlp_layers)
         return Decoder(self.latent, self.num_fields, self.mlp_layers, name="decoder")(carry[0])

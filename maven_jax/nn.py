@@ -46,6 +46,19 @@ class MLP(nn.Module):
         return nn.LayerNorm(name="norm")(x) if self.layer_norm else x
 
 
+def layer_stack(layer: type[nn.Module], length: int, scan: bool, carry, context, **kwargs):
+    """`length` processor layers carry -> layer(**kwargs)(carry, context)[0], called inside a
+    parent's compact method: one `nn.scan` over stacked parameters named "processor" (compile time
+    flat in depth), or unrolled layers "processor_0".. (the same map, for checks and profiling)."""
+    if scan:
+        stack = nn.scan(layer, variable_axes={"params": 0}, split_rngs={"params": True},
+                        in_axes=nn.broadcast, length=length)
+        return stack(name="processor", **kwargs)(carry, context)[0]
+    for i in range(length):
+        carry, _ = layer(name=f"processor_{i}", **kwargs)(carry, context)
+    return carry
+
+
 class FFN(nn.Module):
     """Transformer feed-forward block: Dense(hidden) -> ReLU -> Dense(features)."""
 
