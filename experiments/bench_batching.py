@@ -42,9 +42,8 @@ def concatenated(traj: dict, copies: int) -> dict:
 
 def step_ms(sim: Simulator, scene: bench.BenchScene, batch: int, steps: int) -> tuple[float, str]:
     """(median ms of the training step, bucket) with the capacity fitted as training fits it."""
-    spec = sim.spec
-    ep = bench.episode(scene, spec)
-    ep = ip.with_capacity([ep], ip.fit_capacity([ep], spec, sim.node_based, progress=False))[0]
+    ep = bench.episode(scene, sim.spec)
+    ep = ip.with_capacity([ep], ip.fit_capacity([ep], sim, progress=False))[0]
     rate, _ = bench.train_rate(sim, bench.init_variables(sim, ep), ep, steps, batch)
     b = ep.scene.bucket
     return 1e3 / rate, f"{b.vertices} vertices, {b.facets} facets, {b.contacts} pair slots"

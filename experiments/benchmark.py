@@ -33,7 +33,6 @@ from experiments import train
 from experiments.configs.base import DATASETS
 from maven_jax import features, meshgen
 from maven_jax import scene as scene_lib
-from maven_jax.contact import find_facet_contacts, find_world_edges
 from maven_jax.data import NodeType
 from maven_jax.mesh import boundary_facets
 from maven_jax.simulator import DataSpec, Simulator, model_config
@@ -336,14 +335,6 @@ def unrolled_variables(variables: dict, layers: int) -> dict:
     return {"params": params, "norm": variables["norm"]}
 
 
-def contact_search(sim: Simulator) -> Callable:
-    """The contact search the model runs in a step: (scene, pos) -> ContactPairs."""
-    spec, cfg = sim.spec, sim.config.contact
-    if sim.node_based:
-        return lambda s, p: find_world_edges(s, p, spec.r_world, s.world_capacity, cfg)
-    return lambda s, p: find_facet_contacts(s, p, spec.r_facet, s.contact_capacity, cfg)
-
-
 def geometry_features(sim: Simulator) -> Callable:
     """The per-step geometry of the model: element geometry (cells, facets, sorted vectors,
     normals) for element models, mesh-edge geometry for node models (+ element features for C)."""
@@ -382,10 +373,9 @@ def split_ms(sim: Simulator, variables: dict, ep: ip.Episode, repeats: int) -> d
     """ms of the step's parts, each jitted alone on the first step's inputs: geometry, contact
     search, and the network (encoders, the message-passing layers, decoder)."""
     pos = jnp.asarray(ep.world_pos[1])
-    touch = ep.scene.world_capacity if sim.node_based else ep.scene.has_contact
     out = {}
-    for part, fn in (("geometry", geometry_features(sim)), ("contact", contact_search(sim))):
-        if part == "contact" and not touch:
+    for part, fn in (("geometry", geometry_features(sim)), ("contact", sim.contacts)):
+        if part == "contact" and not sim.capacity(ep.scene):
             out[part] = 0.0
             continue
         c = compile_fn(fn, ep.scene, pos)
@@ -429,8 +419,8 @@ def bench_record(model: str, bench: BenchScene, opts: Options, matmul_gflops: fl
                  "layers": size[1] if size else opts.layers}
     sim = Simulator(model_config(name, **{k: v for k, v in overrides.items() if v}), spec)
     ep = episode(bench, spec)
-    capacity = ip.fit_capacity([ep], spec, sim.node_based, sim.config.contact, progress=False)
-    ep = ip.with_capacity([ep], capacity)[0]  # pair slots sized from the data, as training does
+    # pair slots sized from the data, as training does
+    ep = ip.with_capacity([ep], ip.fit_capacity([ep], sim, progress=False))[0]
     phase, t0 = {}, time.perf_counter()
 
     def lap(part: str) -> None:

@@ -21,7 +21,6 @@ import jax
 import numpy as np
 import tqdm
 
-from maven_jax.contact import DEFAULT_SEARCH, SearchConfig, find_facet_contacts, find_world_edges
 from maven_jax.data import NODE_TYPES, Split
 from maven_jax.mesh import build_topology
 from maven_jax.scene import (
@@ -33,7 +32,7 @@ from maven_jax.scene import (
     pad_vertices,
     stack_scenes,
 )
-from maven_jax.simulator import DataSpec, Sample
+from maven_jax.simulator import DataSpec, Sample, Simulator
 
 CAPACITY_MARGIN = 1.25
 
@@ -86,9 +85,7 @@ def load_episodes(split: Split, spec: DataSpec, node_types: Sequence[str] = tupl
         _check_node_types(traj, node_types, f"split {split.name}: trajectory {i}")
         num_v = traj["mesh_pos"].shape[0]
         topo = build_topology(traj["cells_tet"], traj["cells_hex"], traj["obstacle_facets"], num_v)
-        bucket = bucket_for(topo, num_v, contact_factor, node_type=traj["node_type"])
-        if capacity and bucket.contacts:
-            bucket = bucket._replace(contacts=capacity, world_edges=capacity)
+        bucket = bucket_for(topo, num_v, traj["node_type"], contact_factor)
         scene = make_scene(traj["mesh_pos"], traj["node_type"], bucket=bucket, topology=topo)
         T = traj["world_pos"].shape[0]
         fields = (np.concatenate([traj[f] for f in spec.fields], axis=-1) if spec.fields
@@ -99,29 +96,25 @@ def load_episodes(split: Split, spec: DataSpec, node_types: Sequence[str] = tupl
             fields=pad_vertices(fields.astype(np.float32), bucket.vertices, axis=1),
             num_vertices=num_v,
         ))
-    return episodes
+    return with_capacity(episodes, capacity)
 
 
-def max_contacts(episodes: Sequence[Episode], spec: DataSpec, node_based: bool,
-                 config: SearchConfig = DEFAULT_SEARCH, progress: bool = True,
+def max_contacts(episodes: Sequence[Episode], sim: Simulator, progress: bool = True,
                  chunk: int = 16) -> tuple[int, int, int]:
     """(most pairs, most broad-phase candidates of any frame, searches that overflowed) of the
-    model's contact search (world edges for node models, facet pairs otherwise) at each scene's
-    own capacity; frames go through in chunks of `chunk` (the last one repeats the final frame)."""
+    model's own contact search (`Simulator.contacts`) at each scene's capacity; frames go
+    through in chunks of `chunk` (the last one repeats the final frame)."""
 
     def counts(scene, frames):
         def one(pos):
-            if node_based:
-                c = find_world_edges(scene, pos, spec.r_world, scene.world_capacity, config)
-            else:
-                c = find_facet_contacts(scene, pos, spec.r_facet, scene.contact_capacity, config)
+            c = sim.contacts(scene, pos)
             return c.count, c.candidates, c.overflow > 0
         return jax.lax.map(one, frames)
 
     counts = jax.jit(counts)
     pairs, cands, over = 0, 0, 0
     for ep in tqdm.tqdm(episodes, desc="contact pairs", disable=not progress, leave=False):
-        if not (ep.scene.world_capacity if node_based else ep.scene.has_contact):
+        if not sim.capacity(ep.scene):
             continue
         frames = ep.world_pos[np.minimum(np.arange(-(-ep.num_frames // chunk) * chunk),
                                          ep.num_frames - 1)]  # whole chunks: one compile
@@ -131,19 +124,17 @@ def max_contacts(episodes: Sequence[Episode], spec: DataSpec, node_based: bool,
     return pairs, cands, int(over)
 
 
-def fit_capacity(episodes: Sequence[Episode], spec: DataSpec, node_based: bool,
-                 config: SearchConfig = DEFAULT_SEARCH, margin: float = CAPACITY_MARGIN,
+def fit_capacity(episodes: Sequence[Episode], sim: Simulator, margin: float = CAPACITY_MARGIN,
                  progress: bool = True) -> int:
     """Contact pair slots sized from the data: `margin` x the most pairs (and x the most
-    broad-phase candidates / `config.candidate_factor`) of any frame of `episodes`, bucketed.
+    broad-phase candidates / `candidate_factor`) of any frame of `episodes`, bucketed.
     The default capacity is 1.3-60x the real count, and every processor layer pays for every
     slot. 0 when no scene can touch; the scenes' own capacity if a search at it overflowed (the
     counts are then only lower bounds)."""
-    pairs, cands, over = max_contacts(episodes, spec, node_based, config, progress)
+    pairs, cands, over = max_contacts(episodes, sim, progress)
     if over:
-        return max(ep.scene.world_capacity if node_based else ep.scene.contact_capacity
-                   for ep in episodes)
-    need = max(pairs, cands / config.candidate_factor)
+        return max(sim.capacity(ep.scene) for ep in episodes)
+    need = max(pairs, cands / sim.config.contact.candidate_factor)
     return bucket_size(math.ceil(margin * need)) if pairs else 0
 
 

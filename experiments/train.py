@@ -196,8 +196,7 @@ class Trainer:
         t = config.train
         train_eps = load("train", config.data.contact_capacity)
         if not config.data.contact_capacity:
-            config.data.contact_capacity = ip.fit_capacity(train_eps, spec, sim.node_based,
-                                                           sim.config.contact, progress=progress)
+            config.data.contact_capacity = ip.fit_capacity(train_eps, sim, progress=progress)
             train_eps = ip.with_capacity(train_eps, config.data.contact_capacity)
         sampler = ip.BatchSampler(train_eps, t.batch_size, t.seed)
         valid_sampler = ip.BatchSampler(load("valid", config.data.contact_capacity),

@@ -92,15 +92,14 @@ def _tables(topology: Topology, node_type: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def bucket_for(
-    topology: Topology, num_vertices: int, contact_factor: float = 2.0, self_contact: bool = False,
-    node_type: np.ndarray | None = None,
+    topology: Topology, num_vertices: int, node_type: np.ndarray, contact_factor: float = 2.0,
+    self_contact: bool = False,
 ) -> Bucket:
-    """The bucket of one scene: each count rounded up by `bucket_size`. The vertex search tables
-    need `node_type` (OBSTACLE vertices only send); without it every contact vertex may receive."""
+    """The bucket of one scene: each count rounded up by `bucket_size` (node types [V] decide
+    the vertex search tables: OBSTACLE vertices only send)."""
     cap = contact_capacity(topology, contact_factor, self_contact)
-    types = np.full(num_vertices, int(NodeType.NORMAL)) if node_type is None else node_type
     tables = {k: bucket_size(len(v)) if cap else 0
-              for k, v in _tables(topology, np.asarray(types)).items()}
+              for k, v in _tables(topology, np.asarray(node_type)).items()}
     return Bucket(
         vertices=bucket_size(num_vertices),
         cells=bucket_size(topology.num_cells),
@@ -206,7 +205,7 @@ def make_scene(
     node_type = np.asarray(node_type, np.int32)
     chex.assert_shape(node_type, (num_v,))
     topo = topology or build_topology(cells_tet, cells_hex, obstacle_facets, num_v)
-    own = bucket_for(topo, num_v, contact_factor, self_contact, node_type)
+    own = bucket_for(topo, num_v, node_type, contact_factor, self_contact)
     bucket = bucket or own
     if own.contacts and not bucket.contacts:
         raise ValueError("bucket has no contact capacity but the scene can touch")
@@ -279,8 +278,7 @@ def trajectory_bucket(traj: dict, **kwargs) -> Bucket:
         traj.get("obstacle_facets"),
         traj["mesh_pos"].shape[0],
     )
-    return bucket_for(topo, traj["mesh_pos"].shape[0], node_type=np.asarray(traj["node_type"]),
-                      **kwargs)
+    return bucket_for(topo, traj["mesh_pos"].shape[0], np.asarray(traj["node_type"]), **kwargs)
 
 
 def pad_vertices(a: np.ndarray, num_vertices: int, axis: int = 0) -> np.ndarray:

@@ -170,14 +170,18 @@ class Simulator:
         cols = [self.spec.fields.index(f) for f in self.spec.input_fields]
         return fields[:, cols]
 
-    def _contacts(self, scene: Scene, pos) -> ContactPairs | None:
+    def capacity(self, scene: Scene) -> int:
+        """Static pair slots of this model's contact search in `scene` (0: nothing to search)."""
+        return scene.world_capacity if self.node_based else scene.contact_capacity
+
+    def contacts(self, scene: Scene, pos) -> ContactPairs | None:
+        """This model's contact search at positions pos [V,3]: world edges for the node models,
+        facet pairs for the element models; None (nothing traced) when the scene cannot touch."""
+        if not self.capacity(scene):
+            return None
         if self.node_based:
-            if not scene.world_capacity:
-                return None
             return find_world_edges(scene, pos, self.spec.r_world, scene.world_capacity,
                                     self.config.contact)
-        if not scene.has_contact:
-            return None
         return find_facet_contacts(scene, pos, self.spec.r_facet, scene.contact_capacity,
                                    self.config.contact)
 
@@ -187,7 +191,7 @@ class Simulator:
         vmask = scene.vertex_mask
         vertex = feat.vertex_features(scene, prev_pos, pos, self._input_fields(fields))
         scripted = feat.scripted_features(scene, pos, next_pos)
-        pairs = self._contacts(scene, pos)
+        pairs = self.contacts(scene, pos)
         if self.node_based:
             parts = [vertex, scripted]
             if self.config.name == "maven_c":

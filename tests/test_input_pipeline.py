@@ -12,6 +12,7 @@ from experiments.configs import get_config
 from maven_jax import data
 from maven_jax import scene as scene_lib
 from maven_jax.meshgen import hex_box
+from maven_jax.simulator import Simulator, model_config
 
 
 def box_trajectory(num_frames: int, seed: int) -> dict:
@@ -159,18 +160,19 @@ def _reference_max_pairs(episodes, spec, node_based):
 @pytest.mark.parametrize("node_based", [False, True])
 def test_capacity_fitted_to_the_data(two_bucket_dataset, node_based):
     spec, episodes = _episodes(two_bucket_dataset)
+    sim = Simulator(model_config("mgn" if node_based else "maven", latent=8, layers=1), spec)
     top, cands = _reference_max_pairs(episodes, spec, node_based)
     assert cands >= top > 0
-    assert ip.max_contacts(episodes, spec, node_based, progress=False) == (top, cands, 0)
-    cap = ip.fit_capacity(episodes, spec, node_based, progress=False)
-    need = max(top, cands / ip.DEFAULT_SEARCH.candidate_factor)
+    assert ip.max_contacts(episodes, sim, progress=False) == (top, cands, 0)
+    cap = ip.fit_capacity(episodes, sim, progress=False)
+    need = max(top, cands / sim.config.contact.candidate_factor)
     assert cap == scene_lib.bucket_size(int(np.ceil(ip.CAPACITY_MARGIN * need)))
     if not node_based:  # 2 x the deformable contact facets is far more than the data needs
         assert cap < min(ep.scene.contact_capacity for ep in episodes if ep.scene.has_contact)
     fitted = ip.with_capacity(episodes, cap)
     assert all(ep.scene.contact_capacity == cap for ep in fitted if ep.scene.has_contact)
-    assert ip.max_contacts(fitted, spec, node_based, progress=False) == (top, cands, 0)
+    assert ip.max_contacts(fitted, sim, progress=False) == (top, cands, 0)
     # a capacity below the data's count overflows, and fitting then keeps the scenes' own
     tight = ip.with_capacity(episodes, max(top // 2, 1))
-    assert ip.max_contacts(tight, spec, node_based, progress=False)[2] > 0
-    assert ip.fit_capacity(tight, spec, node_based, progress=False) == max(top // 2, 1)
+    assert ip.max_contacts(tight, sim, progress=False)[2] > 0
+    assert ip.fit_capacity(tight, sim, progress=False) == max(top // 2, 1)
