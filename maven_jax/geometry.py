@@ -122,10 +122,17 @@ def centroid_vectors(x: jnp.ndarray, mask: jnp.ndarray) -> tuple[jnp.ndarray, jn
 def sort_by_distance(vectors: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
     """Permutation [...,K] ordering real slots by distance to the centroid, padded slots last.
 
-    Stable: equal distances keep their local index order.
+    Stable: equal distances keep their local index order; a non-finite distance counts as a
+    padded slot. Ranks from all K x K comparisons instead of a sort: K is 4 or 8, and this is
+    elementwise work XLA fuses, where a sort of short rows is a slow serial loop on CPU.
     """
-    d = jnp.where(mask, jnp.sum(vectors * vectors, axis=-1), jnp.inf)
-    return jnp.argsort(d, axis=-1, stable=True)
+    d = jnp.sum(vectors * vectors, axis=-1)
+    d = jnp.where(mask & jnp.isfinite(d), d, jnp.inf)
+    i = jnp.arange(d.shape[-1])
+    di, dj = d[..., :, None], d[..., None, :]
+    before = (dj < di) | ((dj == di) & (i < i[:, None]))  # [...,i,j]: slot j sorts before slot i
+    rank = jnp.sum(before, axis=-1)  # a permutation of 0..K-1: (d, index) is a strict order
+    return jnp.sum(jnp.where(rank[..., None, :] == i[:, None], i, 0), axis=-1).astype(jnp.int32)
 
 
 def cell_volume(x: jnp.ndarray, nverts: jnp.ndarray) -> jnp.ndarray:

@@ -11,6 +11,7 @@ import pytest
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
+from maven_jax import contact
 from maven_jax.contact import SearchConfig, facet_distance, find_facet_contacts, find_world_edges
 from maven_jax.data import NodeType
 from maven_jax.meshgen import hex_box, tet_box
@@ -202,3 +203,21 @@ def test_search_inside_jit_and_vmap():
         for a, b in zip(one, out):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[i])
     assert int(out.count[0]) > int(out.count[1])
+
+
+@pytest.mark.parametrize("n,size,hits", [(10, 32, 4), (900, 64, 40), (70_000, 64, 300),
+                                         (200_000, 32, 5)])
+@pytest.mark.parametrize("exact_f32", [True, False])
+def test_first_true_entries_match_flatnonzero(n, size, hits, exact_f32, monkeypatch):
+    """`_first` (top_k compaction, two-level above 4 x _BLOCK x size flags, jnp.nonzero past the
+    float32 range) gives the first `size` True positions in order, for fewer and more hits."""
+    if not exact_f32:
+        monkeypatch.setattr(contact, "_EXACT_F32", 8)  # every size takes the nonzero fallback
+    flags = np.zeros(n, bool)
+    flags[np.random.default_rng(n).choice(n, hits, replace=False)] = True
+    idx, mask, count = jax.jit(lambda f: contact._first(f, size))(jnp.asarray(flags))  # fresh trace
+    ref = np.flatnonzero(flags)[:size]
+    assert int(count) == hits
+    np.testing.assert_array_equal(np.asarray(mask), np.arange(size) < hits)
+    np.testing.assert_array_equal(np.asarray(idx)[: len(ref)], ref)
+    assert not np.asarray(idx)[len(ref):].any()

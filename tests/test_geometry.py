@@ -142,6 +142,22 @@ def test_sort_by_distance_is_stable_and_puts_padding_last():
     assert geometry.sort_by_distance(cube, jnp.ones(8, bool)).tolist() == list(range(8))
 
 
+@pytest.mark.parametrize("k", [4, 8])
+def test_sort_by_distance_matches_a_stable_argsort(k):
+    rng = np.random.default_rng(k)
+    vec = rng.integers(-2, 3, size=(2000, k, 3)).astype(np.float32)  # small integers: many ties
+    mask = rng.random((2000, k)) > 0.2
+    ref = np.argsort(np.where(mask, np.sum(vec * vec, -1), np.inf), axis=-1, kind="stable")
+    np.testing.assert_array_equal(geometry.sort_by_distance(jnp.asarray(vec), jnp.asarray(mask)),
+                                  ref)
+
+
+def test_sort_by_distance_is_a_permutation_with_non_finite_vectors():
+    vec = jnp.array([[1.0, 0, 0], [jnp.nan, 0, 0], [jnp.inf, 0, 0], [0.5, 0, 0]])
+    order = geometry.sort_by_distance(vec, jnp.array([True, True, True, False]))
+    assert order.tolist() == [0, 1, 2, 3]  # non-finite slots go with the padded one, by index
+
+
 def test_padding_does_not_change_real_entries():
     rng = np.random.default_rng(4)
     pts_h, hexes = meshgen.hex_box((2, 1, 2))
