@@ -45,7 +45,10 @@ METHOD = (
     "GFLOP/step: XLA's cost analysis. XLA counts a while-loop body (a scanned layer) once, so it "
     "comes from steps compiled with 1 and 2 unrolled layers, F(L) = F(1) + (L-1)(F(2) - F(1)) "
     "(tests/test_benchmark.py checks it against a step compiled with its layers unrolled).",
-    "GFLOP/s: GFLOP/step / (ms/step), against a plain jitted `a @ w` probe of the same run.",
+    "GFLOP/s: GFLOP/step / (ms/step). % of matmul: against the square `a @ w` probe timed "
+    "right before each timed rollout (one probe per rollout), the median of the per-pair ratios, "
+    "so a machine that slows down between figures does not move the share; `matmul_gflops` of a "
+    "record is the median of its own probes.",
     "Where a step goes: the model's geometry (element geometry, or mesh-edge geometry for node "
     "models), its contact search and its network (encoders, L message-passing layers, decoder), "
     "each jitted alone on the first step's inputs.",
@@ -55,7 +58,9 @@ METHOD = (
     "training split (`input_pipeline.fit_capacity`: 1.25 x the most pairs, bucketed); the bucket "
     "column `contacts` of the JSON records them.",
     "FEM s/step: `data_tools.bench_generate.seconds_per_load_step` on the generator's own scene "
-    "of the family (compile excluded), in the same run; speed-up = FEM s/step / model s/step.",
+    "of the family (compile excluded), in the same run, averaged over the whole trajectory by "
+    "default (`--fem-steps N`: its first N load steps, which come before most contact and "
+    "plasticity and are cheaper); speed-up = FEM s/step / model s/step.",
 )
 RECORD_KEYS = (
     "model", "scene", "device", "ms_per_step", "compile_s", "peak_mem_mb", "gflops_per_step",
@@ -255,29 +260,58 @@ def median_time(fn: Callable, *args, repeats: int = 5, warmup: int = 1) -> float
     return statistics.median(times)
 
 
+def matmul_probe(shape: tuple[int, int, int]) -> Callable[[], float]:
+    """A compiled float32 `a @ w` of shape (m, k, n); calling the result times one run and
+    returns its GFLOP/s (2mkn / seconds)."""
+    m, k, n = shape
+    ka, kw = jax.random.split(jax.random.PRNGKey(0))
+    a = jax.random.normal(ka, (m, k), jnp.float32)
+    w = jax.random.normal(kw, (k, n), jnp.float32)
+    c = compile_fn(lambda a, w: a @ w, a, w)
+    jax.block_until_ready(c.fn(a, w))
+
+    def rate() -> float:
+        t0 = time.perf_counter()
+        jax.block_until_ready(c.fn(a, w))
+        return 2.0 * m * k * n / (time.perf_counter() - t0) / 1e9
+
+    return rate
+
+
 def matmul_throughput(shapes: dict[str, tuple[int, int, int]] = MATMUL_SHAPES,
                       repeats: int = 5) -> dict[str, float]:
-    """GFLOP/s of a plain jitted float32 `a @ w` per probe shape (m, k, n): 2mkn / median time."""
+    """GFLOP/s of a plain jitted float32 `a @ w` per probe shape (m, k, n): median of repeats."""
     out = {}
-    for name, (m, k, n) in shapes.items():
-        ka, kw = jax.random.split(jax.random.PRNGKey(0))
-        a = jax.random.normal(ka, (m, k), jnp.float32)
-        w = jax.random.normal(kw, (k, n), jnp.float32)
-        c = compile_fn(lambda a, w: a @ w, a, w)
-        out[name] = 2.0 * m * k * n / median_time(c.fn, a, w, repeats=repeats) / 1e9
+    for name, shape in shapes.items():
+        rate = matmul_probe(shape)
+        out[name] = statistics.median(rate() for _ in range(repeats))
     return out
+
+
+def paired_times(fn: Callable, args, probe: Callable[[], float],
+                 repeats: int) -> tuple[list[float], list[float]]:
+    """Wall seconds of `repeats` synchronised calls fn(*args) (after one warm-up), each right
+    after one `probe()`: (call seconds, probe GFLOP/s), pairwise from the same moment."""
+    jax.block_until_ready(fn(*args))
+    times, rates = [], []
+    for _ in range(repeats):
+        rates.append(probe())
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return times, rates
 
 
 # ------------------------------------------------------------------------- one record
 class Options(NamedTuple):
     """What one benchmark run measures and how long it spends on it."""
 
-    jobs: tuple[tuple[str, str], ...] = tuple((m, s) for s in SCENES for m in (*MODELS,
-                                                                                 "maven@48x4"))
+    jobs: tuple[tuple[str, str], ...] = tuple((m, s) for s in SCENES for m in (
+        *MODELS, "maven@48x4", "maven@32x3"))
     rollout_steps: int = 20  # T of the timed rollout
     repeats: int = 5  # median over this many rollouts / step calls
     train_steps: int = 3  # timed training steps (after one warm-up step)
-    fem_steps: int = 20  # load steps of the ground-truth solver (0 = skip)
+    fem_steps: int | None = None  # ground-truth solver load steps (None = all, 0 = skip)
     latent: int | None = None  # None = the model's paper width
     layers: int | None = None  # None = 15
 
@@ -410,8 +444,7 @@ def train_rate(sim: Simulator, variables: dict, ep: ip.Episode, steps: int,
     return 1.0 / statistics.median(times), first_s
 
 
-def bench_record(model: str, bench: BenchScene, opts: Options, matmul_gflops: float,
-                 device: str) -> dict:
+def bench_record(model: str, bench: BenchScene, opts: Options, device: str) -> dict:
     """Every figure of one (model, scene): see the module docstring."""
     spec = data_spec(bench.name)
     name, size = parse_model(model)
@@ -435,12 +468,14 @@ def bench_record(model: str, bench: BenchScene, opts: Options, matmul_gflops: fl
     kin = ev.scripted_positions(ep._replace(world_pos=ep.world_pos[:T + 2]), T)
     args = jax.device_put((variables, ep.scene, state, kin))
     roll = compile_fn(sim.rollout, *args)
-    run_s = median_time(roll.fn, *args, repeats=opts.repeats)
+    run_s, probe_gflops = paired_times(roll.fn, args, matmul_probe(MATMUL_SHAPES[LIMIT_PROBE]),
+                                       opts.repeats)
     _, info = roll.fn(*args)
-    ms = 1e3 * run_s / T
+    ms = 1e3 * statistics.median(run_s) / T
     lap("rollout")
     layers = sim.config.layers
     flops = step_flops(sim, variables, ep, layers)
+    fraction = statistics.median(flops * T / t / 1e9 / g for t, g in zip(run_s, probe_gflops))
     lap("flops")
     part_ms = split_ms(sim, variables, ep, opts.repeats)
     lap("split")
@@ -463,8 +498,8 @@ def bench_record(model: str, bench: BenchScene, opts: Options, matmul_gflops: fl
         "peak_mem_mb": roll.peak_mem_mb,
         "gflops_per_step": gflops,
         "achieved_gflops": gflops / (ms / 1e3),
-        "matmul_gflops": matmul_gflops,
-        "matmul_fraction": gflops / (ms / 1e3) / matmul_gflops,
+        "matmul_gflops": statistics.median(probe_gflops),
+        "matmul_fraction": fraction,
         "train_steps_per_s": steps_per_s,
         "train_first_step_s": train_first_s,
         "split_ms": part_ms,
@@ -479,19 +514,21 @@ def bench_record(model: str, bench: BenchScene, opts: Options, matmul_gflops: fl
 
 
 # --------------------------------------------------------------------------- the whole run
-def fem_seconds_per_step(family: str, steps: int) -> tuple[float | None, str]:
-    """Ground-truth solver seconds per load step on the family's scene, and a note. Runs in a
-    child process: the solver switches JAX to float64, which must not leak into the models."""
-    if steps <= 0:
+def fem_seconds_per_step(family: str, steps: int | None) -> tuple[float | None, str]:
+    """Ground-truth solver seconds per load step on the family's scene (its first `steps` load
+    steps, all when None), and a note. Runs in a child process: the solver switches JAX to
+    float64, which must not leak into the models."""
+    if steps is not None and steps <= 0:
         return None, "skipped (--fem-steps 0)"
     code = ("import json, sys\n"
             "from data_tools.bench_generate import seconds_per_load_step\n"
-            f"print(json.dumps(seconds_per_load_step({family!r}, steps={int(steps)})))\n")
+            f"print(json.dumps(seconds_per_load_step({family!r}, steps={steps!r})))\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     if proc.returncode != 0:
         last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
         return None, f"not measured: the solver failed ({last})"
-    return float(json.loads(proc.stdout.strip().splitlines()[-1])), f"{steps} load steps"
+    note = "whole trajectory" if steps is None else f"first {steps} load steps"
+    return float(json.loads(proc.stdout.strip().splitlines()[-1])), note
 
 
 def targets(records: Sequence[dict]) -> dict:
@@ -510,6 +547,9 @@ def targets(records: Sequence[dict]) -> dict:
         "maven_mbd_budget_ms": None if fem is None else 1e3 * fem / 10.0,
         "maven_mbd_gflops_per_step": rec["gflops_per_step"],
         "maven_mbd_flop_floor_ms": 1e3 * rec["gflops_per_step"] / rec["matmul_gflops"],
+        # every MAVEN size of the run on the same scene (e.g. the Pareto front's 32 x 3)
+        "maven_mbd_speedups": {r["variant"]: r["speedup_vs_fem"] for r in records
+                               if r["model"] == "maven" and r["scene"] == "mbd"},
     }
 
 
@@ -536,12 +576,12 @@ def run(opts: Options, out_json: Path, out_md: Path, command: str,
     frames = opts.rollout_steps + 2
     names = tuple(dict.fromkeys(s for _, s in opts.jobs))
     scenes = scenes or {name: SCENES[name](frames) for name in names}
-    for name in tqdm(scenes, desc="ground-truth solver", disable=opts.fem_steps <= 0):
+    for name in tqdm(scenes, desc="ground-truth solver", disable=opts.fem_steps == 0):
         sec, note = fem_seconds_per_step(name, opts.fem_steps)
         result["fem"][name] = {"s_per_step": sec, "note": note}
     for model, name in tqdm(opts.jobs, desc="benchmark"):
         t0 = time.perf_counter()
-        rec = bench_record(model, scenes[name], opts, matmul[LIMIT_PROBE], device)
+        rec = bench_record(model, scenes[name], opts, device)
         rec["bench_wall_s"] = time.perf_counter() - t0
         fem = result["fem"][name]["s_per_step"]
         rec["fem_s_per_step"] = fem
@@ -612,6 +652,11 @@ def target_lines(t: dict) -> list[str]:
         lines.append(f"- 10x needs <= {_f(budget)} ms/step. MAVEN's "
                      f"{_f(t['maven_mbd_gflops_per_step'], '.2f')} GFLOP/step take at least "
                      f"{_f(floor)} ms even at 100 % of the measured matmul limit, {verdict}.")
+    smaller = {v: x for v, x in t.get("maven_mbd_speedups", {}).items() if v != "maven"}
+    if smaller:
+        lines.append("- Smaller MAVEN on the same scene: " + "; ".join(
+            f"{v} {_f(x, '.1f')}x ({'n/a' if x is None else 'met' if x >= 10 else 'not met'})"
+            for v, x in smaller.items()) + " (their rollout error: `docs/pareto.md`).")
     return lines
 
 
@@ -712,24 +757,27 @@ def write_outputs(result: dict, out_json: Path, out_md: Path) -> None:
     out_md.write_text(markdown(result))
 
 
-# --quick: every figure for the paper-size models that matter most, short repeats (~5-7 min).
-QUICK = dict(rollout_steps=5, repeats=3, train_steps=1, fem_steps=10,
-             jobs=(("maven", "mbd"), ("maven@48x4", "mbd"), ("mgn", "mbd"), ("maven", "dp"),
-                   ("mgn", "dp"), ("maven", "cg")))
+# --quick: every figure for the paper-size models that matter most, the small preset and the
+# Pareto front's MAVEN on mbd, short repeats (~7-9 min).
+QUICK = dict(rollout_steps=5, repeats=3, train_steps=1,
+             jobs=(("maven", "mbd"), ("maven@48x4", "mbd"), ("maven@32x3", "mbd"), ("mgn", "mbd"),
+                   ("maven", "dp"), ("mgn", "dp"), ("maven", "cg")))
 
 
 def parse_args(argv: Sequence[str] | None = None) -> tuple[Options, argparse.Namespace]:
     p = argparse.ArgumentParser(description="Speed benchmark of the learned simulators.")
     p.add_argument("--quick", action="store_true",
-                   help="~5-7 minutes: MAVEN on every scene, MGN on mbd and dp, MAVEN 48x4 on "
-                        "mbd, short repeats")
+                   help="~7-9 minutes: MAVEN on every scene, MGN on mbd and dp, MAVEN 48x4 and "
+                        "32x3 on mbd, short repeats")
     p.add_argument("--models", help="comma list of NAME or NAME@LATENTxLAYERS (e.g. maven@48x4); "
                                     "with --scenes replaces the default (model, scene) jobs")
     p.add_argument("--scenes", help=f"comma list among {', '.join(SCENES)}")
     p.add_argument("--rollout-steps", type=int)
     p.add_argument("--repeats", type=int)
     p.add_argument("--train-steps", type=int)
-    p.add_argument("--fem-steps", type=int)
+    p.add_argument("--fem-steps", type=int,
+                   help="time the ground-truth solver's first N load steps (default: the whole "
+                        "trajectory; 0: skip the solver)")
     p.add_argument("--latent", type=int, help="override every model's width")
     p.add_argument("--layers", type=int, help="override every model's depth")
     p.add_argument("--out-json", type=Path, default=Path("docs/benchmarks.json"))

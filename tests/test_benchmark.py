@@ -38,7 +38,8 @@ def test_smoke_run_writes_every_record_field(tmp_path):
     for key in ("ms_per_step", "compile_s", "peak_mem_mb", "gflops_per_step", "achieved_gflops",
                 "matmul_gflops", "train_steps_per_s"):
         assert _positive(rec[key]), key
-    assert rec["matmul_gflops"] == stored["matmul_gflops"][bench.LIMIT_PROBE]
+    # one rollout timed right after one probe: the share is that pair's ratio
+    assert rec["matmul_fraction"] == pytest.approx(rec["achieved_gflops"] / rec["matmul_gflops"])
     assert rec["device"] == stored["device"] and rec["device"]
     assert rec["fem_s_per_step"] is None and rec["speedup_vs_fem"] is None
     assert (rec["latent"], rec["layers"]) == (8, 2)
@@ -140,8 +141,9 @@ def test_pareto_front_table_and_plot_from_run_metrics(tmp_path):
 
 
 def test_targets_state_the_step_budget_and_the_flop_floor():
-    rec = {"variant": "maven", "scene": "mbd", "matmul_fraction": 0.4, "speedup_vs_fem": 0.8,
-           "fem_s_per_step": 0.08, "gflops_per_step": 6.0, "matmul_gflops": 150.0}
+    rec = {"model": "maven", "variant": "maven", "scene": "mbd", "matmul_fraction": 0.4,
+           "speedup_vs_fem": 0.8, "fem_s_per_step": 0.08, "gflops_per_step": 6.0,
+           "matmul_gflops": 150.0}
     t = bench.targets([rec])
     assert t["maven_mbd_budget_ms"] == pytest.approx(8.0)  # 10x faster than 80 ms
     assert t["maven_mbd_flop_floor_ms"] == pytest.approx(40.0)  # 6 GFLOP at 150 GFLOP/s
@@ -154,3 +156,8 @@ def test_targets_state_the_step_budget_and_the_flop_floor():
     assert small["maven_mbd_flop_floor_ms"] == pytest.approx(4.0)
     assert "possible in principle" in bench.target_lines(small)[-1]
     assert bench.targets([{**rec, "variant": "mgn"}]) == {}
+    both = bench.targets([rec, {**rec, "variant": "maven@32x3", "speedup_vs_fem": 14.0},
+                          {**rec, "model": "mgn", "variant": "mgn", "speedup_vs_fem": 20.0}])
+    assert both["maven_mbd_speedups"] == {"maven": 0.8, "maven@32x3": 14.0}
+    assert bench.target_lines(both)[-1].startswith("- Smaller MAVEN on the same scene: "
+                                                   "maven@32x3 14.0x (met)")
