@@ -475,7 +475,7 @@ def bench_record(model: str, bench: BenchScene, opts: Options, device: str) -> d
     lap("rollout")
     layers = sim.config.layers
     flops = step_flops(sim, variables, ep, layers)
-    fraction = statistics.median(flops * T / t / 1e9 / g for t, g in zip(run_s, probe_gflops))
+    pair_fraction = [flops * T / t / 1e9 / g for t, g in zip(run_s, probe_gflops)]
     lap("flops")
     part_ms = split_ms(sim, variables, ep, opts.repeats)
     lap("split")
@@ -499,7 +499,8 @@ def bench_record(model: str, bench: BenchScene, opts: Options, device: str) -> d
         "gflops_per_step": gflops,
         "achieved_gflops": gflops / (ms / 1e3),
         "matmul_gflops": statistics.median(probe_gflops),
-        "matmul_fraction": fraction,
+        "matmul_fraction": statistics.median(pair_fraction),
+        "matmul_fraction_pairs": pair_fraction,
         "train_steps_per_s": steps_per_s,
         "train_first_step_s": train_first_s,
         "split_ms": part_ms,
@@ -759,7 +760,7 @@ def write_outputs(result: dict, out_json: Path, out_md: Path) -> None:
 
 # --quick: every figure for the paper-size models that matter most, the small preset and the
 # Pareto front's MAVEN on mbd, short repeats (~7-9 min).
-QUICK = dict(rollout_steps=5, repeats=3, train_steps=1,
+QUICK = dict(rollout_steps=5, repeats=5, train_steps=1,
              jobs=(("maven", "mbd"), ("maven@48x4", "mbd"), ("maven@32x3", "mbd"), ("mgn", "mbd"),
                    ("maven", "dp"), ("mgn", "dp"), ("maven", "cg")))
 

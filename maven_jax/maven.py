@@ -92,8 +92,10 @@ def _uniform(mask: jnp.ndarray) -> jnp.ndarray:
 
 
 def _gather_sum(weights, h, idx):
-    """sum_k w[n,k] h[idx[n,k]]: weighted aggregation over an index table."""
-    return jnp.einsum("nk,nkh->nh", weights, h[idx])
+    """sum_k w[n,k] h[idx[n,k]]: weighted aggregation over an index table [N,K], one term per
+    slot (K <= 8), which XLA fuses into one pass over the gathered rows instead of writing the
+    gathered [N,K,H] block for a batched dot (4-6 % of a MAVEN step, docs/perf_findings.md)."""
+    return sum(weights[:, k, None] * h[idx[:, k]] for k in range(idx.shape[1]))
 
 
 def _scatter_mean(weights, h, idx, inv_deg, num):
