@@ -759,7 +759,7 @@ def write_outputs(result: dict, out_json: Path, out_md: Path) -> None:
 
 
 # --quick: every figure for the paper-size models that matter most, the small preset and the
-# Pareto front's MAVEN on mbd, short repeats (~7-9 min).
+# Pareto front's MAVEN on mbd, short repeats (~10 min with the solver's three trajectories).
 QUICK = dict(rollout_steps=5, repeats=5, train_steps=1,
              jobs=(("maven", "mbd"), ("maven@48x4", "mbd"), ("maven@32x3", "mbd"), ("mgn", "mbd"),
                    ("maven", "dp"), ("mgn", "dp"), ("maven", "cg")))
@@ -768,7 +768,7 @@ QUICK = dict(rollout_steps=5, repeats=5, train_steps=1,
 def parse_args(argv: Sequence[str] | None = None) -> tuple[Options, argparse.Namespace]:
     p = argparse.ArgumentParser(description="Speed benchmark of the learned simulators.")
     p.add_argument("--quick", action="store_true",
-                   help="~7-9 minutes: MAVEN on every scene, MGN on mbd and dp, MAVEN 48x4 and "
+                   help="~10 minutes: MAVEN on every scene, MGN on mbd and dp, MAVEN 48x4 and "
                         "32x3 on mbd, short repeats")
     p.add_argument("--models", help="comma list of NAME or NAME@LATENTxLAYERS (e.g. maven@48x4); "
                                     "with --scenes replaces the default (model, scene) jobs")
