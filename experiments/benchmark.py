@@ -683,14 +683,17 @@ def markdown(result: dict) -> str:
         "| --- | ---: |",
         *[f"| {k} | {v:.1f} |" for k, v in mm.items()],
         "",
-        f"`achieved GFLOP/s` below is compared with `{result['matmul_limit_probe']}` "
-        "(the machine's compute limit).",
+        f"The `% of matmul` below compares each model with `{result['matmul_limit_probe']}` "
+        "(the machine's compute limit) timed right before each of its rollouts (`probe "
+        "GFLOP/s`: their median), because this throughput drifts during a run.",
         "",
         "## Per model and scene",
         "",
         "| model | scene | latent x layers | params | ms/step | compile s | peak MB | GFLOP/step "
-        "| GFLOP/s | % of matmul | train steps/s (batch 8) | FEM s/step | speed-up vs FEM |",
-        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| GFLOP/s | probe GFLOP/s | % of matmul | train steps/s (batch 8) | FEM s/step "
+        "| speed-up vs FEM |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: "
+        "| ---: |",
     ]
     for r in result["records"]:
         lines.append(
@@ -698,6 +701,7 @@ def markdown(result: dict) -> str:
             f"| {r['num_params']:,} | {_f(r['ms_per_step'])} "
             f"| {_f(r['compile_s'], '.1f')} | {_f(r['peak_mem_mb'], '.1f')} "
             f"| {_f(r['gflops_per_step'], '.3f')} | {_f(r['achieved_gflops'], '.1f')} "
+            f"| {_f(r['matmul_gflops'], '.1f')} "
             f"| {_f(100 * r['matmul_fraction'], '.0f')} | {_f(r['train_steps_per_s'], '.3f')} "
             f"| {_f(r['fem_s_per_step'], '.3f')} | {_f(r['speedup_vs_fem'], '.1f')} |")
     lines += [
