@@ -234,13 +234,14 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
     run_dir, data_dir = Path(run_dir), Path(data_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     t = config.train
-    ensure_dataset(config, data_dir)
-    trainer = Trainer.build(config, data_dir, devices, progress)  # fills data.contact_capacity
     ckpt = Checkpointer(run_dir / "checkpoints", config.to_dict(), keep=t.keep)
     latest = ckpt.latest_step()
-    if latest is not None and not resume:
+    if latest is not None and not resume:  # before any data is generated, loaded or searched
         raise SystemExit(f"{run_dir} already has checkpoints (last step {latest}); pass --resume "
                          f"to continue it or choose another --run")
+    ensure_dataset(config, data_dir)
+    trainer = Trainer.build(config, data_dir, devices, progress)  # fills data.contact_capacity
+    ckpt.config = config.to_dict()  # what checkpoints store and resumes compare, now complete
     if latest is not None:
         ckpt.check_config(latest)
     (run_dir / CONFIG_NAME).write_text(config.to_json(indent=2) + "\n")

@@ -190,6 +190,10 @@ def test_resume_refuses_another_config_or_a_missing_flag(reference, tmp_path):
     assert "model.latent: checkpoint 16, now 8" in proc.stderr
     proc = _run(["--run", str(run), "--data", str(reference["data"])], reference["cache"])
     assert proc.returncode != 0 and "pass --resume" in proc.stderr
+    # refused before any data work: a missing data directory is neither generated nor read
+    missing = tmp_path / "no_data"
+    proc = _run(["--run", str(run), "--data", str(missing)], reference["cache"])
+    assert proc.returncode != 0 and "pass --resume" in proc.stderr and not missing.exists()
 
 
 @pytest.mark.slow
