@@ -26,7 +26,6 @@ from maven_jax.mesh import build_topology
 from maven_jax.scene import (
     Bucket,
     Scene,
-    bucket_for,
     bucket_size,
     make_scene,
     pad_vertices,
@@ -85,8 +84,9 @@ def load_episodes(split: Split, spec: DataSpec, node_types: Sequence[str] = tupl
         _check_node_types(traj, node_types, f"split {split.name}: trajectory {i}")
         num_v = traj["mesh_pos"].shape[0]
         topo = build_topology(traj["cells_tet"], traj["cells_hex"], traj["obstacle_facets"], num_v)
-        bucket = bucket_for(topo, num_v, traj["node_type"], contact_factor)
-        scene = make_scene(traj["mesh_pos"], traj["node_type"], bucket=bucket, topology=topo)
+        scene = make_scene(traj["mesh_pos"], traj["node_type"], topology=topo,
+                           contact_factor=contact_factor)
+        bucket = scene.bucket
         T = traj["world_pos"].shape[0]
         fields = (np.concatenate([traj[f] for f in spec.fields], axis=-1) if spec.fields
                   else np.zeros((T, num_v, 0), np.float32))

@@ -97,9 +97,14 @@ def bucket_for(
 ) -> Bucket:
     """The bucket of one scene: each count rounded up by `bucket_size` (node types [V] decide
     the vertex search tables: OBSTACLE vertices only send)."""
+    return _bucket(topology, num_vertices, _tables(topology, np.asarray(node_type)),
+                   contact_factor, self_contact)
+
+
+def _bucket(topology: Topology, num_vertices: int, tables: dict[str, np.ndarray],
+            contact_factor: float, self_contact: bool) -> Bucket:
+    """`bucket_for` from the scene's search tables (`_tables`), built once by the caller."""
     cap = contact_capacity(topology, contact_factor, self_contact)
-    tables = {k: bucket_size(len(v)) if cap else 0
-              for k, v in _tables(topology, np.asarray(node_type)).items()}
     return Bucket(
         vertices=bucket_size(num_vertices),
         cells=bucket_size(topology.num_cells),
@@ -107,7 +112,7 @@ def bucket_for(
         edges=bucket_size(len(topology.edges)),
         contacts=cap,
         world_edges=cap,
-        **tables,
+        **{k: bucket_size(len(v)) if cap else 0 for k, v in tables.items()},
     )
 
 
@@ -205,14 +210,14 @@ def make_scene(
     node_type = np.asarray(node_type, np.int32)
     chex.assert_shape(node_type, (num_v,))
     topo = topology or build_topology(cells_tet, cells_hex, obstacle_facets, num_v)
-    own = bucket_for(topo, num_v, node_type, contact_factor, self_contact)
+    ids = _tables(topo, node_type)
+    own = _bucket(topo, num_v, ids, contact_factor, self_contact)
     bucket = bucket or own
     if own.contacts and not bucket.contacts:
         raise ValueError("bucket has no contact capacity but the scene can touch")
     tables = {}
-    ids = _tables(topo, node_type) if bucket.contacts else {}
     for name in ("contact_receiver", "contact_sender", "world_receiver", "world_sender"):
-        found = ids.get(name + "s", np.zeros(0, np.int32))
+        found = ids[name + "s"] if bucket.contacts else np.zeros(0, np.int32)
         size = getattr(bucket, name + "s") if bucket.contacts else 0
         tables[name + "s"] = _pad(found, size, 0, name + "s")
         tables[name + "_mask"] = _pad(np.ones(len(found), bool), size, False, name + "s")
