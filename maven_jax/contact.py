@@ -30,6 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from maven_jax.geometry import cross
+
 METHODS = ("dense", "grid")
 _TINY = 1e-30
 _HASH = np.array([73856093, 19349663, 83492791], np.uint32)
@@ -67,11 +69,6 @@ def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def _cross(a, b):
-    return jnp.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                      a[0] * b[1] - a[1] * b[0]])
-
-
 def _point_segment_sq(p, a, b):
     ab = b - a
     t = jnp.clip(_dot(p - a, ab) / jnp.maximum(_dot(ab, ab), _TINY), 0.0, 1.0)
@@ -81,13 +78,13 @@ def _point_segment_sq(p, a, b):
 
 def _inside(p, a, b, c, n):
     """p (on the plane of abc) lies in the closed triangle abc with normal n."""
-    return ((_dot(_cross(b - a, p - a), n) >= 0) & (_dot(_cross(c - b, p - b), n) >= 0)
-            & (_dot(_cross(a - c, p - c), n) >= 0))
+    side = lambda u, v, w: _dot(cross(v - u, w - u, axis=0), n) >= 0
+    return side(a, b, p) & side(b, c, p) & side(c, a, p)
 
 
 def _point_triangle_sq(p, a, b, c):
     """Squared distance from points p to triangles abc (degenerate triangles: their edges)."""
-    n = _cross(b - a, c - a)
+    n = cross(b - a, c - a, axis=0)
     nn = _dot(n, n)
     h = _dot(p - a, n)
     plane = h * h / jnp.maximum(nn, _TINY)
@@ -118,7 +115,7 @@ def _segment_segment_sq(p1, q1, p2, q2):
 
 def _pierces(p, q, a, b, c):
     """Segment pq crosses the interior of triangle abc (strict sign change across its plane)."""
-    n = _cross(b - a, c - a)
+    n = cross(b - a, c - a, axis=0)
     dp, dq = _dot(p - a, n), _dot(q - a, n)
     cut = dp * dq < 0
     t = dp / jnp.where(cut, dp - dq, 1.0)
