@@ -634,6 +634,10 @@ def _ms_share(ms: float, share: float) -> str:
     return f"{_f(ms, '.1f')} ({_f(100 * share, '.0f')}%)"
 
 
+def _verdict(value: float | None, target: float) -> str:
+    return "n/a" if value is None else "met" if value >= target else "not met"
+
+
 def target_lines(t: dict) -> list[str]:
     """The Markdown bullets of `targets(...)`: both targets, met or not, and the 10x budget
     against the model's FLOP floor on this machine."""
@@ -642,9 +646,9 @@ def target_lines(t: dict) -> list[str]:
     frac, speed = t["maven_mbd_matmul_fraction"], t["maven_mbd_speedup_vs_fem"]
     lines = [
         f"- Share of the measured matmul throughput: {_f(100 * frac, '.0f')}% "
-        f"(target >= 50%: {'met' if frac >= 0.5 else 'not met'}).",
+        f"(target >= 50%: {_verdict(frac, 0.5)}).",
         f"- Speed-up over the ground-truth solver per step: {_f(speed, '.1f')}x "
-        f"(target >= 10x: {'n/a' if speed is None else 'met' if speed >= 10 else 'not met'}).",
+        f"(target >= 10x: {_verdict(speed, 10)}).",
     ]
     if t.get("maven_mbd_budget_ms") is not None:
         budget, floor = t["maven_mbd_budget_ms"], t["maven_mbd_flop_floor_ms"]
@@ -656,7 +660,7 @@ def target_lines(t: dict) -> list[str]:
     smaller = {v: x for v, x in t.get("maven_mbd_speedups", {}).items() if v != "maven"}
     if smaller:
         lines.append("- Smaller MAVEN on the same scene: " + "; ".join(
-            f"{v} {_f(x, '.1f')}x ({'n/a' if x is None else 'met' if x >= 10 else 'not met'})"
+            f"{v} {_f(x, '.1f')}x ({_verdict(x, 10)})"
             for v, x in smaller.items()) + " (their rollout error: `docs/pareto.md`).")
     return lines
 

@@ -4,6 +4,7 @@ function of (seed, stream, step), every window is drawn, the prefetch thread is 
 import itertools
 import threading
 
+import jax
 import numpy as np
 import pytest
 
@@ -11,6 +12,7 @@ from experiments import input_pipeline as ip
 from experiments.configs import get_config
 from maven_jax import data
 from maven_jax import scene as scene_lib
+from maven_jax.contact import find_facet_contacts, find_world_edges
 from maven_jax.meshgen import hex_box
 from maven_jax.simulator import Simulator, model_config
 
@@ -139,10 +141,6 @@ def test_prefetcher_close_stops_the_thread_early():
 def _reference_max_pairs(episodes, spec, node_based):
     """(most pairs, most candidates) over every frame by a plain per-frame loop at a capacity far
     above any count (a second path: no lax.map, no chunking)."""
-    import jax
-
-    from maven_jax.contact import find_facet_contacts, find_world_edges
-
     top, cands = 0, 0
     for ep in episodes:
         if not ep.scene.has_contact:
