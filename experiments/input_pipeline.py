@@ -105,13 +105,13 @@ def max_contacts(episodes: Sequence[Episode], sim: Simulator, progress: bool = T
     model's own contact search (`Simulator.contacts`) at each scene's capacity; frames go
     through in chunks of `chunk` (the last one repeats the final frame)."""
 
+    @jax.jit
     def counts(scene, frames):
         def one(pos):
             c = sim.contacts(scene, pos)
             return c.count, c.candidates, c.overflow > 0
         return jax.lax.map(one, frames)
 
-    counts = jax.jit(counts)
     pairs, cands, over = 0, 0, 0
     for ep in tqdm.tqdm(episodes, desc="contact pairs", disable=not progress, leave=False):
         if not sim.capacity(ep.scene):
