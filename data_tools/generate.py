@@ -143,6 +143,24 @@ def _run_tasks(tasks, workers: int):
                 os.environ[k] = v
 
 
+def check_out_folder(out: str | os.PathLike) -> None:
+    """Refuse to generate into anything but a missing or empty folder, or one this generator
+    started (it holds `generate.json`): shards there of any other origin would be overwritten."""
+    from maven_jax.data import DatasetError
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"{out}: exists and is not a folder")
+    if not out.is_dir() or (out / _RUN_FILE).exists():
+        return
+    names = sorted(p.name for p in out.iterdir())
+    if names:
+        shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+        raise DatasetError(f"{out}: has no meta.json or {_RUN_FILE} but holds {len(names)} "
+                           f"entries ({shown}); not generating over them: finish or remove "
+                           f"that dataset, or choose another folder")
+
+
 def generate(family: str, out, train: int | None = None, valid: int | None = None,
              test: int | None = None, seed: int = 0, workers: int = 1, preset: str = "small",
              steps: int | None = None) -> Path:
@@ -150,7 +168,7 @@ def generate(family: str, out, train: int | None = None, valid: int | None = Non
 
     Split sizes default to the preset's (`DEFAULT_SPLITS`); `steps` overrides the number of load
     steps of every trajectory. Existing shards of the same run are kept; a folder made with
-    other parameters is an error.
+    other parameters, or holding anything not made by this generator, is an error.
     """
     from maven_jax.data import FIELDS, NODE_TYPES, shard_path, write_meta, write_shard
 
@@ -161,6 +179,7 @@ def generate(family: str, out, train: int | None = None, valid: int | None = Non
     sizes = {s: (n if n is not None else d) for s, n, d in zip(SPLITS, (train, valid, test),
                                                               defaults)}
     out = Path(out)
+    check_out_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     run = {"family": family, "preset": preset, "seed": int(seed), "splits": sizes,
            "steps": steps}

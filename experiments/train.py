@@ -1,6 +1,6 @@
 """Train a learned simulator: `python -m experiments.train --dataset mbd --model maven --run DIR`.
 
-Generates the dataset with the ground-truth generator when `--data` has no `meta.json`, trains
+Generates the dataset with the ground-truth generator when `--data` is missing or empty, trains
 (one jitted step: value_and_grad of the batch-mean of a vmapped per-scene loss, Adam with an
 exponential decay lr_init -> lr_final over the run, donated state), checkpoints, then evaluates
 on the test split and draws the pictures. Data parallel over all local devices: the batch axis
@@ -35,7 +35,7 @@ from experiments import input_pipeline as ip
 from experiments.checkpoint import Checkpointer, ConfigMismatch
 from experiments.configs import apply_overrides, check_name, get_config, known
 from maven_jax.contact import SearchConfig
-from maven_jax.data import META_NAME, Dataset
+from maven_jax.data import META_NAME, Dataset, DatasetError
 from maven_jax.simulator import DataSpec, ModelConfig, Simulator
 
 LOG_NAME = "train_log.jsonl"
@@ -162,10 +162,13 @@ def read_log(path: str | Path) -> list[dict]:
 
 
 def ensure_dataset(config: ml_collections.ConfigDict, data_dir: Path) -> None:
-    """Generate the config's dataset into `data_dir` with the ground-truth generator if absent."""
+    """Generate the config's dataset into `data_dir` with the ground-truth generator if absent:
+    only into a missing or empty folder, or one the generator started (else DatasetError)."""
     if (data_dir / META_NAME).exists():
         return
-    from data_tools.generate import generate
+    from data_tools.generate import check_out_folder, generate
+
+    check_out_folder(data_dir)
 
     g = config.generate
     print(f"no dataset at {data_dir}: generating {config.dataset} ({g.preset} preset, "
@@ -299,7 +302,7 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict
     p.add_argument("--steps", type=int, default=None, help="training steps (train.steps)")
     p.add_argument("--run", default=None, help="run folder (default runs/DATASET-MODEL)")
     p.add_argument("--data", default=None, help="dataset folder (default data/DATASET); "
-                                                "generated when it has no meta.json")
+                                                "generated when missing or empty")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument("--no-eval", action="store_true", help="skip evaluation and pictures")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -334,7 +337,7 @@ def main(argv=None) -> None:
     enable_compilation_cache()
     try:
         train(config, args.run, args.data, resume=args.resume, progress=not args.quiet)
-    except ConfigMismatch as e:
+    except (ConfigMismatch, DatasetError) as e:
         raise SystemExit(f"error: {e}") from None
     print(f"checkpoints: {args.run / 'checkpoints'}\ntraining log: {args.run / LOG_NAME}")
     if args.no_eval:

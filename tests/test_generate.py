@@ -90,3 +90,27 @@ def test_tet_families_touch_without_penetrating(family, tmp_path):
         assert gap.min() > -0.01 * h
     assert info["max_penetration_over_h"] < 0.01
     assert ("stress" in traj) == (family == "dp")
+
+
+@pytest.mark.parametrize("content", ["shard", "other"])
+def test_refuses_a_folder_it_did_not_start(tmp_path, content, make_trajectory, monkeypatch):
+    """Shards without meta.json (a killed converter) or any other file are never written over."""
+    import data_tools.generate as gen
+    from maven_jax.data import DatasetError, write_shard
+
+    out = tmp_path / "out"
+    if content == "shard":
+        kept = write_shard(out, "train", 0, 2, [make_trajectory()])
+    else:
+        out.mkdir()
+        kept = out / "notes.txt"
+        kept.write_text("mine")
+    before = kept.read_bytes()
+    monkeypatch.setattr(gen, "_run_tasks", lambda *a: pytest.fail("generated over user data"))
+    with pytest.raises(DatasetError, match=f"^{out}: .*{kept.name}"):
+        generate("mbd", out, 2, 1, 1, preset="tiny")
+    assert kept.read_bytes() == before and [p.name for p in out.iterdir()] == [kept.name]
+    assert main(["mbd", "--out", str(out), "--preset", "tiny"]) == 2
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(DatasetError, match="is not a folder"):
+        generate("mbd", tmp_path / "file", preset="tiny")
