@@ -64,7 +64,7 @@ def test_vtu_series_round_trip_through_xdmf(tmp_path):
     src = write_vtu_series(tmp_path / "run", scene)
     kin = KinematicSpec(node_type_field="node_type")
     ds = convert_series([src], tmp_path / "ds", rest=tmp_path / "run" / "rest.vtu",
-                        fields=FIELDS, kinematic=kin)
+                        fields=FIELDS, kinematic=kin, dt=0.5)
     assert ds.fields == (*data.REQUIRED_FIELDS, "stress", "peeq")
     traj = ds.split("train")[0]
     # no vertex is unused here, so indices are the source's
@@ -118,7 +118,7 @@ def test_bad_series_inputs(tmp_path):
     (tmp_path / "empty").mkdir()
     assert "empty: empty series" in _error(tmp_path, [tmp_path / "empty"], rest=rest)
     assert "nope: source: not found" in _error(tmp_path, [tmp_path / "nope"], rest=rest)
-    msg = _error(tmp_path, [src], rest=rest, fields=FieldMap(stress="Mises"))
+    msg = _error(tmp_path, [src], rest=rest, fields=FieldMap(displacement="U", stress="Mises"))
     assert "step_0.vtu: field Mises: missing" in msg
     msg = _error(tmp_path, [src], rest=rest, fields=FieldMap(displacement="S_Mises"))
     assert "step_0.vtu: field S_Mises: shape" in msg
@@ -146,12 +146,12 @@ def test_cli_series_with_splits(tmp_path, capsys):
     code = main(["series", str(src), str(src), str(src), "--rest", rest, "--out",
                  str(tmp_path / "ds"), "--displacement", "U", "--stress", "S_Mises",
                  "--node-type-field", "node_type", "--split", "train=2", "valid=1",
-                 "--units", "length=mm", "stress=MPa"])
+                 "--units", "length=mm", "stress=MPa", "--dt", "0.1"])
     assert code == 0
     ds = data.Dataset(tmp_path / "ds")
     assert len(ds.split("train")) == 2 and len(ds.split("valid")) == 1
     assert ds.meta["units"] == {"length": "mm", "stress": "MPa"}
     code = main(["series", str(src), "--rest", rest, "--out", str(tmp_path / "ds2"),
-                 "--stress", "nope"])
+                 "--displacement", "U", "--stress", "nope"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and err[-1].startswith("error: ") and "field nope: missing" in err[-1]

@@ -48,8 +48,13 @@ def _parser() -> argparse.ArgumentParser:
                         help="replace an existing dataset in --out")
 
     solver = argparse.ArgumentParser(add_help=False)
-    solver.add_argument("--stress", default=None, help="source field name of von Mises stress")
-    solver.add_argument("--peeq", default=None, help="source field name of PEEQ")
+    solver.add_argument("--stress", default=None, metavar="FIELD[:COMPONENT]",
+                        help="von Mises stress: a scalar field (S_Mises), one component of a "
+                             "field by name or index (S:Mises, S_Principal:Max, S:6), or a "
+                             "6-component (xx yy zz + shears) or 9-component stress tensor "
+                             "field, reduced to von Mises (series; abaqus: a CSV column)")
+    solver.add_argument("--peeq", default=None, metavar="FIELD[:COMPONENT]",
+                        help="equivalent plastic strain field (scalar or FIELD:COMPONENT)")
     solver.add_argument("--kinematic-elset", nargs="+", default=(), metavar="SET",
                         help="element/cell sets that are kinematic (rigid) bodies")
     solver.add_argument("--kinematic-nset", nargs="+", default=(), metavar="SET",
@@ -78,7 +83,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--rest", default=None, help="rest mesh in any meshio format")
     p.add_argument("--displacement", default=None,
                    help="displacement field name (positions = rest + field)")
-    p.add_argument("--dt", type=float, default=None, help="time step (default: from the series)")
+    p.add_argument("--keep-points", action="store_true",
+                   help="positions are the frames' points even if they never move while a "
+                        "3-vector field does (default: refuse, asking for --displacement)")
+    p.add_argument("--dt", type=float, default=None,
+                   help="time step; frames are kept as listed (default: from the frame times, "
+                        "which must be uniform)")
+    p.add_argument("--resample", type=float, default=None, metavar="DT",
+                   help="interpolate positions and fields linearly onto frame times t0, "
+                        "t0+DT, ... (for non-uniform frame times)")
     p = sub.add_parser("abaqus", parents=[common, solver],
                        help="Abaqus .inp + one CSV per frame (label, x, y, z, fields)")
     p.add_argument("src", nargs="+", help="one .inp (CSVs <stem>*.csv beside it) or folder "
@@ -107,8 +120,10 @@ def run(argv: list[str] | None = None):
     splits = parse_splits(args.split)
     if args.kind == "series":
         return convert_series(args.src, args.out, rest=args.rest,
-                              fields=FieldMap(args.displacement, args.stress, args.peeq),
-                              kinematic=kinematic, splits=splits, dt=args.dt, **common)
+                              fields=FieldMap(args.displacement, args.stress, args.peeq,
+                                              args.keep_points),
+                              kinematic=kinematic, splits=splits, dt=args.dt,
+                              resample_dt=args.resample, **common)
     return convert_abaqus(args.src, args.out, displacement=args.displacement, stress=args.stress,
                           peeq=args.peeq, kinematic=kinematic, splits=splits, dt=args.dt,
                           **common)

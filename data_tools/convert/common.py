@@ -144,6 +144,12 @@ def build_scene(mesh_pos: np.ndarray, node_type: np.ndarray, cells_tet: np.ndarr
     return scene, keep
 
 
+def checked(traj: dict[str, np.ndarray], where: str) -> dict[str, np.ndarray]:
+    """`traj` after `maven_jax.data.validate_trajectory`, so that a refusal names the source."""
+    data.validate_trajectory(traj, where)
+    return traj
+
+
 def scalar_field(values: np.ndarray, num_vertices: int, where: str) -> np.ndarray:
     """A per-vertex scalar as [V,1] float32 ([V] and [V,1] accepted)."""
     a = np.asarray(values)
