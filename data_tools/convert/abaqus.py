@@ -2,9 +2,10 @@
 
 The CSV of a frame has a header row and one row per node: node label, x, y, z (current
 coordinates, or displacements with `displacement=True`), then any named fields
-(`S_Mises`, `PEEQ`, ...). Node labels are mapped to the vertex indices of the `.inp` (read with
-meshio, which keeps file order), so rows may come in any order; every vertex the scene keeps
-must appear in every frame. Kinematic bodies are picked by ELSET / NSET (`KinematicSpec`).
+(`S_Mises`, `PEEQ`, ...). The deck is read by `inp.read_deck` (comments, includes, parts and
+instances); labels are `12` in a flat deck or a one-instance assembly and `INSTANCE.12`
+otherwise, rows may come in any order, and every vertex the scene keeps must appear in every
+frame. Kinematic bodies are picked by ELSET / NSET (`KinematicSpec`).
 """
 
 from __future__ import annotations
@@ -22,56 +23,65 @@ from data_tools.convert.common import (
     SplitSource,
     assign_splits,
     build_scene,
+    checked,
     scalar_field,
     write_dataset,
 )
+from data_tools.convert.inp import Deck, read_deck
 from data_tools.convert.series import NO_KINEMATIC, KinematicSpec, natural_key, node_types
 from maven_jax.data import Dataset
-from maven_jax.io import read_mesh
 
 
-def read_inp_labels(path: str | Path) -> np.ndarray:
-    """Node labels of an .inp in file order (the order meshio gives its points)."""
-    path = Path(path)
-    labels: list[int] = []
-    blocks = 0
-    in_nodes = False
-    with open(path) as f:
-        for line in f:
-            if line.startswith("**"):
-                continue
-            if line.startswith("*"):
-                in_nodes = line.partition(",")[0].strip().upper() == "*NODE"
-                blocks += in_nodes
-                continue
-            if in_nodes and line.strip():
-                labels.append(int(line.split(",")[0]))
-    if blocks != 1:
-        raise ConvertError(f"{path}: *NODE: found {blocks} node blocks; a flat input file with "
-                           f"one *NODE block is needed (no parts/instances)")
-    return np.array(labels, np.int64)
+def _label(text: str) -> str:
+    """A CSV label as a vertex key: `12`, `12.0` -> "12"; `Part-1-1.12` -> "PART-1-1.12"."""
+    t = text.strip().upper()
+    try:
+        v = float(t)
+    except ValueError:
+        return t
+    return str(int(v)) if v == int(v) else t
 
 
-def read_csv_frame(path: Path) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+def read_csv_frame(path: Path) -> tuple[list[str], np.ndarray, dict[str, np.ndarray]]:
     """(labels [N], xyz [N,3], {column name: [N]}) of one frame CSV."""
     with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+        rows = [r for r in csv.reader(f) if r]
     if len(rows) < 2 or len(rows[0]) < 4:
         raise ConvertError(f"{path}: header: need a header row 'label,x,y,z[,fields...]' and at "
                            f"least one node row")
     header = [h.strip() for h in rows[0]]
+    if any(len(r) != len(header) for r in rows[1:]):
+        row = next(k for k, r in enumerate(rows[1:], 2) if len(r) != len(header))
+        raise ConvertError(f"{path}: line {row}: {len(rows[row - 1])} columns, the header has "
+                           f"{len(header)}")
     try:
-        table = np.array([[float(x) for x in r] for r in rows[1:] if r], np.float64)
+        table = np.array([[float(x) for x in r[1:]] for r in rows[1:]], np.float64)
     except ValueError as e:
         raise ConvertError(f"{path}: rows: not a number ({e})") from None
-    if table.ndim != 2 or table.shape[1] != len(header):
-        raise ConvertError(f"{path}: rows: every row needs {len(header)} columns like the header")
-    labels = table[:, 0].astype(np.int64)
-    unique, counts = np.unique(labels, return_counts=True)
-    if np.any(counts > 1):
-        raise ConvertError(f"{path}: label {int(unique[np.argmax(counts > 1)])}: appears more "
-                           f"than once")
-    return labels, table[:, 1:4], {h: table[:, i] for i, h in enumerate(header) if i >= 4}
+    labels = [_label(r[0]) for r in rows[1:]]
+    if len(set(labels)) != len(labels):
+        seen: set[str] = set()
+        dup = next(x for x in labels if x in seen or seen.add(x))
+        raise ConvertError(f"{path}: label {dup}: appears more than once")
+    return labels, table[:, :3], {h: table[:, i - 1] for i, h in enumerate(header) if i >= 4}
+
+
+def _vertex_of(labels: Sequence[str], deck: Deck, path: Path, inp: Path) -> np.ndarray:
+    """Vertex index of each CSV label (plain labels in a one-instance assembly are allowed)."""
+    index = {k.upper(): i for i, k in enumerate(deck.keys)}
+    out = np.empty(len(labels), np.int64)
+    for r, lab in enumerate(labels):
+        i = index.get(lab)
+        if i is None and "." not in lab and len(deck.instances) == 1:
+            i = index.get(f"{deck.instances[0].upper()}.{lab}")
+        if i is None:
+            if "." not in lab and len(deck.instances) > 1:
+                raise ConvertError(f"{path}: label {lab}: ambiguous, {inp} has instances "
+                                   f"{', '.join(deck.instances)}; write labels as "
+                                   f"INSTANCE.LABEL")
+            raise ConvertError(f"{path}: label {lab}: not found in {inp}")
+        out[r] = i
+    return out
 
 
 def abaqus_trajectory(inp: str | Path, csv_files: Sequence[str | Path], displacement: bool = False,
@@ -82,30 +92,24 @@ def abaqus_trajectory(inp: str | Path, csv_files: Sequence[str | Path], displace
     inp = Path(inp)
     if not csv_files:
         raise ConvertError(f"{inp}: frames: empty series (no CSV files)")
-    mesh = read_mesh(inp)
-    labels = read_inp_labels(inp)
-    if len(labels) != len(mesh["mesh_pos"]):
-        raise ConvertError(f"{inp}: *NODE: {len(labels)} labels for {len(mesh['mesh_pos'])} nodes")
-    order = np.argsort(labels)
+    deck = read_deck(inp)
+    mesh = deck.mesh
     scene, keep = build_scene(mesh["mesh_pos"], node_types(mesh, kinematic, str(inp)),
                               mesh["cells_tet"], mesh["cells_hex"], mesh["facets"], str(inp))
     idx = window.indices(len(csv_files), str(inp))
     world, fields = [], {f: [] for f, col in (("stress", stress), ("peeq", peeq)) if col}
+    cache: tuple[list[str], np.ndarray] | None = None
     for k in idx:
         path = Path(csv_files[k])
         rows, xyz, columns = read_csv_frame(path)
-        pos = np.searchsorted(labels, rows, sorter=order)
-        found = pos < len(labels)
-        found[found] = labels[order[pos[found]]] == rows[found]
-        if not np.all(found):
-            bad = int(rows[np.argmin(found)])
-            raise ConvertError(f"{path}: label {bad}: not found in {inp}")
-        vertex = order[pos]
-        row_of = -np.ones(len(labels), np.int64)
+        if cache is None or cache[0] != rows:
+            cache = (rows, _vertex_of(rows, deck, path, inp))
+        vertex = cache[1]
+        row_of = -np.ones(len(deck.keys), np.int64)
         row_of[vertex] = np.arange(len(rows))
         missing = row_of[keep] < 0
         if np.any(missing):
-            bad = int(labels[keep[np.argmax(missing)]])
+            bad = deck.keys[keep[np.argmax(missing)]]
             raise ConvertError(f"{path}: label {bad}: missing (node of {inp} used by the scene)")
         rows_keep = row_of[keep]
         x = xyz[rows_keep] + (mesh["mesh_pos"][keep] if displacement else 0.0)
@@ -119,7 +123,7 @@ def abaqus_trajectory(inp: str | Path, csv_files: Sequence[str | Path], displace
                                           f"{path}: field {col}"))
     traj = {**scene, "world_pos": np.stack(world).astype(np.float32)}
     traj.update({f: np.stack(v) for f, v in fields.items()})
-    return traj
+    return checked(traj, str(inp))
 
 
 def find_inputs(src: Path) -> tuple[Path, list[Path]]:

@@ -33,6 +33,7 @@ from data_tools.convert.common import (
     scalar_field,
     write_dataset,
 )
+from data_tools.convert.inp import read_deck
 from maven_jax.data import NODE_TYPES, Dataset, NodeType
 from maven_jax.io import load_meshio, mesh_arrays, read_mesh
 
@@ -375,7 +376,8 @@ def series_trajectory(src: str | Path, rest: str | Path | None = None,
         raise ConvertError(f"{src}: positions: an XDMF time series stores one geometry; name its "
                            f"displacement field with --displacement")
     if rest is not None:
-        mesh, mesh_where = read_mesh(rest), str(rest)
+        is_deck = Path(rest).suffix.lower() == ".inp"
+        mesh, mesh_where = read_deck(rest).mesh if is_deck else read_mesh(rest), str(rest)
     elif series_mesh is not None:
         mesh, mesh_where = series_mesh, str(src)
     else:
