@@ -74,9 +74,13 @@ def _parser() -> argparse.ArgumentParser:
                        help="GGNS Cavity Grasping pickles")
     p.add_argument("src", help="folder with *_train/_eval/_test.pkl, or one .pkl")
     p.add_argument("--tets-key", default=None,
-                   help="dict key holding tissue tets (default: build them with gmsh)")
+                   help="dict key holding tissue tets (default: recover them from "
+                        "tissue_mesh_edges, else build them with gmsh from the surface)")
     p.add_argument("--no-static-handles", action="store_true",
                    help="do not mark tissue vertices that never move as HANDLE")
+    p.add_argument("--panda", choices=("drop", "kinematic"), default="drop",
+                   help="the robot arm (panda_position/panda_triangles): dropped (default, as "
+                        "GGNS does) or kept as a kinematic body; recorded in meta.json")
     p = sub.add_parser("series", parents=[common, solver],
                        help="rest mesh + VTU/VTK series, .pvd or XDMF time series")
     p.add_argument("src", nargs="+", help="one series per trajectory (.xdmf, .pvd, folder, glob)")
@@ -114,7 +118,8 @@ def run(argv: list[str] | None = None):
     if args.kind == "cavity_grasping":
         return convert_cavity_grasping(args.src, args.out, splits=args.split,
                                        tets_key=args.tets_key,
-                                       handle_static=not args.no_static_handles, **common)
+                                       handle_static=not args.no_static_handles,
+                                       panda=args.panda, **common)
     kinematic = KinematicSpec(tuple(args.kinematic_elset), tuple(args.kinematic_nset),
                               args.node_type_field, tuple(args.clamp_nset))
     splits = parse_splits(args.split)

@@ -1,13 +1,14 @@
 """Cavity Grasping (GGNS / SOFA pickles) -> dataset.
 
 A split file (`cavity_grasping_dataset_{train,eval,test}.pkl`) holds a list of per-trajectory
-dicts: `tissue_mesh_positions [T,V,3]`, `tissue_mesh_triangles [F,3]` (the cavity's closed
-surface), one or more grippers (`gripper_position[_k] [T,Vg,3]` with `gripper_triangles[_k]` or
-`gripper_mesh_triangles[_k]`), `poisson_ratio`, and more (point clouds) that are not used.
-Pickles are loaded with `safe_pickle.load` (no code runs). When the dict carries no tets, cells
-are built on the rest shape (frame 0) with gmsh from the surface triangles alone, without adding
-vertices, so every cell vertex has a known trajectory; when that is impossible (open surface,
-gmsh needs Steiner points) the trajectory is refused with a clear message.
+dicts: `tissue_mesh_positions [T,V,3]`, `tissue_mesh_edges [E,2]` (the edges of SOFA's tet
+mesh, interior vertices included), `tissue_mesh_triangles [F,3]` (its closed surface), grippers
+(`gripper_position[_k] [T,Vg,3]` with `gripper_triangles[_k]`, or `gripper_mesh_positions` with
+`gripper_mesh_triangles`), the robot arm (`panda_position`, `panda_triangles`), `poisson_ratio`,
+and point clouds that are not used. Pickles are loaded with `safe_pickle.load` (no code runs).
+Tets are recovered from the edges (every tet of a tet mesh is a 4-clique of its edge graph) and
+checked; without edges they are built on the rest shape with gmsh from the surface alone, never
+adding a vertex, so every cell vertex has a known trajectory.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from data_tools.convert.common import (
     FrameWindow,
     SplitSource,
     build_scene,
+    checked,
     orient_cells,
     write_dataset,
 )
@@ -36,7 +38,10 @@ from maven_jax.mesh import boundary_facets
 
 TISSUE_POS = "tissue_mesh_positions"
 TISSUE_TRI = "tissue_mesh_triangles"
-_GRIPPER_POS = re.compile(r"^gripper_(?:mesh_)?positions?(_\d+)?$")
+TISSUE_EDGES = "tissue_mesh_edges"
+_GRIPPER_POS = re.compile(r"^gripper_(mesh_)?positions?(_\d+)?$")
+PANDA = ("panda_position", "panda_triangles")
+PANDA_CHOICES = ("drop", "kinematic")
 SPLIT_NAMES = {"train": "train", "eval": "valid", "valid": "valid", "val": "valid",
                "test": "test"}
 
@@ -65,8 +70,77 @@ def _check_closed(triangles: np.ndarray, where: str) -> None:
     bad = [e for e, n in counts.items() if n != 2]
     if bad:
         raise ConvertError(f"{where}: {TISSUE_TRI}: surface is not closed ({len(bad)} edges not "
-                           f"shared by exactly two triangles, e.g. {list(bad[0])}); cannot build "
-                           f"volume cells from it")
+                           f"shared by exactly two triangles, e.g. {[int(v) for v in bad[0]]}); "
+                           f"cannot build volume cells from it")
+
+
+def enclosed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
+    """Volume inside a closed, consistently oriented triangle surface (divergence theorem)."""
+    x = np.asarray(points, np.float64)[triangles]
+    return abs(float(np.einsum("ij,ij->i", x[:, 0], np.cross(x[:, 1], x[:, 2])).sum()) / 6)
+
+
+def tets_from_edges(points: np.ndarray, edges: np.ndarray, triangles: np.ndarray,
+                    where: str) -> np.ndarray:
+    """The tets of a tet mesh given by its edges and its surface, checked, oriented positive.
+
+    Candidates are the 4-cliques of the edge graph with non-zero volume. Accepted only if every
+    vertex and every edge is in a tet, no face is shared by more than two tets, the faces used
+    once are exactly `triangles`, and the volumes add up to the volume the surface encloses (no
+    overlaps).
+    """
+    _check_closed(triangles, where)
+    num = len(points)
+    key = f"{where}: {TISSUE_EDGES}"
+    pairs = np.unique(np.sort(edges, axis=1), axis=0)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    adj: list[set[int]] = [set() for _ in range(num)]
+    for a, b in pairs.tolist():
+        adj[a].add(b)
+        adj[b].add(a)
+    cliques = []
+    for a, b in pairs.tolist():
+        common = sorted(w for w in adj[a] & adj[b] if w > b)
+        for i, c in enumerate(common):
+            cliques.extend((a, b, c, d) for d in common[i + 1:] if d in adj[c])
+    tets = np.array(cliques, np.int64).reshape(-1, 4)
+    scale = np.ptp(np.asarray(points, np.float64), axis=0).max() if num else 1.0
+    tets = tets[np.abs(tet_volumes(points, tets)) > 1e-9 * scale ** 3]
+    lost = np.setdiff1d(np.arange(num), tets)
+    if len(lost):
+        raise ConvertError(f"{key}: vertex {int(lost[0])} is in no tetrahedron of the edge graph "
+                           f"({len(lost)} such vertices); refusing to drop them")
+    tets = orient_cells(np.asarray(points, np.float64), tets, f"{where}: tets from edges")
+    faces = np.sort(tets[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
+    uniq, count = np.unique(faces, axis=0, return_counts=True)
+    surface = {tuple(t) for t in np.sort(triangles, axis=1).tolist()}
+    boundary = {tuple(f) for f in uniq[count == 1].tolist()}
+    ordered = np.sort(tets, axis=1)
+    covered = {tuple(e) for e in ordered[:, [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]]
+               .reshape(-1, 2).tolist()}
+    stray = [e for e in pairs.tolist() if tuple(e) not in covered]
+    volume, want = float(np.sum(tet_volumes(points, tets))), enclosed_volume(points, triangles)
+    problem = None
+    if np.any(count > 2):
+        problem = f"{int(np.sum(count > 2))} faces are shared by more than two 4-cliques"
+    elif boundary != surface:
+        problem = (f"the boundary of the 4-cliques has {len(boundary)} faces, "
+                   f"{len(boundary & surface)} of the {len(surface)} {TISSUE_TRI}")
+    elif stray:
+        problem = f"edge {[int(v) for v in stray[0]]} is in no tetrahedron"
+    elif abs(volume - want) > 1e-6 * want:
+        problem = f"tet volumes add up to {volume:g}, the surface encloses {want:g} (overlaps)"
+    if problem:
+        raise ConvertError(f"{key}: not the edges of a tet mesh of the surface: {problem}; "
+                           f"name a tets key with --tets-key")
+    return tets
+
+
+def tet_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Signed volumes of tets [C,4] (float64)."""
+    x = np.asarray(points, np.float64)[tets]
+    return np.einsum("ij,ij->i", np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]),
+                     x[:, 3] - x[:, 0]) / 6
 
 
 def tetrahedralize_surface(points: np.ndarray, triangles: np.ndarray, where: str) -> np.ndarray:
@@ -119,34 +193,81 @@ def tetrahedralize_surface(points: np.ndarray, triangles: np.ndarray, where: str
     return tets
 
 
-def gripper_surfaces(d: Mapping[str, Any], where: str) -> list[tuple[str, str]]:
-    """(positions key, triangles key) of every gripper body in a trajectory dict."""
+def kinematic_surfaces(d: Mapping[str, Any], where: str, panda: str = "drop"
+                       ) -> list[tuple[str, str]]:
+    """(positions key, triangles key) of every kinematic body: grippers, and the panda arm
+    when `panda == "kinematic"`.
+
+    `gripper_position[_k]` pairs with `gripper_triangles[_k]`, `gripper_mesh_positions[_k]`
+    with `gripper_mesh_triangles[_k]`; a `gripper_position` without triangles that sits beside
+    a gripper mesh (GGNS test files: the gripper's point) is skipped; a lone point is refused.
+    """
     pairs = []
     for key in sorted(k for k in d if isinstance(k, str) and _GRIPPER_POS.match(k)):
-        suffix = _GRIPPER_POS.match(key).group(1) or ""
-        candidates = [f"gripper_triangles{suffix}", f"gripper_mesh_triangles{suffix}",
-                      "gripper_triangles", "gripper_mesh_triangles"]
-        tri = next((c for c in candidates if c in d), None)
-        if tri is None:
-            raise ConvertError(f"{where}: field gripper_triangles{suffix}: missing (the surface "
-                               f"of {key})")
-        pairs.append((key, tri))
+        mesh, suffix = (g or "" for g in _GRIPPER_POS.match(key).groups())
+        tri = f"gripper_{mesh}triangles{suffix}"
+        if tri in d:
+            pairs.append((key, tri))
+            continue
+        if not mesh and f"gripper_mesh_positions{suffix}" in d:
+            continue
+        shape = np.shape(d[key])
+        if len(shape) == 2 or (len(shape) == 3 and shape[1] == 1):
+            raise ConvertError(f"{where}: field {key}: one point per frame and no gripper mesh "
+                               f"({tri} or gripper_mesh_positions): a point has no surface to be "
+                               f"a kinematic body")
+        raise ConvertError(f"{where}: field {tri}: missing (the surface of {key})")
     if not pairs:
         raise ConvertError(f"{where}: field gripper_position: missing (no gripper_position[_k] "
                            f"key; have: {sorted(map(str, d))})")
+    if panda == "kinematic" and PANDA[0] in d:
+        pairs.append(PANDA)
     return pairs
 
 
+def tissue_tets(d: Mapping[str, Any], rest: np.ndarray, triangles: np.ndarray, where: str,
+                tets_key: str | None) -> np.ndarray:
+    """Tissue tets: `tets_key`, else recovered from `tissue_mesh_edges`, else built by gmsh
+    from the surface; refused if any tissue vertex would be in no tet."""
+    num = len(rest)
+    if tets_key is not None:
+        tets = _array(d, tets_key, where, (None, 4), "i").astype(np.int64)
+    elif TISSUE_EDGES in d:
+        edges = _array(d, TISSUE_EDGES, where, (None, None), "i").astype(np.int64)
+        if edges.ndim == 2 and edges.shape[0] == 2 and edges.shape[1] != 2:
+            edges = edges.T  # PyG edge_index layout [2, E]
+        if edges.shape[1] != 2 or edges.min(initial=0) < 0 or edges.max(initial=0) >= num:
+            raise ConvertError(f"{where}: field {TISSUE_EDGES}: expected vertex pairs [E, 2] "
+                               f"in [0, {num}), got {list(edges.shape)}")
+        tets = tets_from_edges(rest, edges, triangles, where)
+    else:
+        inner = np.setdiff1d(np.arange(num), triangles)
+        if len(inner):
+            raise ConvertError(f"{where}: field {TISSUE_EDGES}: missing, and {len(inner)} tissue "
+                               f"vertices (e.g. {int(inner[0])}) are on no surface triangle: a "
+                               f"volume mesh's interior cannot be rebuilt from its surface; pass "
+                               f"--tets-key")
+        tets = tetrahedralize_surface(rest, triangles, where)
+    lost = np.setdiff1d(np.arange(num), tets)
+    if len(lost):
+        raise ConvertError(f"{where}: tissue vertex {int(lost[0])} is in no tet ({len(lost)} "
+                           f"such vertices); refusing to drop them")
+    return tets
+
+
 def cg_trajectory(d: Mapping[str, Any], where: str, window: FrameWindow = ALL_FRAMES,
-                  tets_key: str | None = None, handle_static: bool = True
-                  ) -> dict[str, np.ndarray]:
+                  tets_key: str | None = None, handle_static: bool = True,
+                  panda: str = "drop") -> dict[str, np.ndarray]:
     """One Cavity Grasping trajectory dict -> dataset trajectory.
 
     The cavity's vertices are NORMAL (HANDLE when `handle_static` and they never move), the
-    grippers' OBSTACLE with their triangles as `obstacle_facets`. Rest shape = frame 0.
+    grippers' (and with `panda="kinematic"` the arm's) OBSTACLE with their triangles as
+    `obstacle_facets`. Rest shape = frame 0.
     """
     if not isinstance(d, Mapping):
         raise ConvertError(f"{where}: expected a dict, got {type(d).__name__}")
+    if panda not in PANDA_CHOICES:
+        raise ConvertError(f"{where}: --panda {panda}: expected one of {', '.join(PANDA_CHOICES)}")
     tissue = _array(d, TISSUE_POS, where, (None, None, 3), "f").astype(np.float64)
     num_frames, num_tissue = tissue.shape[:2]
     if num_frames == 0:
@@ -155,13 +276,10 @@ def cg_trajectory(d: Mapping[str, Any], where: str, window: FrameWindow = ALL_FR
     if triangles.size and (triangles.min() < 0 or triangles.max() >= num_tissue):
         raise ConvertError(f"{where}: field {TISSUE_TRI}: vertex index out of range "
                            f"[0, {num_tissue})")
-    if tets_key is not None:
-        tets = _array(d, tets_key, where, (None, 4), "i").astype(np.int64)
-    else:
-        tets = tetrahedralize_surface(tissue[0], triangles, where)
+    tets = tissue_tets(d, tissue[0], triangles, where, tets_key)
     positions, facets = [tissue], []
     offset = num_tissue
-    for pos_key, tri_key in gripper_surfaces(d, where):
+    for pos_key, tri_key in kinematic_surfaces(d, where, panda):
         pos = _array(d, pos_key, where, (num_frames, None, 3), "f").astype(np.float64)
         tri = _array(d, tri_key, where, (None, 3), "i").astype(np.int64)
         if tri.size and (tri.min() < 0 or tri.max() >= pos.shape[1]):
@@ -179,7 +297,7 @@ def cg_trajectory(d: Mapping[str, Any], where: str, window: FrameWindow = ALL_FR
     scene, keep = build_scene(world[0], node_type, tets, np.zeros((0, 8), np.int64),
                               np.concatenate(facets), where)
     frames = window.indices(num_frames, where)
-    return {**scene, "world_pos": world[frames][:, keep].astype(np.float32)}
+    return checked({**scene, "world_pos": world[frames][:, keep].astype(np.float32)}, where)
 
 
 def split_files(src: Path) -> dict[str, Path]:
@@ -208,9 +326,12 @@ def convert_cavity_grasping(src: str | Path, out: str | Path, splits: list[str] 
                             max_trajectories: int | None = None,
                             window: FrameWindow = ALL_FRAMES, tets_key: str | None = None,
                             handle_static: bool = True, per_shard: int = 16,
-                            overwrite: bool = False, units: Mapping[str, str] | None = None
-                            ) -> Dataset:
-    """Convert GGNS Cavity Grasping pickles (a folder of split files, or one file) at `src`."""
+                            overwrite: bool = False, units: Mapping[str, str] | None = None,
+                            panda: str = "drop") -> Dataset:
+    """Convert GGNS Cavity Grasping pickles (a folder of split files, or one file) at `src`.
+
+    `panda`: "drop" (default; GGNS does not use the arm) or "kinematic" (an OBSTACLE surface).
+    """
     src = Path(src)
     files = split_files(src)
     wanted = splits or list(files)
@@ -227,11 +348,12 @@ def convert_cavity_grasping(src: str | Path, out: str | Path, splits: list[str] 
         def trajectories(content=content, path=path) -> Iterator[dict[str, np.ndarray]]:
             for k, d in enumerate(content):
                 yield cg_trajectory(d, f"{path}: trajectory {k}", window, tets_key,
-                                    handle_static)
+                                    handle_static, panda)
 
         sources[split] = SplitSource(len(content), trajectories())
     params = {"src": str(src), "window": window._asdict(), "tets_key": tets_key,
               "handle_static": handle_static, "max_trajectories": max_trajectories,
+              "panda": "kinematic body" if panda == "kinematic" else "dropped",
               "poisson_ratio": poisson}
     return write_dataset(out, "cavity_grasping", sources,
                          {"converter": "cavity_grasping", "params": params},

@@ -1,0 +1,124 @@
+"""Cavity Grasping converter on pickles in the GGNS layout: SOFA volume meshes with interior
+vertices (tets recovered from `tissue_mesh_edges`), the gripper point/mesh variants, the panda
+arm, and refusals that print plain integers."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from data_tools.convert.cavity_grasping import convert_cavity_grasping
+from data_tools.convert.common import ConvertError
+from maven_jax import data, meshgen
+from maven_jax.mesh import boundary_facets
+
+SIZE = 10.0
+
+
+def tet_edges(tets):
+    pairs = tets[:, [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]].reshape(-1, 2)
+    return np.unique(np.sort(pairs, axis=1), axis=0)
+
+
+def box_surface(origin, size):
+    pts, tets = meshgen.tet_box((1, 1, 1), size=size, origin=origin)
+    return pts, boundary_facets(tets, None)[:, :3].astype(np.int64)
+
+
+def ggns_dict(num_frames=5, seed=0, gripper="mesh"):
+    """A 3x3x3-block tissue (64 vertices, 8 interior) as SOFA gives it: positions per frame,
+    its tet edges, its surface; a gripper box; the panda arm (a box far away)."""
+    rng = np.random.default_rng(seed)
+    pts, tets = meshgen.tet_box((3, 3, 3), size=(3 * SIZE,) * 3)
+    motion = rng.normal(0, 0.05, (num_frames, *pts.shape))
+    motion[0] = 0
+    tissue = (pts + motion).astype(np.float32)
+    g_pts, g_tri = box_surface((0.0, 0.0, 3 * SIZE + 1), (5.0, 5.0, 5.0))
+    p_pts, p_tri = box_surface((100.0, 0.0, 0.0), (10.0, 10.0, 50.0))
+    lift = np.linspace(0, 2, num_frames)[:, None, None] * [0, 0, 1]
+    d = {"tissue_mesh_positions": tissue,
+         "tissue_mesh_triangles": boundary_facets(tets, None)[:, :3].astype(np.int64),
+         "tissue_mesh_edges": tet_edges(tets),
+         "panda_position": np.repeat(p_pts[None], num_frames, 0).astype(np.float32),
+         "panda_triangles": p_tri,
+         "tissue_pcd_points": [rng.normal(size=(7, 3)) for _ in range(num_frames)],
+         "poisson_ratio": np.float64(0.3)}
+    if gripper == "mesh":
+        d["gripper_position"] = (g_pts - lift).astype(np.float32)
+        d["gripper_triangles"] = g_tri
+    else:  # GGNS test split: the gripper's point, and its mesh as gripper_mesh_*
+        d["gripper_position"] = (np.zeros((1, 3)) - lift).astype(np.float32)
+        d["gripper_mesh_positions"] = (g_pts - lift).astype(np.float32)
+        d["gripper_mesh_triangles"] = g_tri
+    return d, tets
+
+
+def _write(tmp_path, trajs, name="cavity_grasping_dataset_test.pkl"):
+    src = tmp_path / "src"
+    src.mkdir(exist_ok=True)
+    (src / name).write_bytes(pickle.dumps(trajs))
+    return src
+
+
+def test_tets_are_recovered_from_the_edges(tmp_path):
+    d, tets = ggns_dict()
+    ds = convert_cavity_grasping(_write(tmp_path, [d]), tmp_path / "ds")
+    traj = ds.split("test")[0]
+    num = d["tissue_mesh_positions"].shape[1]
+    assert num == 64
+    world = np.concatenate([d["tissue_mesh_positions"], d["gripper_position"]], axis=1)
+    np.testing.assert_array_equal(traj["world_pos"], world)  # no vertex lost, panda dropped
+    assert {tuple(sorted(t)) for t in traj["cells_tet"].tolist()} == {
+        tuple(sorted(t)) for t in tets.tolist()}
+    x = traj["mesh_pos"].astype(np.float64)[traj["cells_tet"]]
+    vol = np.einsum("ij,ij->i", np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]),
+                    x[:, 3] - x[:, 0]) / 6
+    assert np.all(vol > 0) and vol.sum() == pytest.approx((3 * SIZE) ** 3, rel=1e-6)
+    assert np.all(traj["node_type"][num:] == data.NodeType.OBSTACLE)
+    assert len(traj["obstacle_facets"]) == 12
+    assert ds.meta["source"]["params"]["panda"] == "dropped"
+
+    kept = convert_cavity_grasping(tmp_path / "src", tmp_path / "kept", panda="kinematic")
+    traj = kept.split("test")[0]
+    assert traj["world_pos"].shape[1] == 64 + 8 + 8 and len(traj["obstacle_facets"]) == 24
+    np.testing.assert_array_equal(traj["world_pos"][:, -8:], d["panda_position"])
+    assert kept.meta["source"]["params"]["panda"] == "kinematic body"
+
+
+def test_gripper_point_beside_its_mesh_uses_the_mesh(tmp_path):
+    d, _ = ggns_dict(gripper="point")
+    traj = convert_cavity_grasping(_write(tmp_path, [d]), tmp_path / "ds").split("test")[0]
+    np.testing.assert_array_equal(traj["world_pos"][:, 64:], d["gripper_mesh_positions"])
+    del d["gripper_mesh_positions"], d["gripper_mesh_triangles"]
+    msg = _refused(tmp_path, d)
+    assert "trajectory 0: field gripper_position: one point per frame and no gripper mesh" in msg
+
+
+def _refused(tmp_path, d):
+    src = _write(tmp_path, [d], "x_train.pkl")
+    with pytest.raises(ConvertError) as err:
+        convert_cavity_grasping(src, tmp_path / "out", splits=["train"])
+    msg = str(err.value)
+    assert "\n" not in msg and "np." not in msg and "x_train.pkl" in msg
+    return msg
+
+
+def test_bad_edges_and_interior_vertices_are_refused(tmp_path):
+    d, _ = ggns_dict()
+    inner = d["tissue_mesh_edges"]
+    d["tissue_mesh_edges"] = inner[1:]  # one edge missing: its tets are not 4-cliques
+    msg = _refused(tmp_path, d)
+    assert "trajectory 0: tissue_mesh_edges: not the edges of a tet " \
+        "mesh of the surface" in msg and "--tets-key" in msg
+    d["tissue_mesh_edges"] = np.concatenate([inner, [[0, 63]]])  # a stray edge across the box
+    assert "edge [0, 63] is in no tetrahedron" in _refused(tmp_path, d)
+    del d["tissue_mesh_edges"]
+    msg = _refused(tmp_path, d)
+    assert "field tissue_mesh_edges: missing, and 8 tissue vertices (e.g. 21) are on no " \
+        "surface triangle" in msg
+    d, _ = ggns_dict()
+    d["tissue_mesh_triangles"] = d["tissue_mesh_triangles"][1:]
+    msg = _refused(tmp_path, d)
+    assert "surface is not closed (3 edges not shared by exactly two triangles, e.g. [" in msg
