@@ -155,6 +155,62 @@ def test_actuator_split_keeps_plate_cells_and_actuator_boundary(tmp_path):
     np.testing.assert_array_equal(traj["node_type"], rec["node_type"][0, back, 0])
 
 
+def surface_actuator_record(extra_point=None, num_frames=4):
+    """A record whose actuator is given by vertices only (in no cell): a 0.5 box's 8 corners,
+    the centre of its top face and the midpoint of one edge (points inside flat faces)."""
+    rec, plate_tets, _ = plate_with_actuator(1, num_frames)
+    num_plate = int(plate_tets.max()) + 1
+    lo, hi = np.float32([1.2, 0.7, 1.2]), np.float32([1.7, 1.2, 1.7])
+    corners = [[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
+               for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+    act = np.array([*corners, [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2]],
+                    [lo[0], lo[1], (lo[2] + hi[2]) / 2], *([extra_point] if extra_point else [])],
+                   np.float32)
+    mesh_pos = np.concatenate([rec["mesh_pos"][0, :num_plate], act])
+    node_type = np.zeros(len(mesh_pos), np.int32)
+    node_type[:num_plate] = rec["node_type"][0, :num_plate, 0]
+    node_type[num_plate:] = data.NodeType.OBSTACLE
+    t = np.linspace(0, 1, num_frames, dtype=np.float32)[:, None, None]
+    world = np.concatenate([rec["world_pos"][:, :num_plate], act - t * np.float32([0, 0, 0.2])],
+                           axis=1)
+    out = {"cells": plate_tets[None].astype(np.int32), "mesh_pos": mesh_pos[None],
+           "node_type": node_type[None, :, None], "world_pos": world,
+           "stress": np.zeros((num_frames, len(mesh_pos), 1), np.float32)}
+    return out, num_plate, len(act)
+
+
+def test_actuator_without_cells_is_refused_or_given_its_hull(tmp_path):
+    rec, num_plate, num_act = surface_actuator_record()
+    path = write_dp(tmp_path / "src", [rec])
+    with pytest.raises(ConvertError) as err:
+        deforming_plate.convert_deforming_plate(tmp_path / "src", tmp_path / "out")
+    assert str(err.value) == (f"{path}: record 0: actuator: 10 of its 10 vertices (node type 1) "
+                              f"are in no cell, so the record gives no actuator surface; pass "
+                              f"--actuator-hull to use their convex hull (a convex actuator)")
+    ds = deforming_plate.convert_deforming_plate(tmp_path / "src", tmp_path / "hull",
+                                                 actuator_hull=True)
+    traj = ds.split("train")[0]
+    np.testing.assert_array_equal(traj["world_pos"], rec["world_pos"])  # no vertex dropped
+    assert np.sum(traj["node_type"] == data.NodeType.OBSTACLE) == num_act
+    facets = traj["obstacle_facets"]
+    assert np.all(facets[:, 3] == -1) and set(facets[:, :3].ravel()) == set(
+        range(num_plate, num_plate + num_act))
+    edges = Counter(tuple(sorted(e)) for f in facets[:, :3].tolist()
+                    for e in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0])))
+    assert set(edges.values()) == {2}  # closed
+    x = traj["mesh_pos"].astype(np.float64)[facets[:, :3]]
+    signed = np.einsum("ij,ij->i", x[:, 0], np.cross(x[:, 1], x[:, 2])).sum() / 6
+    assert signed == pytest.approx(0.5 ** 3, rel=1e-5)  # outward, and the box's volume
+    np.testing.assert_array_equal(traj["cells_tet"], rec["cells"][0])
+
+    rec, *_ = surface_actuator_record(extra_point=[1.45, 0.95, 1.45])  # a point inside
+    write_dp(tmp_path / "src2", [rec])
+    with pytest.raises(ConvertError, match=r"record 0: actuator: 1 actuator vertices lie inside "
+                                           r"the convex hull of the others"):
+        deforming_plate.convert_deforming_plate(tmp_path / "src2", tmp_path / "out2",
+                                                actuator_hull=True)
+
+
 def test_frame_window_and_max_trajectories(tmp_path):
     records = [plate_with_actuator(seed, num_frames=9)[0] for seed in range(3)]
     write_dp(tmp_path / "src", records, split="valid")

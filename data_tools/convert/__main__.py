@@ -70,6 +70,10 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("deforming_plate", parents=[common],
                        help="MeshGraphNets Deforming Plate (meta.json + *.tfrecord)")
     p.add_argument("src", help="folder with meta.json and train/valid/test.tfrecord")
+    p.add_argument("--actuator-hull", action="store_true",
+                   help="actuator vertices in no cell get their convex hull (at rest) as "
+                        "kinematic surface, checked to pass through every one of them "
+                        "(default: refuse such records)")
     p = sub.add_parser("cavity_grasping", parents=[common],
                        help="GGNS Cavity Grasping pickles")
     p.add_argument("src", help="folder with *_train/_eval/_test.pkl, or one .pkl")
@@ -114,7 +118,8 @@ def run(argv: list[str] | None = None):
               "per_shard": args.per_shard, "overwrite": args.overwrite,
               "units": _units(args.units)}
     if args.kind == "deforming_plate":
-        return convert_deforming_plate(args.src, args.out, splits=args.split, **common)
+        return convert_deforming_plate(args.src, args.out, splits=args.split,
+                                       actuator_hull=args.actuator_hull, **common)
     if args.kind == "cavity_grasping":
         return convert_cavity_grasping(args.src, args.out, splits=args.split,
                                        tets_key=args.tets_key,

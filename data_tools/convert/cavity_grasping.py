@@ -14,7 +14,6 @@ adding a vertex, so every cell vertex has a known trajectory.
 from __future__ import annotations
 
 import re
-from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ from data_tools.convert.common import (
     FrameWindow,
     SplitSource,
     build_scene,
+    check_closed,
     checked,
     orient_cells,
     write_dataset,
@@ -65,13 +65,10 @@ def _array(d: Mapping[str, Any], key: str, where: str, shape: tuple, kind: str) 
 
 
 def _check_closed(triangles: np.ndarray, where: str) -> None:
-    edges = np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    counts = Counter(map(tuple, edges))
-    bad = [e for e, n in counts.items() if n != 2]
-    if bad:
-        raise ConvertError(f"{where}: {TISSUE_TRI}: surface is not closed ({len(bad)} edges not "
-                           f"shared by exactly two triangles, e.g. {[int(v) for v in bad[0]]}); "
-                           f"cannot build volume cells from it")
+    try:
+        check_closed(triangles, f"{where}: {TISSUE_TRI}")
+    except ConvertError as e:
+        raise ConvertError(f"{e}; cannot build volume cells from it") from None
 
 
 def enclosed_volume(points: np.ndarray, triangles: np.ndarray) -> float:

@@ -81,6 +81,16 @@ def orient_cells(mesh_pos: np.ndarray, cells: np.ndarray, where: str) -> np.ndar
     return out
 
 
+def check_closed(triangles: np.ndarray, where: str) -> None:
+    """Refuse a triangle surface with an edge not shared by exactly two triangles."""
+    edges = np.sort(np.asarray(triangles)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    uniq, count = np.unique(edges, axis=0, return_counts=True)
+    bad = uniq[count != 2]
+    if len(bad):
+        raise ConvertError(f"{where}: surface is not closed ({len(bad)} edges not shared by "
+                           f"exactly two triangles, e.g. {bad[0].tolist()})")
+
+
 def _unique_facets(facets: np.ndarray) -> np.ndarray:
     """Drop repeated facets (same vertex set), keeping the first orientation."""
     if len(facets) == 0:
