@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -102,6 +103,16 @@ def mesh_arrays(mesh: meshio.Mesh, where: str) -> dict[str, Any]:
     return out
 
 
+def error_text(e: BaseException) -> str:
+    """An exception as plain words for a one-line message: no class name, no numpy reprs."""
+    text = " ".join(re.sub(r"np\.\w+\(([^()]*)\)", r"\1", str(e)).split())
+    if len(text) > 1 and text[0] == text[-1] and text[0] in "'\"":
+        text = text[1:-1]
+    if isinstance(e, KeyError):
+        return f"missing entry {text}" if text else "missing entry"
+    return text or "unreadable"
+
+
 def load_meshio(path: str | os.PathLike) -> meshio.Mesh:
     """`meshio.read` that raises `MeshReadError` naming the file instead of exiting.
 
@@ -121,7 +132,7 @@ def load_meshio(path: str | os.PathLike) -> meshio.Mesh:
         try:
             return read(path)
         except Exception as e:  # readers raise anything on a foreign or damaged file
-            errors.append(f"{type(e).__name__}: {e}")
+            errors.append(error_text(e))
     raise MeshReadError(f"{path}: cannot read mesh ({'; '.join(errors)})")
 
 

@@ -127,7 +127,8 @@ def test_bad_series_inputs(tmp_path):
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "step_0.vtu").write_text("<VTKFile> truncated")
-    assert f"{broken / 'step_0.vtu'}: cannot read mesh" in _error(tmp_path, [broken], rest=rest)
+    msg = _error(tmp_path, [broken], rest=rest)
+    assert f"{broken / 'step_0.vtu'}: cannot read mesh" in msg and "Error" not in msg
     points, cells, u, *_ = scene
     meshio.Mesh(points[:-1], cells[:2], point_data={"U": u[2][:-1]}).write(src / "step_2.vtu")
     msg = _error(tmp_path, [src], rest=rest, fields=FieldMap(displacement="U"))

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from data_tools.convert.common import ConvertError
+from maven_jax.io import error_text
 
 _NUMPY = {
     ("multiarray", "_reconstruct"),
@@ -64,4 +65,4 @@ def load(path: str | Path) -> Any:
         raise
     except (pickle.UnpicklingError, EOFError, OSError, ValueError, TypeError,
             AttributeError) as e:
-        raise ConvertError(f"{path}: pickle: cannot load ({type(e).__name__}: {e})") from e
+        raise ConvertError(f"{path}: pickle: cannot load ({error_text(e)})") from None

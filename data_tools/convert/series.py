@@ -35,7 +35,7 @@ from data_tools.convert.common import (
 )
 from data_tools.convert.inp import read_deck
 from maven_jax.data import NODE_TYPES, Dataset, NodeType
-from maven_jax.io import load_meshio, mesh_arrays, read_mesh
+from maven_jax.io import error_text, load_meshio, mesh_arrays, read_mesh
 
 FRAME_SUFFIXES = (".vtu", ".vtk")
 XDMF_SUFFIXES = (".xdmf", ".xmf")
@@ -200,8 +200,8 @@ def read_frames(src: Path) -> tuple[dict[str, Any] | None, list[Frame]]:
                     t, point_data, _ = reader.read_data(k)
                     frames.append(Frame(t, np.asarray(points), point_data, f"{src}: frame {k}"))
         except (meshio.ReadError, OSError, KeyError, ValueError) as e:
-            raise ConvertError(f"{src}: cannot read the XDMF time series "
-                               f"({type(e).__name__}: {e})") from e
+            raise ConvertError(f"{src}: cannot read the XDMF time series ({error_text(e)})"
+                               ) from None
         # per-step attributes only: static fields (e.g. node types) come from the first step
         first = frames[0].point_data if frames else {}
         mesh = mesh_arrays(meshio.Mesh(points, cells, point_data=first), str(src))
