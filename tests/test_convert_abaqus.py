@@ -112,12 +112,12 @@ def test_inp_and_csv_round_trip_through_xdmf(tmp_path):
 def test_displacement_columns(tmp_path):
     pts = nodes()
     inp = write_inp(tmp_path / "job", pts)
-    frames = write_frames(tmp_path / "job", pts, num_frames=2)
+    frames = write_frames(tmp_path / "job", pts, num_frames=3)
     ds = convert_abaqus([tmp_path / "job"], tmp_path / "ds", displacement=True,
                         kinematic=KinematicSpec(cell_sets=("PUNCH",)))
     traj = ds.split("train")[0]
     labels = [k for k in pts if k != 50]
-    want = np.array([[pts[lab] + frames[k][lab][0] for lab in labels] for k in range(2)])
+    want = np.array([[pts[lab] + frames[k][lab][0] for lab in labels] for k in range(3)])
     np.testing.assert_array_equal(traj["world_pos"], want.astype(np.float32))
     assert inp.exists() and ds.fields == data.REQUIRED_FIELDS
 
@@ -158,13 +158,13 @@ def test_bad_abaqus_inputs(tmp_path, case, expect):
 def test_cli_abaqus(tmp_path):
     pts = nodes()
     write_inp(tmp_path / "job", pts)
-    write_frames(tmp_path / "job", pts, num_frames=3)
+    write_frames(tmp_path / "job", pts, num_frames=5)
     code = main(["abaqus", str(tmp_path / "job"), "--out", str(tmp_path / "ds"),
                  "--kinematic-elset", "PUNCH", "--clamp-nset", "CLAMP", "--stress", "S_Mises",
                  "--peeq", "PEEQ", "--dt", "0.1", "--stride", "2"])
     assert code == 0
     ds = data.Dataset(tmp_path / "ds")
     traj = ds.split("train")[0]
-    assert ds.dt == pytest.approx(0.2) and traj["world_pos"].shape[0] == 2
+    assert ds.dt == pytest.approx(0.2) and traj["world_pos"].shape[0] == 3
     assert ds.fields == (*data.REQUIRED_FIELDS, "stress", "peeq")
     assert np.sum(traj["node_type"] == data.NodeType.HANDLE) == 4

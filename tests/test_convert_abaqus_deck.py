@@ -135,12 +135,14 @@ def flat_deck_with_include(folder):
 
 def test_comments_inside_node_blocks_and_relative_include(tmp_path, monkeypatch):
     inp = flat_deck_with_include(tmp_path / "job")
-    write_csv(inp.parent / "cube_1.csv", [(k, x, y, z + 0.5) for k, (x, y, z) in CUBE.items()])
+    for f in range(3):
+        write_csv(inp.parent / f"cube_{f}.csv", [(k, x, y, z + 0.5 * f)
+                                                 for k, (x, y, z) in CUBE.items()])
     monkeypatch.chdir(tmp_path)  # the include resolves against the deck, not the cwd
     ds = convert_abaqus([inp], tmp_path / "ds", kinematic=KinematicSpec(handle_sets=("BASE",)))
     traj = ds.split("train")[0]
     np.testing.assert_array_equal(traj["mesh_pos"], np.float32(list(CUBE.values())))
-    np.testing.assert_array_equal(traj["world_pos"][0], traj["mesh_pos"] + [0, 0, 0.5])
+    np.testing.assert_array_equal(traj["world_pos"][1], traj["mesh_pos"] + [0, 0, 0.5])
     np.testing.assert_array_equal(traj["cells_hex"], [np.arange(8)])
     assert np.sum(traj["node_type"] == data.NodeType.HANDLE) == 4
 
@@ -179,8 +181,9 @@ def test_bad_number_in_included_file_and_refusal_names_the_source(tmp_path):
                                            r"\*NODE: not a number in '3, 1\., one, 0\.'"):
         convert_abaqus([inp], tmp_path / "ds")
     inp = flat_deck_with_include(tmp_path / "job2")
-    write_csv(inp.parent / "cube_1.csv", [(k, x, y, "nan" if k == 7 else z)
-                                          for k, (x, y, z) in CUBE.items()])
+    for f in range(3):
+        write_csv(inp.parent / f"cube_{f}.csv", [(k, x, y, "nan" if k == 7 and f == 1 else z)
+                                                 for k, (x, y, z) in CUBE.items()])
     with pytest.raises(data.DatasetError) as err:
         convert_abaqus([inp], tmp_path / "ds2")
     msg = str(err.value)

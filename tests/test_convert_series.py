@@ -86,7 +86,7 @@ def test_vtu_series_round_trip_through_xdmf(tmp_path):
 
 
 def test_pvd_with_deformed_points_and_times(tmp_path):
-    scene = solver_scene(num_frames=5)
+    scene = solver_scene(num_frames=7)
     points, _, u, stress, _, _ = scene
     src = write_vtu_series(tmp_path / "run", scene, pvd=True, deformed=True)
     ds = convert_series([src, src], tmp_path / "ds", fields=FieldMap(stress="S_Mises"),
@@ -95,10 +95,10 @@ def test_pvd_with_deformed_points_and_times(tmp_path):
     assert set(ds.splits) == {"train", "test"} and ds.dt == pytest.approx(0.5)
     assert ds.fields == (*data.REQUIRED_FIELDS, "stress")
     traj = ds.split("test")[0]
-    # rest = first frame's points (no --rest given); frames 1 and 3 kept
+    # rest = first frame's points (no --rest given); frames 1, 3 and 5 kept
     np.testing.assert_array_equal(traj["mesh_pos"], (points + u[0]).astype(np.float32))
-    np.testing.assert_array_equal(traj["world_pos"], (points + u[[1, 3]]).astype(np.float32))
-    np.testing.assert_array_equal(traj["stress"][..., 0], stress[[1, 3]].astype(np.float32))
+    np.testing.assert_array_equal(traj["world_pos"], (points + u[[1, 3, 5]]).astype(np.float32))
+    np.testing.assert_array_equal(traj["stress"][..., 0], stress[[1, 3, 5]].astype(np.float32))
     # the rigid plate (a surface on vertices of no cell) became kinematic by construction
     assert np.all(traj["node_type"][-4:] == data.NodeType.OBSTACLE)
 

@@ -167,7 +167,7 @@ def _parse(deck: Path) -> tuple[dict[str | None, _Scope], list[_Instance], list[
     instances: list[_Instance] = []
     assembly_sets: list[_Set] = []
     scope, keyword, params = scopes[None], "", {}
-    in_assembly, block, current, pending = False, None, None, None
+    in_assembly, in_instance, block, current, pending = False, False, None, None, None
     for line in _lines(deck, deck):
         if line.text.startswith("*"):
             if pending is not None:
@@ -175,6 +175,10 @@ def _parse(deck: Path) -> tuple[dict[str | None, _Scope], list[_Instance], list[
                                    f"',' but the next line is a keyword")
             keyword, params = keyword_params(line.text)
             block = current = None
+            if in_instance and keyword in ("*NODE", "*ELEMENT", "*NSET", "*ELSET"):
+                raise ConvertError(f"{_where(deck, line, keyword)}: inside *INSTANCE "
+                                   f"{instances[-1].name}: instances defining their own nodes, "
+                                   f"elements or sets are not supported (define them in the part)")
             if keyword == "*PART":
                 name = params.get("NAME", "")
                 if name.upper() in {str(k).upper() for k in scopes}:
@@ -182,7 +186,7 @@ def _parse(deck: Path) -> tuple[dict[str | None, _Scope], list[_Instance], list[
                                        f"twice")
                 scope = scopes[name] = _Scope()
             elif keyword in ("*END PART", "*END INSTANCE"):
-                scope = scopes[None]
+                scope, in_instance = scopes[None], False
             elif keyword in ("*ASSEMBLY", "*END ASSEMBLY"):
                 in_assembly = keyword == "*ASSEMBLY"
             elif keyword == "*INSTANCE":
@@ -191,7 +195,7 @@ def _parse(deck: Path) -> tuple[dict[str | None, _Scope], list[_Instance], list[
                                        f"{params.get('NAME', '?')} has no PART= (instances "
                                        f"defining their own nodes are not supported)")
                 instances.append(_Instance(params.get("NAME", ""), params["PART"], line, []))
-                scope = _Scope()  # nodes or sets inside an instance are not supported
+                in_instance = True
             elif keyword == "*ELEMENT":
                 etype = params.get("TYPE", "").upper()
                 if etype in _VOLUME or etype in _SURFACE:
@@ -213,7 +217,7 @@ def _parse(deck: Path) -> tuple[dict[str | None, _Scope], list[_Instance], list[
                                params.get("ELSET") if kind == "NSET" else None, line, [])
                 (assembly_sets if in_assembly else scope.sets).append(current)
             continue
-        if keyword == "*INSTANCE" and instances:
+        if keyword == "*INSTANCE":
             instances[-1].data.append(line)
         elif keyword == "*NODE":
             label, *xyz = _numbers(deck, line, keyword, 3)
