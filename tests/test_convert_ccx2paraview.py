@@ -164,6 +164,9 @@ def test_non_uniform_times_are_refused_or_resampled(tmp_path):
 def test_folder_and_pvd_give_the_same_dt(tmp_path):
     pvd, *_ = ccx_run(tmp_path / "run", [0.1, 0.2, 0.3])
     disp = FieldMap(displacement="U")
+    thirds, *_ = ccx_run(tmp_path / "thirds", [0.33333, 0.66667, 1.0])  # .frd: 5 digits
+    assert convert_series([thirds], tmp_path / "t", fields=disp).dt == pytest.approx(1 / 3,
+                                                                                     rel=1e-5)
     a = convert_series([pvd], tmp_path / "a", fields=disp)
     b = convert_series([tmp_path / "run" / "job.*.vtu"], tmp_path / "b", fields=disp)
     c = convert_series([tmp_path / "run"], tmp_path / "c", fields=disp)

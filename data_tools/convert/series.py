@@ -331,7 +331,8 @@ def uniform_step(times: np.ndarray | None, src: Path) -> float:
         raise ConvertError(f"{src}: frame times: step {k} goes from {times[k - 1]:g} to "
                            f"{times[k]:g}, not increasing (frequencies, mode numbers or steps "
                            f"restarting their time?); {hint}")
-    bad = np.abs(d - d[0]) > 1e-5 * np.abs(d[0])
+    # 0.1 % of the step, plus the round-off of times printed with 5 digits (CalculiX .frd)
+    bad = np.abs(d - d[0]) > 1e-3 * d[0] + 2e-5 * np.abs(times).max()
     if np.any(bad):
         k = int(np.argmax(bad)) + 1
         raise ConvertError(f"{src}: frame times: not uniform: step {k} ({times[k - 1]:g} -> "
@@ -425,7 +426,7 @@ def convert_series(srcs: Sequence[str | Path], out: str | Path, rest: str | Path
         for i in indices:
             traj, step = series_trajectory(srcs[i], rest, fields, kinematic, window, dt,
                                            resample_dt)
-            if dts and abs(step - dts[0][0]) > 1e-5 * dts[0][0]:
+            if dts and abs(step - dts[0][0]) > 1e-4 * dts[0][0]:
                 raise ConvertError(f"{srcs[i]}: frame times: step {step:g} differs from "
                                    f"{dts[0][1]}'s {dts[0][0]:g}; pass --dt or --resample")
             dts.append((step, srcs[i]))
