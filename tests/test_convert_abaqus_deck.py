@@ -159,6 +159,8 @@ def _line_of(path, text):
      "*NSET: node set TOP is not defined"),
     ("*INCLUDE, INPUT=mesh/nodes.inc", "*INCLUDE, INPUT=nodes.inc",
      "*INCLUDE: file 'nodes.inc' not found"),
+    ("*NSET, NSET=BASE", "*NMAP, NSET=BASE, TYPE=SCALE",
+     "*NMAP: not supported (generates or moves nodes/elements)"),
 ])
 def test_deck_errors_name_deck_line_and_keyword(tmp_path, capsys, old, new, expect):
     inp = flat_deck_with_include(tmp_path / "job")

@@ -91,7 +91,8 @@ def actuator_facets(mesh_pos: np.ndarray, node_type: np.ndarray, cells: np.ndarr
                     where: str, hull: bool) -> np.ndarray:
     """Kinematic facets [F,4] for actuator vertices that are in no cell (none: empty)."""
     in_cell = np.zeros(len(mesh_pos), bool)
-    in_cell[cells.ravel()] = True
+    flat = cells.ravel()
+    in_cell[flat[(flat >= 0) & (flat < len(mesh_pos))]] = True  # build_scene reports the rest
     orphan = np.flatnonzero((node_type == NodeType.OBSTACLE) & ~in_cell)
     stray = np.flatnonzero((node_type != NodeType.OBSTACLE) & ~in_cell)
     if len(stray):

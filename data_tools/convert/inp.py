@@ -34,6 +34,8 @@ _SURFACE = {**{t: "triangle" for t in ("R3D3", "S3", "S3R", "S3RS", "STRI3", "M3
                                        "CPS3", "CPE3")},
             **{t: "quad" for t in ("R3D4", "S4", "S4R", "S4RS", "S4R5", "M3D4", "M3D4R",
                                    "SFM3D4", "SFM3D4R", "CPS4", "CPS4R", "CPE4", "CPE4R")}}
+# keywords that create or move nodes or elements; refused rather than silently ignored
+_GENERATORS = {"*NGEN", "*NFILL", "*NCOPY", "*NMAP", "*ELGEN", "*ELCOPY"}
 _IGNORED_PREFIXES = ("B3", "T3D", "T2D", "B2", "MASS", "ROTARYI", "SPRING", "DASHPOT", "CONN")
 
 
@@ -179,6 +181,12 @@ def _parse(deck: Path) -> tuple[dict[str | None, _Scope], list[_Instance], list[
                 raise ConvertError(f"{_where(deck, line, keyword)}: inside *INSTANCE "
                                    f"{instances[-1].name}: instances defining their own nodes, "
                                    f"elements or sets are not supported (define them in the part)")
+            if keyword in _GENERATORS or (keyword in ("*NODE", "*ELEMENT") and (
+                    "INPUT" in params or params.get("SYSTEM", "R").upper() != "R")):
+                why = ("generates or moves nodes/elements" if keyword in _GENERATORS
+                       else "INPUT= or a non-rectangular SYSTEM=")
+                raise ConvertError(f"{_where(deck, line, keyword)}: not supported ({why}); "
+                                   f"write the nodes and elements out explicitly")
             if keyword == "*PART":
                 name = params.get("NAME", "")
                 if name.upper() in {str(k).upper() for k in scopes}:
