@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from data_tools.convert.__main__ import main
 from data_tools.convert.series import FieldMap, convert_series
 from maven_jax import data, meshgen
 
@@ -181,3 +182,19 @@ def test_folder_and_pvd_give_the_same_dt(tmp_path):
     with pytest.raises(data.DatasetError, match=r"other/job.pvd: frame times: step 0.2 differs "
                                                 r"from .*first/job.pvd's 0.1; pass --dt"):
         convert_series([first, other], tmp_path / "two", fields=disp)
+
+
+def test_cli_flags_for_ccx_series(tmp_path, capsys):
+    pvd, points, _, u, _ = ccx_run(tmp_path / "run", [0.0, 0.01, 0.03, 0.04])
+    out = str(tmp_path / "ds")
+    assert main(["series", str(pvd), "--out", out, "--displacement", "U"]) == 1
+    err = [e for e in capsys.readouterr().err.splitlines() if e.startswith("error:")]
+    assert len(err) == 1 and "step 2 (0.01 -> 0.03)" in err[0]
+    assert main(["series", str(pvd), "--out", out, "--displacement", "U", "--resample", "0.01",
+                 "--stress", "S_Principal:Min"]) == 0
+    ds = data.Dataset(out)
+    assert ds.dt == pytest.approx(0.01) and ds.split("train")[0]["world_pos"].shape[0] == 5
+    assert main(["series", str(pvd), "--out", str(tmp_path / "k"), "--keep-points",
+                 "--dt", "0.5"]) == 0
+    np.testing.assert_array_equal(data.Dataset(tmp_path / "k").split("train")[0]["world_pos"][3],
+                                  points.astype(np.float32))

@@ -14,6 +14,7 @@ import pytest
 from tfrecord.writer import TFRecordWriter
 
 from data_tools.convert import deforming_plate, tfrecord
+from data_tools.convert.__main__ import main
 from data_tools.convert.common import ConvertError, FrameWindow
 from maven_jax import data, meshgen
 
@@ -295,3 +296,17 @@ def test_cli_converts_and_inspect_summarises(tmp_path):
          "--out", str(out)], capture_output=True, text=True, timeout=120, check=False)
     assert again.returncode == 1
     assert again.stderr.strip().count("\n") == 0 and "--overwrite" in again.stderr
+
+
+def test_cli_actuator_hull(tmp_path, capsys):
+    rec, num_plate, num_act = surface_actuator_record()
+    write_dp(tmp_path / "src", [rec])
+    assert main(["deforming_plate", str(tmp_path / "src"), "--out", str(tmp_path / "a")]) == 1
+    err = [e for e in capsys.readouterr().err.splitlines() if e.startswith("error:")]
+    assert len(err) == 1 and err[0].endswith("pass --actuator-hull to use their convex hull (a "
+                                             "convex actuator)")
+    assert main(["deforming_plate", str(tmp_path / "src"), "--out", str(tmp_path / "b"),
+                 "--actuator-hull"]) == 0
+    ds = data.Dataset(tmp_path / "b")
+    assert ds.meta["source"]["params"]["actuator_hull"] is True
+    assert np.sum(ds.split("train")[0]["node_type"] == data.NodeType.OBSTACLE) == num_act

@@ -9,6 +9,7 @@ import pickle
 import numpy as np
 import pytest
 
+from data_tools.convert.__main__ import main
 from data_tools.convert.cavity_grasping import convert_cavity_grasping
 from data_tools.convert.common import ConvertError
 from maven_jax import data, meshgen
@@ -122,3 +123,13 @@ def test_bad_edges_and_interior_vertices_are_refused(tmp_path):
     d["tissue_mesh_triangles"] = d["tissue_mesh_triangles"][1:]
     msg = _refused(tmp_path, d)
     assert "surface is not closed (3 edges not shared by exactly two triangles, e.g. [" in msg
+
+
+def test_cli_panda_and_tets_from_edges(tmp_path):
+    d, _ = ggns_dict()
+    src = _write(tmp_path, [d])
+    assert main(["cavity_grasping", str(src), "--out", str(tmp_path / "ds"), "--panda",
+                 "kinematic"]) == 0
+    ds = data.Dataset(tmp_path / "ds")
+    assert ds.meta["source"]["params"]["panda"] == "kinematic body"
+    assert ds.split("test")[0]["world_pos"].shape[1] == 64 + 8 + 8
