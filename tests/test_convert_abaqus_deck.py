@@ -112,8 +112,8 @@ def test_plain_labels_with_two_instances_are_refused(tmp_path):
     write_csv(job / "job_1.csv", [(k, *CUBE[k]) for k in CUBE])
     with pytest.raises(ConvertError) as err:
         convert_abaqus([job], tmp_path / "bad")
-    assert str(err.value) == (f"{job / 'job_1.csv'}: label 1: ambiguous, {job / 'job.inp'} has "
-                              f"instances Block-1, Block-2; write labels as INSTANCE.LABEL")
+    assert str(err.value) == (f"{job / 'job_1.csv'}: label 1: ambiguous in {job / 'job.inp'} "
+                              f"(nodes Block-1.1, Block-2.1); write labels as INSTANCE.LABEL")
 
 
 def flat_deck_with_include(folder):
@@ -190,3 +190,23 @@ def test_bad_number_in_included_file_and_refusal_names_the_source(tmp_path):
         convert_abaqus([inp], tmp_path / "ds2")
     msg = str(err.value)
     assert msg.startswith(f"{inp}: field world_pos: 1 non-finite") and ".npz" not in msg
+
+
+def test_one_instance_with_a_reference_point_labelled_like_a_node(tmp_path):
+    """Abaqus/CAE numbers assembly reference points from 1, like the part's nodes."""
+    deck = CAE_DECK.format(nodes=cae_nodes())
+    start, end = deck.index("*Instance, name=Block-2"), deck.index("*End Assembly")
+    deck = deck[:start] + "*Node\n      1,           5.,           5.,           5.\n" + deck[end:]
+    job = tmp_path / "job"
+    job.mkdir()
+    (job / "job.inp").write_text(deck)
+    for f in range(3):
+        rows = [("Block-1.1" if k == 1 else k, x, y, z + 0.1 * f) for k, (x, y, z) in CUBE.items()]
+        write_csv(job / f"job_{f}.csv", rows)
+    traj = convert_abaqus([job], tmp_path / "ds").split("train")[0]
+    np.testing.assert_array_equal(traj["world_pos"][2], np.float32(list(CUBE.values())) +
+                                  np.float32([0, 0, 0.2]))  # the reference point is dropped
+    write_csv(job / "job_1.csv", [(k, *CUBE[k]) for k in CUBE])
+    with pytest.raises(ConvertError, match=r"job_1\.csv: label 1: ambiguous in .*job\.inp "
+                                           r"\(nodes Block-1\.1, 1\)"):
+        convert_abaqus([job], tmp_path / "bad")

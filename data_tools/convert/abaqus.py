@@ -3,8 +3,8 @@
 The CSV of a frame has a header row and one row per node: node label, x, y, z (current
 coordinates, or displacements with `displacement=True`), then any named fields
 (`S_Mises`, `PEEQ`, ...). The deck is read by `inp.read_deck` (comments, includes, parts and
-instances); labels are `12` in a flat deck or a one-instance assembly and `INSTANCE.12`
-otherwise, rows may come in any order, and every vertex the scene keeps must appear in every
+instances); labels are `INSTANCE.12`, or `12` where that number names one vertex of the
+deck; rows may come in any order, and every vertex the scene keeps must appear in every
 frame. Kinematic bodies are picked by ELSET / NSET (`KinematicSpec`).
 """
 
@@ -67,18 +67,22 @@ def read_csv_frame(path: Path) -> tuple[list[str], np.ndarray, dict[str, np.ndar
 
 
 def _vertex_of(labels: Sequence[str], deck: Deck, path: Path, inp: Path) -> np.ndarray:
-    """Vertex index of each CSV label (plain labels in a one-instance assembly are allowed)."""
+    """Vertex index of each CSV label: `INSTANCE.LABEL`, or a plain label that names exactly
+    one vertex of the deck (in a flat deck, one instance, or the assembly's own nodes)."""
     index = {k.upper(): i for i, k in enumerate(deck.keys)}
+    plain: dict[str, list[str]] = {}
+    for k in deck.keys:
+        plain.setdefault(k.rpartition(".")[2], []).append(k)
     out = np.empty(len(labels), np.int64)
     for r, lab in enumerate(labels):
-        i = index.get(lab)
-        if i is None and "." not in lab and len(deck.instances) == 1:
-            i = index.get(f"{deck.instances[0].upper()}.{lab}")
+        if "." in lab:
+            i = index.get(lab)
+        else:
+            i = index[plain[lab][0].upper()] if len(plain.get(lab, ())) == 1 else None
         if i is None:
-            if "." not in lab and len(deck.instances) > 1:
-                raise ConvertError(f"{path}: label {lab}: ambiguous, {inp} has instances "
-                                   f"{', '.join(deck.instances)}; write labels as "
-                                   f"INSTANCE.LABEL")
+            if len(plain.get(lab, ())) > 1:
+                raise ConvertError(f"{path}: label {lab}: ambiguous in {inp} (nodes "
+                                   f"{', '.join(plain[lab])}); write labels as INSTANCE.LABEL")
             raise ConvertError(f"{path}: label {lab}: not found in {inp}")
         out[r] = i
     return out
