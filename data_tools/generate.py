@@ -170,7 +170,15 @@ def generate(family: str, out, train: int | None = None, valid: int | None = Non
     steps of every trajectory. Existing shards of the same run are kept; a folder made with
     other parameters, or holding anything not made by this generator, is an error.
     """
-    from maven_jax.data import FIELDS, NODE_TYPES, shard_path, write_meta, write_shard
+    from maven_jax.data import (
+        FIELDS,
+        NODE_TYPES,
+        DatasetError,
+        atomic_write,
+        shard_path,
+        write_meta,
+        write_shard,
+    )
 
     mod = family_module(family)
     if preset not in mod.PRESETS:
@@ -185,13 +193,22 @@ def generate(family: str, out, train: int | None = None, valid: int | None = Non
            "steps": steps}
     run_file = out / _RUN_FILE
     if run_file.exists():
-        old = json.loads(run_file.read_text())
-        if {k: old.get(k) for k in run} != run:
-            raise ValueError(f"{out} holds a dataset made with {old}, not {run}; use another --out")
+        try:
+            old = json.loads(run_file.read_text())
+        except (OSError, ValueError) as e:  # JSONDecodeError, UnicodeDecodeError
+            raise DatasetError(f"{run_file}: unreadable ({e}); remove the folder to start "
+                               f"over") from None
+        if not isinstance(old, dict) or not isinstance(old.get("infos"), dict):
+            raise DatasetError(f"{run_file}: not a generator record; remove the folder to "
+                               f"start over")
+        diff = [f"{k} {old.get(k)!r} there, {v!r} now" for k, v in run.items() if old.get(k) != v]
+        if diff:
+            raise DatasetError(f"{out} holds a dataset made with other parameters ("
+                               f"{'; '.join(diff)}); use another --out")
         record = old
     else:
         record = dict(run, infos={}, failures=[])
-        run_file.write_text(json.dumps(record, indent=1))
+        atomic_write(run_file, json.dumps(record, indent=1))
     todo = []
     for split, n in sizes.items():
         for i in range(n):
@@ -205,7 +222,7 @@ def generate(family: str, out, train: int | None = None, valid: int | None = Non
         for split, i, info, failures in _run_tasks(tasks, workers):
             record["infos"][f"{split}/{i}"] = info
             record["failures"].extend(failures)
-            run_file.write_text(json.dumps(record, indent=1))
+            atomic_write(run_file, json.dumps(record, indent=1))
             bar.update(1)
 
     for split, n in sizes.items():
@@ -265,6 +282,10 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # out of space, permissions: the shards written so far are kept
+        print(f"error: {err.filename or a.out}: {err.strerror}; rerun to resume",
+              file=sys.stderr)
+        return 1
     print(f"dataset written to {out}")
     return 0
 

@@ -1,17 +1,27 @@
 """Checkpoints of a training run with orbax: state pytree + the run's config, atomic, last K + best.
 
 Each checkpoint `RUN/checkpoints/<step>/` holds `state` (parameters, optimiser state,
-normalisers, step, RNG key: any pytree of arrays) and `config` (the flattened run config as
-JSON). orbax writes into a temporary folder and renames it when complete, so a process killed
-mid-save leaves the previous checkpoints intact and the partial one is never listed. Retention:
-the last `keep` checkpoints plus the one with the lowest validation loss.
+normalisers, step, RNG key: any pytree of arrays), `config` (the flattened run config as
+JSON) and `checksums` (SHA-256 of every saved array and of the config). orbax writes into a
+temporary folder and renames it when complete, so a process killed mid-save leaves the previous
+checkpoints intact and the partial one is never listed. Every restore recomputes the checksums
+and raises `CheckpointError` (one line) on a damaged or incomplete checkpoint;
+`restore_latest` then falls back to the newest intact one. Retention: the last `keep`
+checkpoints plus the one with the lowest validation loss.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import json
+import logging
+import re
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 from experiments.configs import RESUMABLE_KEYS, flatten
@@ -21,6 +31,63 @@ VALID_KEY = "valid_loss"
 
 class ConfigMismatch(ValueError):
     """A checkpoint was made with a different config than the one asked for."""
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, damaged or cannot be written; the message names it."""
+
+
+def _leaf_name(path) -> str:
+    """'params.w', 'opt_state.0.mu.b': the same name for a target pytree and orbax metadata."""
+    return ".".join(str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k))))
+                    for k in path)
+
+
+def _host_arrays(tree) -> dict[str, np.ndarray]:
+    """{leaf name: host copy} of every array in `tree`."""
+    return {_leaf_name(path): np.ascontiguousarray(jax.device_get(leaf))
+            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def array_checksums(tree) -> dict[str, str]:
+    """{leaf name: SHA-256 of dtype, shape and bytes} of every array in `tree`."""
+    out = {}
+    for name, a in _host_arrays(tree).items():
+        h = hashlib.sha256(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+        out[name] = h.hexdigest()
+    return out
+
+
+def nonfinite_leaves(tree) -> list[str]:
+    """Names of the float arrays of `tree` holding NaN or inf."""
+    return [name for name, a in _host_arrays(tree).items()
+            if a.dtype.kind == "f" and not np.all(np.isfinite(a))]
+
+
+def _config_checksum(config: dict) -> str:
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+
+
+def _first_line(e: BaseException) -> str:
+    """A one-line description of an exception raised inside orbax / tensorstore: the OS error
+    when there is one ("No space left on device"), else the start of its first line."""
+    os_error = re.search(r"([^:\[\]\"]+) \[os_error_code", str(e))
+    text = getattr(e, "strerror", None) or (os_error and os_error.group(1).strip())
+    return (text or next(iter(str(e).strip().splitlines()), "") or "unreadable")[:200]
+
+
+@contextlib.contextmanager
+def _quiet_orbax():
+    """Silence orbax's absl log lines (tracebacks from its writer threads on a failed save):
+    the caller reports the failure in one line."""
+    logger = logging.getLogger("absl")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def config_differences(saved: dict, current: dict, ignore=RESUMABLE_KEYS) -> list[str]:
@@ -51,17 +118,31 @@ class Checkpointer:
             preservation_policy=policy, best_fn=_best_metric, best_mode="min",
             enable_async_checkpointing=False, create=True)
         handlers = {"state": ocp.StandardCheckpointHandler(),
-                    "config": ocp.JsonCheckpointHandler()}
+                    "config": ocp.JsonCheckpointHandler(),
+                    "checksums": ocp.JsonCheckpointHandler()}
         self.manager = ocp.CheckpointManager(self.directory, options=options,
                                              item_handlers=handlers)
 
     def save(self, step: int, state, valid_loss: float | None = None) -> None:
-        """Save `state` at `step` (blocking; the folder appears only when complete)."""
+        """Save `state` at `step` with its checksums (blocking; the folder appears only when
+        complete). A state with NaN/inf or a failed write (e.g. out of space) raises
+        CheckpointError in one line, so every checkpoint on disk is finite and complete."""
+        bad = nonfinite_leaves(state)
+        if bad:
+            raise CheckpointError(f"{self.directory / str(step)}: not saved: {len(bad)} arrays "
+                                  f"hold NaN/inf (first: {bad[0]})")
         metrics = None if valid_loss is None else {VALID_KEY: float(valid_loss)}
-        self.manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(self.config)),
-            metrics=metrics, force=True)
-        self.manager.wait_until_finished()
+        sums = {"arrays": array_checksums(state), "config": _config_checksum(self.config)}
+        try:
+            with _quiet_orbax():
+                self.manager.save(step, args=ocp.args.Composite(
+                    state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(self.config),
+                    checksums=ocp.args.JsonSave(sums)), metrics=metrics, force=True)
+                self.manager.wait_until_finished()
+        except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many kinds
+            raise CheckpointError(f"{self.directory / str(step)}: cannot save checkpoint "
+                                  f"({_first_line(e)}); the earlier checkpoints are intact"
+                                  ) from None
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
@@ -72,9 +153,37 @@ class Checkpointer:
     def all_steps(self) -> list[int]:
         return sorted(self.manager.all_steps())
 
+    def _item(self, step: int, name: str, args):
+        """Restore one item of checkpoint `step`; CheckpointError if it is missing or damaged."""
+        if step not in self.manager.all_steps():
+            raise CheckpointError(f"{self.directory}: no checkpoint at step {step}; have "
+                                  f"{self.all_steps()}")
+        try:
+            return self.manager.restore(step, args=ocp.args.Composite(**{name: args}))[name]
+        except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many kinds
+            # its unawaited reads would each log a traceback; the one line below says it all
+            logging.getLogger("asyncio").setLevel(logging.CRITICAL)
+            raise CheckpointError(f"{self.directory / str(step)}: {name} missing or damaged "
+                                  f"({_first_line(e)})") from None
+
+    def _checksums(self, step: int) -> dict | None:
+        """The stored checksums of `step` (None for a checkpoint saved before they existed)."""
+        if not (self.directory / str(step) / "checksums").exists():
+            return None
+        sums = self._item(step, "checksums", ocp.args.JsonRestore())
+        if not isinstance(sums, dict) or not isinstance(sums.get("arrays"), dict):
+            raise CheckpointError(f"{self.directory / str(step)}: checksums damaged")
+        return sums
+
     def saved_config(self, step: int) -> dict:
-        return self.manager.restore(step, args=ocp.args.Composite(
-            config=ocp.args.JsonRestore()))["config"]
+        """The config stored with `step`, checked against its checksum."""
+        sums = self._checksums(step)
+        config = self._item(step, "config", ocp.args.JsonRestore())
+        if not isinstance(config, dict) or (sums and sums.get("config") !=
+                                            _config_checksum(config)):
+            raise CheckpointError(f"{self.directory / str(step)}: config damaged (checksum "
+                                  f"differs)")
+        return config
 
     def check_config(self, step: int) -> None:
         """Raise ConfigMismatch naming every differing key between checkpoint and this run."""
@@ -83,22 +192,62 @@ class Checkpointer:
             raise ConfigMismatch(f"checkpoint {self.directory / str(step)} does not match this "
                                  f"run's config: " + "; ".join(diffs))
 
+    def _verified(self, step: int, abstract):
+        """Restore the state of `step` into `abstract` and compare every array's checksum."""
+        sums = self._checksums(step)
+        state = self._item(step, "state", ocp.args.StandardRestore(abstract))
+        if sums is not None:
+            have = array_checksums(state)
+            bad = sorted(k for k in set(have) | set(sums["arrays"])
+                         if have.get(k) != sums["arrays"].get(k))
+            if bad:
+                raise CheckpointError(f"{self.directory / str(step)}: {len(bad)} arrays differ "
+                                      f"from their checksums (first: {bad[0]})")
+        return state
+
     def restore(self, step: int, target):
-        """Restore the state at `step` into the structure, dtypes and shardings of `target`."""
+        """Restore the state at `step` into the structure, dtypes and shardings of `target`;
+        ConfigMismatch for another config, CheckpointError for a missing or damaged one."""
         self.check_config(step)
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, target)
-        return self.manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract)))["state"]
+        return self._verified(step, abstract)
+
+    def restore_latest(self, target, say: Callable[[str], None] = print):
+        """(step, state) of the newest intact checkpoint. Each damaged newer one is moved aside
+        to `damaged-<step>` (kept, never listed again) with one line through `say`.
+        CheckpointError when none is intact, ConfigMismatch as in `restore`."""
+        skipped = []
+        for step in reversed(self.all_steps()):
+            try:
+                state = self.restore(step, target)
+            except CheckpointError as e:
+                aside = self.directory / f"damaged-{step}"
+                k = 0
+                while aside.exists():
+                    k += 1
+                    aside = self.directory / f"damaged-{step}-{k}"
+                (self.directory / str(step)).rename(aside)
+                self.manager.reload()
+                say(f"warning: {e}; moved to {aside.name}, trying the previous checkpoint")
+                skipped.append(step)
+                continue
+            return step, state
+        raise CheckpointError(f"{self.directory}: no intact checkpoint (damaged steps {skipped},"
+                              f" moved aside); remove the folder or choose another --run")
 
     def restore_raw(self, step: int):
         """The saved state at `step` as plain nested containers of arrays on the first local
-        device, whatever mesh saved it (no model or target needed: inspection, comparisons)."""
+        device, whatever mesh saved it (no model or target needed: inspection, comparisons),
+        verified against its checksums."""
         device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-        meta = self.manager.item_metadata(step)["state"]
+        try:
+            meta = self.manager.item_metadata(step)["state"]
+        except Exception as e:  # noqa: BLE001
+            raise CheckpointError(f"{self.directory / str(step)}: state metadata missing or "
+                                  f"damaged ({_first_line(e)})") from None
         abstract = jax.tree_util.tree_map(
             lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device), meta)
-        return self.manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract)))["state"]
+        return self._verified(step, abstract)
 
     def close(self) -> None:
         self.manager.close()

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
 import json
+import math
 import os
 import sys
 import time
@@ -32,15 +34,17 @@ import optax
 import tqdm
 
 from experiments import input_pipeline as ip
-from experiments.checkpoint import Checkpointer, ConfigMismatch
+from experiments.checkpoint import Checkpointer, CheckpointError, ConfigMismatch
 from experiments.configs import apply_overrides, check_name, get_config, known
 from maven_jax.contact import SearchConfig
-from maven_jax.data import META_NAME, Dataset, DatasetError
+from maven_jax.data import META_NAME, Dataset, DatasetError, atomic_write
 from maven_jax.simulator import DataSpec, ModelConfig, Simulator
 
 LOG_NAME = "train_log.jsonl"
 CONFIG_NAME = "config.json"
 RUN_NAME = "run.json"
+LOCK_NAME = ".lock"
+POSITIVE_TRAIN_KEYS = ("steps", "batch_size", "log_every", "checkpoint_every", "keep")
 WARMUP_STREAM, TRAIN_STREAM, VALID_STREAM = 1, 0, 2
 
 
@@ -139,13 +143,14 @@ def _scalars(metrics: dict) -> dict:
 
 
 class JsonlLog:
-    """Append-only JSONL log; on resume, entries after the restored step are dropped."""
+    """Append-only JSONL log; on resume, entries after the restored step are dropped (the file
+    is replaced atomically, so a full disk leaves the old log whole)."""
 
     def __init__(self, path: Path, keep_until: int | None):
         self.path = path
-        lines = path.read_text().splitlines() if path.exists() and keep_until is not None else []
-        kept = [ln for ln in lines if ln.strip() and json.loads(ln)["step"] <= keep_until]
-        path.write_text("".join(ln + "\n" for ln in kept))
+        entries = read_log(path) if path.exists() and keep_until is not None else []
+        kept = [e for e in entries if e["step"] <= keep_until]
+        atomic_write(path, "".join(json.dumps(e) + "\n" for e in kept))
         self.file = path.open("a")
 
     def write(self, **entry) -> None:
@@ -157,8 +162,18 @@ class JsonlLog:
 
 
 def read_log(path: str | Path) -> list[dict]:
-    """Entries of a training log (train lines have "loss", validation lines "valid_loss")."""
-    return [json.loads(ln) for ln in Path(path).read_text().splitlines() if ln.strip()]
+    """Entries of a training log (train lines have "loss", validation lines "valid_loss"). A line
+    that is not a JSON object with a "step" (the partial last line of a killed process) is
+    skipped."""
+    entries = []
+    for line in Path(path).read_bytes().decode(errors="replace").splitlines():
+        try:
+            entry = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(entry, dict) and isinstance(entry.get("step"), int):
+            entries.append(entry)
+    return entries
 
 
 def ensure_dataset(config: ml_collections.ConfigDict, data_dir: Path) -> None:
@@ -174,6 +189,89 @@ def ensure_dataset(config: ml_collections.ConfigDict, data_dir: Path) -> None:
     print(f"no dataset at {data_dir}: generating {config.dataset} ({g.preset} preset, "
           f"{g.train}/{g.valid}/{g.test} trajectories, {g.workers} workers)", flush=True)
     generate(config.dataset, str(data_dir), g.train, g.valid, g.test, g.seed, g.workers, g.preset)
+
+
+class RunError(RuntimeError):
+    """A run folder cannot be used, or a training had to stop; the message says why."""
+
+
+_HELD_LOCKS: dict[Path, Any] = {}
+
+
+def lock_run(run_dir: Path):
+    """Hold an exclusive lock on `run_dir` (flock on RUN/.lock, which holds our PID) until the
+    returned file is closed or the process ends; RunError naming the holder if it is taken.
+    A lock this process still holds from an earlier call (one that raised) is taken over."""
+    key = run_dir.absolute()
+    if key in _HELD_LOCKS:
+        _HELD_LOCKS.pop(key).close()
+    f = (run_dir / LOCK_NAME).open("a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "unknown"
+        f.close()
+        raise RunError(f"{run_dir}: in use by another training (PID {holder}); wait for it to "
+                       f"end or choose another --run") from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    _HELD_LOCKS[key] = f
+    return f
+
+
+# Dataset names whose family is known (generator names are "<family>-<preset>").
+CONVERTED_FAMILY = {"deforming_plate": "dp", "cavity_grasping": "cg"}
+
+
+def check_data(config: ml_collections.ConfigDict, run_dir: Path, data_dir: Path,
+               resuming: bool, other_data: bool = False) -> str:
+    """Refuse a dataset whose meta.json name or length unit contradicts the dataset config, or
+    (on resume, unless `other_data`) one other than the run was trained on. Returns the
+    dataset's identity (`Dataset.fingerprint`)."""
+    from data_tools.generate import UNITS
+
+    ds = Dataset(data_dir)
+    meta_path = data_dir / META_NAME
+    name, length = ds.meta["name"], ds.meta["units"].get("length")
+    family = CONVERTED_FAMILY.get(name, name.split("-")[0])
+    if family in UNITS and family != config.dataset:
+        raise DatasetError(f"{meta_path}: dataset '{name}' is {family} data, not "
+                           f"{config.dataset}; pass --dataset {family}")
+    want = UNITS[config.dataset]["length"]
+    if length not in (None, "unknown", want):
+        raise DatasetError(f"{meta_path}: units length {length!r}, but --dataset "
+                           f"{config.dataset} has its radii and noise in {want!r}")
+    identity = ds.fingerprint()
+    if not resuming or other_data:
+        return identity
+    try:
+        before = json.loads((run_dir / RUN_NAME).read_text())
+        old_path, old_id = Path(before["data"]), before.get("data_fingerprint")
+    except (OSError, ValueError, TypeError, KeyError) as e:
+        raise RunError(f"{run_dir / RUN_NAME}: unreadable ({e}), so the dataset of this run "
+                       f"is unknown; pass --other-data to resume on {data_dir}") from None
+    same = identity == old_id if old_id else old_path == data_dir.absolute()
+    if not same:
+        raise RunError(f"{run_dir} was trained on {old_path}; {data_dir} holds another dataset "
+                       f"(its fingerprint differs); pass --other-data to resume on it anyway")
+    if old_path != data_dir.absolute():
+        print(f"note: the dataset moved from {old_path} to {data_dir} (same fingerprint)",
+              flush=True)
+    return identity
+
+
+def check_finite(scalars: dict, step: int, ckpt: Checkpointer) -> None:
+    """Stop (RunError) when the loss or gradient norm is NaN/inf, naming what was kept."""
+    bad = [f"{k} {scalars[k]}" for k in ("loss", "grad_norm") if not math.isfinite(scalars[k])]
+    if bad:
+        last = ckpt.latest_step()
+        kept = ("no checkpoint was saved" if last is None else
+                f"the last good checkpoint is {ckpt.directory / str(last)}")
+        raise RunError(f"{ckpt.directory.parent}: step {step}: {', '.join(bad)}: training "
+                       f"stopped; {kept}")
 
 
 @dataclasses.dataclass
@@ -232,10 +330,15 @@ class Trainer:
 
 
 def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str | Path,
-          resume: bool = False, progress: bool = True, devices=None) -> TrainState:
-    """Train one run into `run_dir` (checkpoints, log, config); return the final state."""
+          resume: bool = False, progress: bool = True, devices=None,
+          other_data: bool = False) -> TrainState:
+    """Train one run into `run_dir` (checkpoints, log, config); return the final state.
+    `run_dir` is locked meanwhile; `other_data` lets a resume use another dataset folder."""
     run_dir, data_dir = Path(run_dir), Path(data_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunError(f"{run_dir}: exists and is not a folder; choose another --run")
     run_dir.mkdir(parents=True, exist_ok=True)
+    lock = lock_run(run_dir)  # held until this function returns or the process ends
     t = config.train
     ckpt = Checkpointer(run_dir / "checkpoints", config.to_dict(), keep=t.keep)
     latest = ckpt.latest_step()
@@ -243,21 +346,19 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
         raise SystemExit(f"{run_dir} already has checkpoints (last step {latest}); pass --resume "
                          f"to continue it or choose another --run")
     ensure_dataset(config, data_dir)
+    data_id = check_data(config, run_dir, data_dir, latest is not None, other_data)
     trainer = Trainer.build(config, data_dir, devices, progress)  # fills data.contact_capacity
     ckpt.config = config.to_dict()  # what checkpoints store and resumes compare, now complete
-    if latest is not None:
-        ckpt.check_config(latest)
-    (run_dir / CONFIG_NAME).write_text(config.to_json(indent=2) + "\n")
-    run_info = {"data": str(data_dir.absolute()), "command": sys.argv,
-                "devices": trainer.sharding.mesh.size}
-    (run_dir / RUN_NAME).write_text(json.dumps(run_info, indent=2) + "\n")
-
     state = trainer.initial_state()
-    if latest is not None:
-        state = ckpt.restore(latest, state)
+    if latest is not None:  # newest intact checkpoint, before config.json / run.json change
+        latest, state = ckpt.restore_latest(state, say=lambda m: print(m, file=sys.stderr))
         print(f"resumed {run_dir} from step {latest}", flush=True)
     else:
         state = trainer.warm_up(state, progress)
+    atomic_write(run_dir / CONFIG_NAME, config.to_json(indent=2) + "\n")
+    run_info = {"data": str(data_dir.absolute()), "data_fingerprint": data_id,
+                "command": sys.argv, "devices": trainer.sharding.mesh.size}
+    atomic_write(run_dir / RUN_NAME, json.dumps(run_info, indent=2) + "\n")
     start = int(state.step)
     log = JsonlLog(run_dir / LOG_NAME, keep_until=start if latest is not None else None)
     step_fn = make_train_step(trainer.sim, trainer.tx)
@@ -275,6 +376,7 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
             done = step + 1
             if done % t.log_every == 0 or done == t.steps:
                 scalars = _scalars(jax.device_get(metrics))
+                check_finite(scalars, done, ckpt)
                 now = time.perf_counter()
                 rate = (done - last_step) / max(now - last_t, 1e-9)
                 last_t, last_step = now, done
@@ -290,6 +392,7 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
     if start == t.steps and latest is None:
         ckpt.save(t.steps, state, float(np.mean([valid_fn(state, b) for b in valid_batches])))
     ckpt.close()
+    lock.close()
     return state
 
 
@@ -304,6 +407,8 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict
     p.add_argument("--data", default=None, help="dataset folder (default data/DATASET); "
                                                 "generated when missing or empty")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument("--other-data", action="store_true",
+                   help="let --resume continue on a dataset other than the run's")
     p.add_argument("--no-eval", action="store_true", help="skip evaluation and pictures")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args, rest = p.parse_known_args(argv)
@@ -319,6 +424,9 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict
         p.error(str(e))
     if args.steps is not None:
         config.train.steps = args.steps
+    for key in POSITIVE_TRAIN_KEYS:
+        if not config.train[key] >= 1:
+            p.error(f"train.{key} must be at least 1, got {config.train[key]}")
     args.run = Path(args.run or f"runs/{args.dataset}-{args.model}")
     args.data = Path(args.data or f"data/{args.dataset}")
     return args, config
@@ -336,9 +444,12 @@ def main(argv=None) -> None:
     args, config = parse_args(argv)
     enable_compilation_cache()
     try:
-        train(config, args.run, args.data, resume=args.resume, progress=not args.quiet)
-    except (ConfigMismatch, DatasetError) as e:
+        train(config, args.run, args.data, resume=args.resume, progress=not args.quiet,
+              other_data=args.other_data)
+    except (ConfigMismatch, DatasetError, CheckpointError, RunError) as e:
         raise SystemExit(f"error: {e}") from None
+    except OSError as e:  # out of space, permissions: what was written before is kept
+        raise SystemExit(f"error: {e.filename or args.run}: {e.strerror}") from None
     print(f"checkpoints: {args.run / 'checkpoints'}\ntraining log: {args.run / LOG_NAME}")
     if args.no_eval:
         return

@@ -12,7 +12,9 @@ its source, not as a NaN hours into training.
 from __future__ import annotations
 
 import enum
+import hashlib
 import json
+import math
 import os
 import re
 import tempfile
@@ -77,6 +79,14 @@ _CELL_FIELDS = {"cells_tet": "tet4", "cells_hex": "hex8"}
 _SPLIT_NAME = re.compile(r"^[A-Za-z0-9_]+$")
 _KEY = re.compile(r"^(\d{4})\.([a-z_]+)\.npy$")
 _SHARD_CACHE = 2
+# A learned step reads frames t-1 and t and predicts t+1: what training and evaluation need
+# (`Dataset(root, min_frames=MIN_FRAMES)`); the format itself allows one frame.
+MIN_FRAMES = 3
+# Coordinates beyond this many rest-scene sizes from the origin leave float32 a resolution
+# coarser than ~1e-3 of the scene; fields beyond MAX_FIELD overflow float32 when squared and
+# summed (normaliser statistics, losses).
+MAX_SCENE_SIZES = 1e4
+MAX_FIELD = 1e15
 # What numpy / zipfile raise on a damaged member.
 _CORRUPT = (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError)
 
@@ -163,8 +173,10 @@ def _check_indices(
         )
 
 
-def _check_volumes(mesh_pos: np.ndarray, cells: np.ndarray, name: str, where: str) -> None:
-    """Rest volume of every cell must be positive (an inverted or flat element is an error)."""
+def _check_volumes(mesh_pos: np.ndarray, cells: np.ndarray, name: str, where: str,
+                   what: str = "rest volume") -> None:
+    """Volume of every cell at `mesh_pos` must be positive (an inverted or flat element is an
+    error); `what` names the configuration in the message."""
     if cells.shape[0] == 0:
         return
     volume = tet_volume if cells.shape[1] == 4 else hex_volume
@@ -175,13 +187,14 @@ def _check_volumes(mesh_pos: np.ndarray, cells: np.ndarray, name: str, where: st
         raise _fail(
             where,
             name,
-            f"{int(np.sum(bad))} cells with non-positive rest volume "
+            f"{int(np.sum(bad))} cells with non-positive {what} "
             f"(first: row {row}, volume {float(vol[row]):.3g})",
         )
 
 
 def validate_trajectory(
-    traj: Mapping[str, Any], where: str, element_types: Iterable[str] = ELEMENT_TYPES
+    traj: Mapping[str, Any], where: str, element_types: Iterable[str] = ELEMENT_TYPES,
+    min_frames: int = 1,
 ) -> dict[str, np.ndarray]:
     """Check one trajectory; return it with absent topology tables filled in and facets widened.
 
@@ -210,6 +223,10 @@ def validate_trajectory(
     size = {k: v[0] for k, v in dims.items()}
     if size["T"] < 1 or size["V"] < 1:
         raise _fail(where, "world_pos", f"empty: {size['T']} frames, {size['V']} vertices")
+    if size["T"] < min_frames:
+        raise _fail(where, "world_pos", f"{size['T']} frames: a learned step needs at least "
+                    f"{min_frames} (t-1, t, t+1)")
+    _check_magnitudes(out, where)
 
     node_type = out["node_type"]
     bad = ~np.isin(node_type, list(NODE_TYPES.values()))
@@ -230,11 +247,48 @@ def validate_trajectory(
                 where, name, f"element type {etype} not in meta element_types {sorted(allowed)}"
             )
         _check_indices(cells, name, where, node_type, (NodeType.NORMAL, NodeType.HANDLE), False)
+        _check_duplicates(cells, name, where)
         _check_volumes(out["mesh_pos"], cells, name, where)
+        _check_volumes(out["world_pos"][0], cells, name, where, "volume in world frame 0")
     _check_indices(
         out["obstacle_facets"], "obstacle_facets", where, node_type, (NodeType.OBSTACLE,), True
     )
+    in_cell = np.zeros(size["V"], bool)
+    for name in _CELL_FIELDS:
+        in_cell[out[name].ravel()] = True
+    orphan = (node_type == NodeType.NORMAL) & ~in_cell
+    if np.any(orphan):
+        raise _fail(where, "node_type", f"{int(orphan.sum())} NORMAL vertices in no cell (first: "
+                    f"vertex {int(np.argmax(orphan))}); a predicted vertex needs a cell")
     return out
+
+
+def _check_duplicates(cells: np.ndarray, name: str, where: str) -> None:
+    """No two cells on the same set of vertices."""
+    if cells.shape[0] < 2:
+        return
+    _, first, counts = np.unique(np.sort(cells, axis=1), axis=0, return_index=True,
+                                 return_counts=True)
+    if np.any(counts > 1):
+        row = int(first[np.argmax(counts > 1)])
+        raise _fail(where, name, f"{int(np.sum(counts[counts > 1] - 1))} duplicated cells "
+                    f"(first: row {row}, {cells[row].tolist()})")
+
+
+def _check_magnitudes(out: Mapping[str, np.ndarray], where: str) -> None:
+    """Positions within MAX_SCENE_SIZES rest-scene sizes of the origin, fields within MAX_FIELD
+    (finite values that would still overflow training are refused here)."""
+    rest = out["mesh_pos"]
+    size = float(np.max(rest.max(axis=0) - rest.min(axis=0)))
+    if not size > 0:
+        raise _fail(where, "mesh_pos", "all vertices at one point (scene size 0)")
+    for name, limit, what in (("mesh_pos", MAX_SCENE_SIZES * size, "scene sizes"),
+                              ("world_pos", MAX_SCENE_SIZES * size, "scene sizes"),
+                              *((f, MAX_FIELD, "") for f in OPTIONAL_FIELDS if f in out)):
+        top = float(np.max(np.abs(out[name]))) if out[name].size else 0.0
+        if top > limit:
+            scale = f"{MAX_SCENE_SIZES:g} scene sizes ({size:.3g})" if what else f"{limit:g}"
+            raise _fail(where, name, f"magnitude {top:.3g} exceeds {scale}")
 
 
 def _meta_fail(where: str, problem: str) -> DatasetError:
@@ -257,8 +311,12 @@ def validate_meta(meta: Mapping[str, Any], where: str = META_NAME) -> dict[str, 
         raise _meta_fail(where, "name: expected a non-empty string")
     if not isinstance(meta["units"], Mapping):
         raise _meta_fail(where, 'units: expected an object like {"length": "mm"}')
+    bad_units = [k for k, v in meta["units"].items() if not (isinstance(v, str) and v)]
+    if bad_units:
+        raise _meta_fail(where, f"units: {bad_units[0]}: expected a unit name like \"mm\", got "
+                         f"{json.dumps(meta['units'][bad_units[0]])[:80]}")
     dt = meta["dt"]
-    if isinstance(dt, bool) or not isinstance(dt, int | float) or not dt > 0:
+    if isinstance(dt, bool) or not isinstance(dt, int | float) or not 0 < dt < math.inf:
         raise _meta_fail(where, f"dt: expected a positive number, got {dt!r}")
     if dict(meta["node_types"]) != NODE_TYPES:
         raise _meta_fail(where, f"node_types {meta['node_types']!r}, expected {NODE_TYPES}")
@@ -308,18 +366,33 @@ def validate_meta(meta: Mapping[str, Any], where: str = META_NAME) -> dict[str, 
 # --------------------------------------------------------------------------- writing
 
 
-def _atomic_write(path: Path, write) -> Path:
-    """Call `write(file)` on a temp file beside `path`, fsync, then rename it over `path`."""
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write(path: str | os.PathLike, write) -> Path:
+    """Call `write(file)` (or write `bytes` / `str`) on a temp file beside `path`, fsync, then
+    rename it over `path`: a crash or a full disk leaves the previous file whole. The file gets
+    the permissions of a plain `open` (0666 less the umask)."""
+    path = Path(path)
+    if isinstance(write, str | bytes):
+        data = write.encode() if isinstance(write, str) else write
+        write = lambda f: f.write(data)  # noqa: E731
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
+            os.fchmod(f.fileno(), 0o666 & ~_umask())
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(e, OSError) and e.filename is None:  # name the file (e.g. disk full)
+            raise OSError(e.errno, e.strerror, str(path)) from None
         raise
     dir_fd = os.open(path.parent, os.O_RDONLY)
     try:
@@ -370,14 +443,14 @@ def write_shard(
                     with zf.open(f"{k:04d}.{name}.npy", "w", force_zip64=True) as member:
                         np.lib.format.write_array(member, a, allow_pickle=False)
 
-    return _atomic_write(path, write)
+    return atomic_write(path, write)
 
 
 def write_meta(root: str | os.PathLike, meta: Mapping[str, Any]) -> Path:
     """Validate and write `root/meta.json` atomically."""
     path = Path(root) / META_NAME
     text = json.dumps(validate_meta(meta, str(path)), indent=2, sort_keys=True) + "\n"
-    return _atomic_write(path, lambda f: f.write(text.encode()))
+    return atomic_write(path, text)
 
 
 # --------------------------------------------------------------------------- reading
@@ -410,9 +483,10 @@ class Split:
     At most two shards are open at a time (LRU); every returned trajectory is validated.
     """
 
-    def __init__(self, root: Path, name: str, meta: Mapping[str, Any]):
+    def __init__(self, root: Path, name: str, meta: Mapping[str, Any], min_frames: int = 1):
         self.name = name
         self.meta = meta
+        self.min_frames = min_frames
         info = meta["splits"][name]
         self.paths = [
             shard_path(root, name, i, info["num_shards"]) for i in range(info["num_shards"])
@@ -476,7 +550,7 @@ class Split:
                         traj[name] = np.lib.format.read_array(f, allow_pickle=False)
                 except _CORRUPT as e:
                     raise _fail(where, name, f"corrupt data ({type(e).__name__}: {e})") from e
-        return validate_trajectory(traj, where, self.meta["element_types"])
+        return validate_trajectory(traj, where, self.meta["element_types"], self.min_frames)
 
     def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
         for i in range(len(self)):
@@ -494,10 +568,12 @@ class Dataset:
 
     `ds.split(name)` -> `Split` (cached), `ds.splits` split names, `ds.fields` stored field names
     (`"stress" in ds.fields` tells whether stress exists), `ds.meta` the validated meta dict.
+    `min_frames=MIN_FRAMES` refuses trajectories too short to train or evaluate on.
     """
 
-    def __init__(self, root: str | os.PathLike):
+    def __init__(self, root: str | os.PathLike, min_frames: int = 1):
         self.root = Path(root)
+        self.min_frames = min_frames
         path = self.root / META_NAME
         try:
             text = path.read_text()
@@ -522,6 +598,22 @@ class Dataset:
                 )
         self._splits: dict[str, Split] = {}
 
+    def fingerprint(self) -> str:
+        """SHA-256 over meta.json and each shard's member names, sizes and CRC-32s (from the zip
+        directories, no data read): the same for a moved or copied folder, different when any
+        stored array differs."""
+        h = hashlib.sha256(json.dumps(self.meta, sort_keys=True).encode())
+        for name, info in self.meta["splits"].items():
+            for i in range(info["num_shards"]):
+                path = shard_path(self.root, name, i, info["num_shards"])
+                try:
+                    with zipfile.ZipFile(path) as zf:
+                        members = [(m.filename, m.file_size, m.CRC) for m in zf.infolist()]
+                except (zipfile.BadZipFile, OSError) as e:
+                    raise DatasetError(f"{path}: truncated or corrupt shard ({e})") from None
+                h.update(json.dumps([path.name, sorted(members)]).encode())
+        return h.hexdigest()
+
     @property
     def splits(self) -> tuple[str, ...]:
         return tuple(self.meta["splits"])
@@ -538,7 +630,7 @@ class Dataset:
         if name not in self.meta["splits"]:
             raise DatasetError(f"{self.root / META_NAME}: no split '{name}'; have {self.splits}")
         if name not in self._splits:
-            self._splits[name] = Split(self.root, name, self.meta)
+            self._splits[name] = Split(self.root, name, self.meta, self.min_frames)
         return self._splits[name]
 
     def close(self) -> None:

@@ -14,7 +14,12 @@ import numpy as np
 import optax
 import pytest
 
-from experiments.checkpoint import Checkpointer, ConfigMismatch, config_differences
+from experiments.checkpoint import (
+    Checkpointer,
+    CheckpointError,
+    ConfigMismatch,
+    config_differences,
+)
 from experiments.configs import get_config
 
 
@@ -102,3 +107,110 @@ def test_kill_while_saving_leaves_complete_checkpoints(tmp_path):
         for step in steps:
             raw = ck.restore_raw(step)
             assert int(raw["step"]) == step and np.all(np.asarray(raw["big"]) == step)
+
+
+def _flip_byte(path, offset):
+    raw = bytearray(path.read_bytes())
+    raw[offset % len(raw)] ^= 0x01
+    path.write_bytes(bytes(raw))
+
+
+DAMAGE = {
+    "flip_data": lambda d: [_flip_byte(p, k * 37) for k, p in enumerate(
+        sorted((d / "state").rglob("d/*")))],
+    "no_metadata": lambda d: (d / "state" / "_METADATA").unlink(),
+    "no_state": lambda d: __import__("shutil").rmtree(d / "state"),
+    "no_config": lambda d: __import__("shutil").rmtree(d / "config"),
+    "bad_json": lambda d: (d / "config" / "metadata").write_text("{not json"),
+    "config_edit": lambda d: (d / "config" / "metadata").write_text(
+        (d / "config" / "metadata").read_text().replace('"x": 1', '"x": 2')),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(DAMAGE))
+def test_damaged_latest_checkpoint_falls_back_to_the_newest_intact(tmp_path, damage):
+    config = {"x": 1}
+    with Checkpointer(tmp_path, config) as ck:
+        for step in (1, 2):
+            ck.save(step, _state(step), valid_loss=1.0)
+    DAMAGE[damage](tmp_path / "2")
+    said = []
+    with Checkpointer(tmp_path, config) as ck:
+        with pytest.raises(CheckpointError) as err:
+            ck.restore(2, _state(0))
+        assert str(err.value).startswith(f"{tmp_path / '2'}: ") and "\n" not in str(err.value)
+        step, state = ck.restore_latest(_state(0), say=said.append)
+    assert step == 1 and len(said) == 1 and str(tmp_path / "2") in said[0]
+    _assert_trees_equal(state, _state(1))
+    assert (tmp_path / "damaged-2").is_dir() and not (tmp_path / "2").exists()  # kept aside
+    with Checkpointer(tmp_path, config) as ck:
+        assert ck.all_steps() == [1]
+        ck.save(2, _state(2))  # training goes on past the damaged step
+        _assert_trees_equal(ck.restore(2, _state(0)), _state(2))
+    DAMAGE[damage](tmp_path / "1")
+    (tmp_path / "2").rename(tmp_path / "spare")
+    with Checkpointer(tmp_path, config) as ck, pytest.raises(CheckpointError,
+                                                             match="no intact checkpoint"):
+        ck.restore_latest(_state(0), say=said.append)
+
+
+def test_a_byte_flip_in_the_data_never_restores_other_values(tmp_path):
+    """16 offsets per data file: a flip in the array bytes is always refused; elsewhere it is
+    refused or (a byte no array depends on) restores exactly the saved values."""
+    big = lambda seed: dict(_state(seed), w=jax.random.normal(jax.random.PRNGKey(seed), (256, 64)))
+    with Checkpointer(tmp_path, {"x": 1}) as ck:
+        ck.save(1, big(1))
+    files = sorted((tmp_path / "1" / "state").rglob("d/*"), key=lambda p: p.stat().st_size)
+    assert files[-1].stat().st_size > 40_000  # the file holding the bytes of w (compressed)
+    refused = {}
+    for path in files:
+        original = path.read_bytes()
+        for offset in np.linspace(0, len(original) - 1, 16).astype(int):
+            _flip_byte(path, int(offset))
+            with Checkpointer(tmp_path, {"x": 1}) as ck:
+                try:
+                    _assert_trees_equal(ck.restore(1, big(0)), big(1))
+                except CheckpointError:
+                    refused[path] = refused.get(path, 0) + 1
+            path.write_bytes(original)
+    assert refused.get(files[-1], 0) >= 12  # the rest hit bytes no value depends on
+    with Checkpointer(tmp_path, {"x": 1}) as ck:
+        raw = ck.restore_raw(1)
+    for key in ("w", "rng", "step"):
+        np.testing.assert_array_equal(np.asarray(raw[key]), np.asarray(big(1)[key]))
+
+
+FULL_DISK = textwrap.dedent("""
+    import resource, signal, sys, jax.numpy as jnp
+    from experiments.checkpoint import Checkpointer, CheckpointError
+    ck = Checkpointer(sys.argv[1], {"x": 1})
+    ck.save(1, {"big": jnp.ones(100_000)})
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # writes past the limit fail with EFBIG
+    resource.setrlimit(resource.RLIMIT_FSIZE, (1000, resource.RLIM_INFINITY))
+    try:
+        ck.save(2, {"big": jnp.arange(100_000) * 1.37})
+    except CheckpointError as e:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (-1, -1))
+        print(e)
+""")
+
+
+def test_missing_step_and_a_failed_save_are_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-c", FULL_DISK, str(tmp_path)], capture_output=True,
+                          text=True, timeout=120, cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert proc.stdout.startswith(f"{tmp_path / '2'}: cannot save checkpoint"), proc.stderr
+    assert len(proc.stdout.splitlines()) == 1 and "Traceback" not in proc.stderr
+    with Checkpointer(tmp_path, {"x": 1}) as ck:
+        assert ck.all_steps() == [1]
+        np.testing.assert_array_equal(np.asarray(ck.restore_raw(1)["big"]), np.ones(100_000))
+        with pytest.raises(CheckpointError, match=r"no checkpoint at step 999; have \[1\]"):
+            ck.restore(999, {"big": jnp.ones(100_000)})
+
+
+def test_a_state_with_nan_is_never_saved(tmp_path):
+    state = _state(1)
+    state["params"]["w"] = state["params"]["w"].at[0, 0].set(jnp.nan)
+    with Checkpointer(tmp_path, {"x": 1}) as ck:
+        with pytest.raises(CheckpointError, match="not saved: 1 arrays hold NaN/inf"):
+            ck.save(1, state)
+        assert ck.all_steps() == []

@@ -51,6 +51,8 @@ def test_reader_accepts_width3_facets_and_absent_tables(tmp_path, make_trajector
     traj = make_trajectory(stress=False)
     hex_only = {k: v for k, v in traj.items() if k != "cells_tet"}
     hex_only["cells_hex"] = hex_only["cells_hex"].astype(np.uint8)
+    hex_only["node_type"] = np.where(np.arange(19) // 4 == 2, data.NodeType.HANDLE,
+                                     traj["node_type"])  # the tet's vertices, now in no cell
     tri_only = dict(traj, obstacle_facets=traj["obstacle_facets"][1:, :3])
     data.write_shard(tmp_path, "train", 0, 1, [hex_only, tri_only])
     data.write_meta(tmp_path, make_meta({"train": 2}, {"train": 1}, stress=False))
@@ -155,6 +157,27 @@ BAD_TRAJECTORIES = {
         "cells_tet",
         "no cells",
     ),
+    # issue 15: finite values that would still train on garbage, and gaps in validation
+    "finite 1e30": (_set("world_pos", (1, 2, 0), 1e30), "world_pos", "magnitude 1e+30 exceeds"),
+    "far away": (_set("world_pos", (0, 2, 1), 5e4), "world_pos", "exceeds 10000 scene sizes (4)"),
+    "huge stress": (_set("stress", (1, 4, 0), 1e20), "stress", "magnitude 1e+20 exceeds"),
+    "inverted in frame 0": (
+        _replace("world_pos", lambda a: np.where(  # hex mirrored in z at frame 0 only
+            (np.arange(len(a))[:, None, None] == 0) & (np.arange(19)[:, None] < 8)
+            & (np.arange(3) == 2), -a, a)),
+        "cells_hex",
+        "non-positive volume in world frame 0",
+    ),
+    "NORMAL in no cell": (
+        lambda t: t.update(cells_tet=t["cells_tet"][:0]),
+        "node_type",
+        "4 NORMAL vertices in no cell (first: vertex 8)",
+    ),
+    "duplicated cell": (
+        _replace("cells_tet", lambda a: a[[0, 0]]),
+        "cells_tet",
+        "1 duplicated cells (first: row 0",
+    ),
 }
 
 
@@ -202,6 +225,15 @@ BAD_META = {
     ),
     "format version": (_meta_case(lambda m: m.update(format_version=2)), "format_version 2"),
     "bad dt": (_meta_case(lambda m: m.update(dt=0)), "dt: expected a positive number"),
+    "infinite dt": (_meta_case(lambda m: m.update(dt=float("inf"))), "dt: expected a positive"),
+    "unit a number": (
+        _meta_case(lambda m: m["units"].update(length=1)),
+        'units: length: expected a unit name like "mm", got 1',
+    ),
+    "unit an object": (
+        _meta_case(lambda m: m["units"].update(stress={"a": 1})),
+        "units: stress: expected a unit name",
+    ),
     "unknown field": (
         _meta_case(lambda m: m["fields"].update(temp=m["fields"]["stress"])),
         "unknown field 'temp'",
@@ -284,3 +316,28 @@ def test_corrupt_member(tiny_dataset):
         split[4]
     msg = str(err.value)
     assert msg.startswith(f"{path}: trajectory 1: field world_pos: corrupt data"), msg
+
+
+def test_written_files_follow_the_umask(tmp_path, make_trajectory, make_meta):
+    import os
+
+    old = os.umask(0o027)
+    try:
+        shard = data.write_shard(tmp_path, "train", 0, 1, [make_trajectory()])
+        meta = data.write_meta(tmp_path, make_meta({"train": 1}, {"train": 1}))
+    finally:
+        os.umask(old)
+    assert shard.stat().st_mode & 0o777 == meta.stat().st_mode & 0o777 == 0o640
+
+
+def test_too_short_to_train_on_is_refused_when_asked(tmp_path, make_trajectory, make_meta):
+    """1-2 frames are a valid dataset, but no training sample (t-1, t, t+1) or rollout."""
+    trajs = [_stored(make_trajectory(num_frames=n, seed=n)) for n in (3, 2)]
+    path = _write_raw(tmp_path, trajs, make_meta({"train": 2}, {"train": 1}))
+    assert len(data.Dataset(tmp_path).split("train")[1]["world_pos"]) == 2
+    split = data.Dataset(tmp_path, min_frames=data.MIN_FRAMES).split("train")
+    assert len(split[0]["world_pos"]) == 3
+    with pytest.raises(data.DatasetError) as err:
+        split[1]
+    assert str(err.value) == (f"{path}: trajectory 1: field world_pos: 2 frames: a learned step "
+                              f"needs at least 3 (t-1, t, t+1)")

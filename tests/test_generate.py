@@ -114,3 +114,52 @@ def test_refuses_a_folder_it_did_not_start(tmp_path, content, make_trajectory, m
     (tmp_path / "file").write_text("x")
     with pytest.raises(DatasetError, match="is not a folder"):
         generate("mbd", tmp_path / "file", preset="tiny")
+
+
+FULL_DISK = """
+import resource, signal, sys
+import data_tools.generate as gen
+info = {"iterations": [3] * 20000, "params": {}}
+gen._run_tasks = lambda tasks, workers: iter([(t[3], t[4], info, []) for t in tasks])
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # writes past the limit fail with EFBIG
+resource.setrlimit(resource.RLIMIT_FSIZE, (20000, resource.RLIM_INFINITY))
+sys.exit(gen.main(["mbd", "--out", sys.argv[1], "--preset", "tiny", "--train", "1",
+                   "--valid", "0", "--test", "0"]))
+"""
+
+
+def test_full_disk_keeps_generate_json_and_says_so_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    record = {"family": "mbd", "preset": "tiny", "seed": 0,
+              "splits": {"train": 1, "valid": 0, "test": 0}, "steps": None, "infos": {},
+              "failures": []}
+    out.mkdir()
+    (out / "generate.json").write_text(json.dumps(record))
+    proc = subprocess.run([sys.executable, "-c", FULL_DISK, str(out)], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("error: ")
+    assert json.loads((out / "generate.json").read_text()) == record  # whole, resumable
+    assert [p.name for p in out.iterdir()] == ["generate.json"]  # no temp file left
+
+
+def test_unreadable_or_other_record_is_named_in_one_line(tmp_path):
+    from maven_jax.data import DatasetError
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "generate.json").write_text("")
+    with pytest.raises(DatasetError, match=f"^{out / 'generate.json'}: unreadable"):
+        generate("mbd", out, 1, 0, 0, preset="tiny")
+    record = {"family": "mbd", "preset": "tiny", "seed": 3,
+              "splits": {"train": 1, "valid": 0, "test": 0}, "steps": None,
+              "infos": {f"train/{i}": {"params": list(range(100))} for i in range(100)},
+              "failures": []}
+    (out / "generate.json").write_text(json.dumps(record))
+    with pytest.raises(DatasetError) as err:
+        generate("mbd", out, 1, 0, 0, seed=4, preset="tiny")
+    assert str(err.value) == (f"{out} holds a dataset made with other parameters (seed 3 "
+                              f"there, 4 now); use another --out")
