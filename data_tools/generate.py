@@ -274,6 +274,11 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="small")
     p.add_argument("--steps", type=int, help="load steps per trajectory (default: preset's)")
     a = p.parse_args(argv)
+    for flag, value, least in (("--train", a.train, 0), ("--valid", a.valid, 0),
+                               ("--test", a.test, 0), ("--workers", a.workers, 1),
+                               ("--steps", a.steps, 1)):
+        if value is not None and value < least:
+            p.error(f"{flag} must be at least {least}, got {value}")
     try:
         family_module(a.family)
         enable_compile_cache()

@@ -11,12 +11,12 @@ its source, not as a NaN hours into training.
 
 from __future__ import annotations
 
-import enum
 import hashlib
 import json
 import math
 import os
 import re
+import stat
 import tempfile
 import threading
 import zipfile
@@ -30,6 +30,7 @@ import numpy as np
 
 from maven_jax.geometry import hex_volume, tet_volume
 from maven_jax.mesh import obstacle_table
+from maven_jax.types import NODE_TYPES, PHYSICAL_FIELDS, NodeType
 
 FORMAT_VERSION = 1
 META_NAME = "meta.json"
@@ -47,16 +48,6 @@ META_KEYS = (
 )
 
 
-class NodeType(enum.IntEnum):
-    """Vertex codes (MeshGraphNets convention). Kinematic = OBSTACLE or HANDLE."""
-
-    NORMAL = 0
-    OBSTACLE = 1
-    HANDLE = 3
-
-
-NODE_TYPES = {t.name: int(t) for t in NodeType}
-
 # Every field a trajectory may hold, as written into meta.json "fields". Symbolic dims: T frames,
 # V vertices, C4 tets, C8 hexes, Fo kinematic facets.
 FIELDS: dict[str, dict[str, Any]] = {
@@ -69,7 +60,7 @@ FIELDS: dict[str, dict[str, Any]] = {
     "stress": {"dtype": "float32", "shape": ["T", "V", 1]},
     "peeq": {"dtype": "float32", "shape": ["T", "V", 1]},
 }
-OPTIONAL_FIELDS = ("stress", "peeq")
+OPTIONAL_FIELDS = PHYSICAL_FIELDS  # stored only when a scene has them
 REQUIRED_FIELDS = tuple(f for f in FIELDS if f not in OPTIONAL_FIELDS)
 # Topology fields a caller may omit; they are stored as empty tables.
 _EMPTY_OK = {"cells_tet": 4, "cells_hex": 8, "obstacle_facets": 4}
@@ -87,6 +78,11 @@ MIN_FRAMES = 3
 # summed (normaliser statistics, losses).
 MAX_SCENE_SIZES = 1e4
 MAX_FIELD = 1e15
+# Bounds on what a file may claim before anything is read: meta.json's size, and how far a
+# compressed shard member may inflate (write_shard stores uncompressed; float simulation data
+# deflates far less, so a larger ratio is a deflate bomb or a constant field).
+MAX_META_BYTES = 64 << 20
+MAX_INFLATE = 100
 # What numpy / zipfile raise on a damaged member.
 _CORRUPT = (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError)
 
@@ -456,8 +452,59 @@ def write_meta(root: str | os.PathLike, meta: Mapping[str, Any]) -> Path:
 # --------------------------------------------------------------------------- reading
 
 
+def _regular_size(path: Path, what: str) -> int:
+    """Size of `path` if it is a regular file (or a link to one); DatasetError for a missing
+    file, a FIFO, a device (/dev/zero) or a folder, which would hang or never end."""
+    try:
+        st = path.stat()
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read {what} ({e.strerror})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise DatasetError(f"{path}: not a regular file (a FIFO, device or folder); refusing to "
+                           f"read it as {what}")
+    return st.st_size
+
+
+def _check_member_sizes(path: Path, zf: zipfile.ZipFile, size: int) -> None:
+    """Sizes the zip directory claims: members within the file, inflating at most MAX_INFLATE."""
+    infos = zf.infolist()
+    if sum(i.compress_size for i in infos) > size:
+        raise DatasetError(f"{path}: zip directory claims more compressed bytes than the file "
+                           f"holds ({size})")
+    for i in infos:
+        stored = i.compress_type == zipfile.ZIP_STORED
+        if (stored and i.file_size != i.compress_size) or i.file_size > max(
+                MAX_INFLATE * i.compress_size, 1 << 16):
+            raise DatasetError(f"{path}: member {i.filename} claims {i.file_size} bytes from "
+                               f"{i.compress_size} (more than {MAX_INFLATE}:1, a deflate bomb or a "
+                               f"constant field); rewrite the shard with write_shard")
+
+
+def _read_member(zf: zipfile.ZipFile, member: str) -> np.ndarray:
+    """One .npy member, after checking that its header's shape fits the bytes the member holds
+    (a header claiming a petabyte is refused before anything is allocated)."""
+    info = zf.getinfo(member)
+    with zf.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f"unsupported .npy version {version}")
+        read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                else np.lib.format.read_array_header_2_0)
+        shape, _, dtype = read(f)
+        header = f.tell()
+    if dtype.hasobject:
+        raise ValueError("object arrays (pickles) are never read")
+    claimed = math.prod(shape) * dtype.itemsize
+    if claimed != info.file_size - header:
+        raise ValueError(f"header claims shape {list(shape)} ({claimed} bytes), the member holds "
+                         f"{info.file_size - header}")
+    with zf.open(info) as f:
+        return np.lib.format.read_array(f, allow_pickle=False)
+
+
 def _shard_index(path: Path) -> tuple[zipfile.ZipFile, list[dict[str, str]]]:
     """Open a shard and group its members by trajectory: [{field: member name}, ...]."""
+    size = _regular_size(path, "a shard")
     try:
         zf = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError) as e:
@@ -469,6 +516,11 @@ def _shard_index(path: Path) -> tuple[zipfile.ZipFile, list[dict[str, str]]]:
             zf.close()
             raise DatasetError(f"{path}: unexpected member {member!r} (want 'KKKK.field.npy')")
         groups.setdefault(int(m.group(1)), {})[m.group(2)] = member
+    try:
+        _check_member_sizes(path, zf, size)
+    except DatasetError:
+        zf.close()
+        raise
     if sorted(groups) != list(range(len(groups))):
         zf.close()
         raise DatasetError(
@@ -546,10 +598,9 @@ class Split:
             zf = self._zip(shard)
             for name, member in members.items():
                 try:
-                    with zf.open(member) as f:
-                        traj[name] = np.lib.format.read_array(f, allow_pickle=False)
+                    traj[name] = _read_member(zf, member)
                 except _CORRUPT as e:
-                    raise _fail(where, name, f"corrupt data ({type(e).__name__}: {e})") from e
+                    raise _fail(where, name, f"corrupt data ({e})") from None
         return validate_trajectory(traj, where, self.meta["element_types"], self.min_frames)
 
     def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
@@ -575,26 +626,33 @@ class Dataset:
         self.root = Path(root)
         self.min_frames = min_frames
         path = self.root / META_NAME
+        if _regular_size(path, "meta.json") > MAX_META_BYTES:
+            raise DatasetError(f"{path}: larger than {MAX_META_BYTES >> 20} MiB; not a meta.json")
         try:
-            text = path.read_text()
+            text = path.read_bytes().decode()
         except OSError as e:
-            raise DatasetError(f"{path}: cannot read meta.json ({e.strerror})") from e
+            raise DatasetError(f"{path}: cannot read meta.json ({e.strerror})") from None
+        except UnicodeDecodeError as e:
+            raise DatasetError(f"{path}: not UTF-8 text (byte {e.start})") from None
         try:
             raw = json.loads(text)
         except json.JSONDecodeError as e:
-            raise DatasetError(f"{path}: truncated or corrupt JSON ({e})") from e
+            raise DatasetError(f"{path}: truncated or corrupt JSON ({e})") from None
+        except RecursionError:
+            raise DatasetError(f"{path}: JSON nested too deeply") from None
         self.meta = validate_meta(raw, str(path))
         for name, info in self.meta["splits"].items():
-            want = {
-                shard_path(self.root, name, i, info["num_shards"]).name
-                for i in range(info["num_shards"])
-            }
             have = {p.name for p in self.root.glob(f"{name}-*-of-*.npz")}
-            if want != have:
+            # never more names than files on disk: meta.json may claim 10**9 shards
+            count = min(info["num_shards"], len(have) + 1)
+            want = {shard_path(self.root, name, i, info["num_shards"]).name
+                    for i in range(count)}
+            if want != have or count != info["num_shards"]:
                 missing, extra = sorted(want - have), sorted(have - want)
+                more = lambda names: names[:3] + (["..."] if len(names) > 3 else [])  # noqa: E731
                 raise DatasetError(
                     f"{path}: split '{name}': meta says {info['num_shards']} shards;"
-                    f" missing {missing}, unexpected {extra}"
+                    f" missing {more(missing)}, unexpected {more(extra)}"
                 )
         self._splits: dict[str, Split] = {}
 
@@ -606,12 +664,10 @@ class Dataset:
         for name, info in self.meta["splits"].items():
             for i in range(info["num_shards"]):
                 path = shard_path(self.root, name, i, info["num_shards"])
-                try:
-                    with zipfile.ZipFile(path) as zf:
-                        members = [(m.filename, m.file_size, m.CRC) for m in zf.infolist()]
-                except (zipfile.BadZipFile, OSError) as e:
-                    raise DatasetError(f"{path}: truncated or corrupt shard ({e})") from None
-                h.update(json.dumps([path.name, sorted(members)]).encode())
+                zf = _shard_index(path)[0]
+                members = sorted((m.filename, m.file_size, m.CRC) for m in zf.infolist())
+                zf.close()
+                h.update(json.dumps([path.name, members]).encode())
         return h.hexdigest()
 
     @property

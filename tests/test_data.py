@@ -341,3 +341,124 @@ def test_too_short_to_train_on_is_refused_when_asked(tmp_path, make_trajectory, 
         split[1]
     assert str(err.value) == (f"{path}: trajectory 1: field world_pos: 2 frames: a learned step "
                               f"needs at least 3 (t-1, t, t+1)")
+
+
+# --------------------------------------------------------------------------- hostile files
+
+
+def _npy_header(shape, dtype="<f4") -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": dtype, "fortran_order": False,
+                                               "shape": shape})
+    return buf.getvalue()
+
+
+def _good_dataset(root, make_trajectory, make_meta):
+    data.write_shard(root, "train", 0, 1, [make_trajectory()])
+    data.write_meta(root, make_meta({"train": 1}, {"train": 1}))
+    return data.shard_path(root, "train", 0, 1)
+
+
+def _replace_member(shard, field, header: bytes, body, compress=zipfile.ZIP_STORED):
+    """Rewrite `shard` with member 0000.<field>.npy = header + body (body: bytes or a count of
+    zero bytes written in 1 MiB chunks)."""
+    with zipfile.ZipFile(shard) as zf:
+        keep = {n: zf.read(n) for n in zf.namelist() if n != f"0000.{field}.npy"}
+    with zipfile.ZipFile(shard, "w", compress) as zf:
+        for n, raw in keep.items():
+            zf.writestr(n, raw)
+        with zf.open(f"0000.{field}.npy", "w", force_zip64=True) as f:
+            f.write(header)
+            if isinstance(body, bytes):
+                f.write(body)
+            else:
+                for _ in range(body >> 20):
+                    f.write(bytes(1 << 20))
+
+
+def test_claimed_shard_count_is_bounded_by_the_files(tmp_path, make_trajectory, make_meta):
+    import time
+
+    _good_dataset(tmp_path, make_trajectory, make_meta)
+    meta = json.loads((tmp_path / data.META_NAME).read_text())
+    meta["splits"]["train"]["num_shards"] = 10**9
+    (tmp_path / data.META_NAME).write_text(json.dumps(meta))
+    t0 = time.perf_counter()
+    with pytest.raises(data.DatasetError, match="meta says 1000000000 shards; missing") as err:
+        data.Dataset(tmp_path)
+    assert time.perf_counter() - t0 < 1.0 and len(str(err.value)) < 400
+
+
+def test_deflate_bomb_is_refused_before_it_inflates(tmp_path, make_trajectory, make_meta):
+    """64 MiB of zeros deflate to ~64 KiB: refused from the zip directory, nothing inflated."""
+    import tracemalloc
+
+    shard = _good_dataset(tmp_path, make_trajectory, make_meta)
+    _replace_member(shard, "stress", _npy_header((3, 19 << 20 >> 2, 1)), 64 << 20,
+                    zipfile.ZIP_DEFLATED)
+    assert shard.stat().st_size < 1 << 20
+    tracemalloc.start()
+    try:
+        with pytest.raises(data.DatasetError, match=r"claims \d+ bytes from \d+ \(more than 100:1"):
+            data.Dataset(tmp_path).split("train")[0]
+        assert tracemalloc.get_traced_memory()[1] < 16 << 20
+    finally:
+        tracemalloc.stop()
+
+
+def test_petabyte_header_is_refused_before_allocating(tmp_path, make_trajectory, make_meta):
+    shard = _good_dataset(tmp_path, make_trajectory, make_meta)
+    _replace_member(shard, "world_pos", _npy_header((2**48, 19, 3)), bytes(100))
+    with pytest.raises(data.DatasetError) as err:
+        data.Dataset(tmp_path).split("train")[0]
+    assert str(err.value).startswith(f"{shard}: trajectory 0: field world_pos: corrupt data "
+                                     f"(header claims shape [281474976710656, 19, 3]")
+
+
+@pytest.mark.parametrize("kind", ["dev_zero", "fifo"])
+def test_non_regular_files_are_refused(tmp_path, make_trajectory, make_meta, kind):
+    import os
+
+    shard = _good_dataset(tmp_path, make_trajectory, make_meta)
+    shard.unlink()
+    if kind == "dev_zero":
+        shard.symlink_to("/dev/zero")
+    else:
+        os.mkfifo(shard)
+    ds = data.Dataset(tmp_path)
+    with pytest.raises(data.DatasetError, match=f"^{shard}: not a regular file"):
+        ds.split("train")
+    with pytest.raises(data.DatasetError, match=f"^{shard}: not a regular file"):
+        ds.fingerprint()
+    meta = tmp_path / data.META_NAME
+    meta.unlink()
+    os.mkfifo(meta)
+    with pytest.raises(data.DatasetError, match=f"^{meta}: not a regular file"):
+        data.Dataset(tmp_path)
+
+
+@pytest.mark.parametrize(("text", "problem"), [
+    (b"\xff\xfe{}", "not UTF-8 text (byte 0)"),
+    (b"[" * 100_000 + b"]" * 100_000, "JSON nested too deeply"),
+])
+def test_meta_that_is_not_json_text(tmp_path, text, problem):
+    (tmp_path / data.META_NAME).write_bytes(text)
+    with pytest.raises(data.DatasetError) as err:
+        data.Dataset(tmp_path)
+    assert str(err.value) == f"{tmp_path / data.META_NAME}: {problem}"
+
+
+def test_fingerprint_follows_the_arrays_not_the_folder(tiny_dataset, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_dataset, copy)
+    assert data.Dataset(copy).fingerprint() == data.Dataset(tiny_dataset).fingerprint()
+    split = data.Dataset(copy).split("valid")
+    trajs = list(split)
+    split.close()
+    trajs[1]["world_pos"][-1, 0, 0] += 0.5
+    data.write_shard(copy, "valid", 0, 1, trajs)
+    assert data.Dataset(copy).fingerprint() != data.Dataset(tiny_dataset).fingerprint()

@@ -163,3 +163,15 @@ def test_unreadable_or_other_record_is_named_in_one_line(tmp_path):
         generate("mbd", out, 1, 0, 0, seed=4, preset="tiny")
     assert str(err.value) == (f"{out} holds a dataset made with other parameters (seed 3 "
                               f"there, 4 now); use another --out")
+
+
+@pytest.mark.parametrize(("args", "problem"), [
+    (["--steps", "0"], "--steps must be at least 1, got 0"),
+    (["--train", "-1"], "--train must be at least 0, got -1"),
+    (["--workers", "0"], "--workers must be at least 1, got 0"),
+])
+def test_cli_refuses_bad_counts(tmp_path, capsys, args, problem):
+    with pytest.raises(SystemExit) as err:
+        main(["mbd", "--out", str(tmp_path / "x"), "--preset", "tiny", *args])
+    assert err.value.code == 2 and problem in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

@@ -57,3 +57,9 @@ def test_cli_reports_broken_dataset(tiny_dataset, capsys):
     shard.write_bytes(shard.read_bytes()[:100])
     assert inspect.main([str(tiny_dataset)]) == 1
     assert f"error: {shard}: truncated or corrupt shard" in capsys.readouterr().err
+
+
+def test_cli_refuses_a_negative_limit(tiny_dataset, capsys):
+    with pytest.raises(SystemExit) as err:
+        inspect.main([str(tiny_dataset), "--limit", "-1"])
+    assert err.value.code == 2 and "--limit must be 0 or more, got -1" in capsys.readouterr().err
