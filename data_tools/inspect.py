@@ -3,7 +3,7 @@
 Prints splits, trajectories and shards, per-scene sizes (vertices, tet / hex cells, facets) as
 min / mean / max, steps, value ranges of the stored float fields, node-type counts and where the
 data came from. Every trajectory is read through `maven_jax.data`, so the command also validates
-the whole dataset (`--limit N` reads only the first N of each split).
+the whole dataset as training reads it (`--limit N` reads only the first N of each split).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from maven_jax.data import FIELDS, Dataset, DatasetError, NodeType
+from maven_jax.data import FIELDS, MIN_FRAMES, Dataset, DatasetError, NodeType
 from maven_jax.mesh import build_topology
 
 SIZES = (
@@ -46,8 +46,9 @@ def _scene_sizes(traj: dict[str, np.ndarray]) -> dict[str, int]:
 
 
 def summarize(root: str | Path, limit: int | None = None) -> dict:
-    """Read (and validate) a dataset and return its summary as a JSON-able dict."""
-    ds = Dataset(root)
+    """Read (and validate, as training does: at least MIN_FRAMES frames per trajectory) a
+    dataset and return its summary as a JSON-able dict."""
+    ds = Dataset(root, min_frames=MIN_FRAMES)
     float_fields = [f for f in ds.fields if FIELDS[f]["dtype"].startswith("float")]
     splits = {}
     for name in ds.splits:

@@ -63,3 +63,13 @@ def test_cli_refuses_a_negative_limit(tiny_dataset, capsys):
     with pytest.raises(SystemExit) as err:
         inspect.main([str(tiny_dataset), "--limit", "-1"])
     assert err.value.code == 2 and "--limit must be 0 or more, got -1" in capsys.readouterr().err
+
+
+def test_cli_refuses_trajectories_too_short_to_train_on(tmp_path, make_trajectory, make_meta,
+                                                        capsys):
+    data.write_shard(tmp_path, "train", 0, 1, [make_trajectory(3), make_trajectory(2)])
+    data.write_meta(tmp_path, make_meta({"train": 2}, {"train": 1}))
+    assert inspect.main([str(tmp_path)]) == 1
+    err = capsys.readouterr().err.splitlines()[-1]  # after the progress bar
+    assert err == (f"error: {data.shard_path(tmp_path, 'train', 0, 1)}: trajectory 1: field "
+                   f"world_pos: 2 frames: a learned step needs at least 3 (t-1, t, t+1)")
