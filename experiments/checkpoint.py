@@ -155,9 +155,7 @@ class Checkpointer:
 
     def _item(self, step: int, name: str, args):
         """Restore one item of checkpoint `step`; CheckpointError if it is missing or damaged."""
-        if step not in self.manager.all_steps():
-            raise CheckpointError(f"{self.directory}: no checkpoint at step {step}; have "
-                                  f"{self.all_steps()}")
+        self._folder(step)
         try:
             return self.manager.restore(step, args=ocp.args.Composite(**{name: args}))[name]
         except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many kinds
@@ -166,10 +164,26 @@ class Checkpointer:
             raise CheckpointError(f"{self.directory / str(step)}: {name} missing or damaged "
                                   f"({_first_line(e)})") from None
 
+    def _folder(self, step: int) -> Path:
+        """The folder of checkpoint `step`; CheckpointError naming the steps there are if none."""
+        if step not in self.manager.all_steps():
+            raise CheckpointError(f"{self.directory}: no checkpoint at step {step}; have "
+                                  f"{self.all_steps()}")
+        return self.directory / str(step)
+
     def _checksums(self, step: int) -> dict | None:
-        """The stored checksums of `step` (None for a checkpoint saved before they existed)."""
-        if not (self.directory / str(step) / "checksums").exists():
-            return None
+        """The stored checksums of `step` (None for a checkpoint saved before they existed,
+        i.e. one whose _CHECKPOINT_METADATA lists no checksums item)."""
+        folder = self._folder(step)
+        if not (folder / "checksums").exists():
+            try:
+                items = json.loads((folder / "_CHECKPOINT_METADATA").read_text())["item_handlers"]
+                legacy = "checksums" not in items
+            except (OSError, ValueError, KeyError, TypeError):
+                legacy = False
+            if legacy:
+                return None
+            raise CheckpointError(f"{folder}: checksums missing")
         sums = self._item(step, "checksums", ocp.args.JsonRestore())
         if not isinstance(sums, dict) or not isinstance(sums.get("arrays"), dict):
             raise CheckpointError(f"{self.directory / str(step)}: checksums damaged")

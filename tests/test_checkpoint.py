@@ -122,6 +122,7 @@ DAMAGE = {
     "no_state": lambda d: __import__("shutil").rmtree(d / "state"),
     "no_config": lambda d: __import__("shutil").rmtree(d / "config"),
     "bad_json": lambda d: (d / "config" / "metadata").write_text("{not json"),
+    "no_checksums": lambda d: __import__("shutil").rmtree(d / "checksums"),
     "config_edit": lambda d: (d / "config" / "metadata").write_text(
         (d / "config" / "metadata").read_text().replace('"x": 1', '"x": 2')),
 }
@@ -214,3 +215,16 @@ def test_a_state_with_nan_is_never_saved(tmp_path):
         with pytest.raises(CheckpointError, match="not saved: 1 arrays hold NaN/inf"):
             ck.save(1, state)
         assert ck.all_steps() == []
+
+
+def test_a_checkpoint_from_before_checksums_still_restores(tmp_path):
+    """Saved by the earlier Checkpointer (items state + config only): restored unverified."""
+    import orbax.checkpoint as ocp
+
+    handlers = {"state": ocp.StandardCheckpointHandler(), "config": ocp.JsonCheckpointHandler()}
+    with ocp.CheckpointManager(tmp_path, item_handlers=handlers) as manager:
+        manager.save(3, args=ocp.args.Composite(state=ocp.args.StandardSave(_state(3)),
+                                                config=ocp.args.JsonSave({"x": 1})))
+        manager.wait_until_finished()
+    with Checkpointer(tmp_path, {"x": 1}) as ck:
+        _assert_trees_equal(ck.restore(3, _state(0)), _state(3))
