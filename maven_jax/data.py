@@ -74,8 +74,8 @@ _SHARD_CACHE = 2
 # (`Dataset(root, min_frames=MIN_FRAMES)`); the format itself allows one frame.
 MIN_FRAMES = 3
 # Coordinates beyond this many rest-scene sizes from the origin leave float32 a resolution
-# coarser than ~1e-3 of the scene; fields beyond MAX_FIELD overflow float32 when squared and
-# summed (normaliser statistics, losses).
+# coarser than ~1e-3 of the scene; any value (coordinate, field, cell volume) beyond MAX_FIELD
+# overflows float32 when squared and summed (normaliser statistics, losses).
 MAX_SCENE_SIZES = 1e4
 MAX_FIELD = 1e15
 # Bounds on what a file may claim before anything is read: meta.json's size, and how far a
@@ -186,6 +186,8 @@ def _check_volumes(mesh_pos: np.ndarray, cells: np.ndarray, name: str, where: st
             f"{int(np.sum(bad))} cells with non-positive {what} "
             f"(first: row {row}, volume {float(vol[row]):.3g})",
         )
+    if float(vol.max()) > MAX_FIELD:  # a volume feature whose square overflows float32
+        raise _fail(where, name, f"{what} {float(vol.max()):.3g} exceeds {MAX_FIELD:g}")
 
 
 def validate_trajectory(
@@ -272,18 +274,19 @@ def _check_duplicates(cells: np.ndarray, name: str, where: str) -> None:
 
 
 def _check_magnitudes(out: Mapping[str, np.ndarray], where: str) -> None:
-    """Positions within MAX_SCENE_SIZES rest-scene sizes of the origin, fields within MAX_FIELD
-    (finite values that would still overflow training are refused here)."""
+    """Positions within MAX_SCENE_SIZES rest-scene sizes of the origin, everything within
+    MAX_FIELD (finite values that would still overflow training are refused here)."""
     rest = out["mesh_pos"]
     size = float(np.max(rest.max(axis=0) - rest.min(axis=0)))
     if not size > 0:
         raise _fail(where, "mesh_pos", "all vertices at one point (scene size 0)")
-    for name, limit, what in (("mesh_pos", MAX_SCENE_SIZES * size, "scene sizes"),
-                              ("world_pos", MAX_SCENE_SIZES * size, "scene sizes"),
-                              *((f, MAX_FIELD, "") for f in OPTIONAL_FIELDS if f in out)):
+    far = min(MAX_SCENE_SIZES * size, MAX_FIELD)
+    limits = {"mesh_pos": far, "world_pos": far, **{f: MAX_FIELD for f in OPTIONAL_FIELDS}}
+    for name, limit in ((k, v) for k, v in limits.items() if k in out):
         top = float(np.max(np.abs(out[name]))) if out[name].size else 0.0
         if top > limit:
-            scale = f"{MAX_SCENE_SIZES:g} scene sizes ({size:.3g})" if what else f"{limit:g}"
+            scale = (f"{MAX_SCENE_SIZES:g} scene sizes ({size:.3g})" if limit < MAX_FIELD
+                     else f"{MAX_FIELD:g}")
             raise _fail(where, name, f"magnitude {top:.3g} exceeds {scale}")
 
 

@@ -161,6 +161,11 @@ BAD_TRAJECTORIES = {
     "finite 1e30": (_set("world_pos", (1, 2, 0), 1e30), "world_pos", "magnitude 1e+30 exceeds"),
     "far away": (_set("world_pos", (0, 2, 1), 5e4), "world_pos", "exceeds 10000 scene sizes (4)"),
     "huge stress": (_set("stress", (1, 4, 0), 1e20), "stress", "magnitude 1e+20 exceeds"),
+    "huge scene": (  # volumes 1e27: their squares overflow float32 in the normalisers
+        lambda t: t.update(mesh_pos=t["mesh_pos"] * 1e9, world_pos=t["world_pos"] * 1e9),
+        "cells_tet",
+        "rest volume 1.67e+26 exceeds 1e+15",
+    ),
     "inverted in frame 0": (
         _replace("world_pos", lambda a: np.where(  # hex mirrored in z at frame 0 only
             (np.arange(len(a))[:, None, None] == 0) & (np.arange(19)[:, None] < 8)
