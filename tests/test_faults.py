@@ -74,6 +74,7 @@ def test_train_never_generates_over_shards_without_meta(tmp_path, make_trajector
         shard.name]
 
 
+@pytest.mark.slow  # trains (tiny preset): 10-30 s
 def test_damaged_latest_checkpoint_resumes_from_the_newest_intact(trained, tmp_path, capsys):
     run = _copy_run(trained, tmp_path)
     ckpts = run / "checkpoints"
@@ -96,6 +97,7 @@ def test_damaged_latest_checkpoint_resumes_from_the_newest_intact(trained, tmp_p
     assert steps == [1, 2, 3, 4]  # the log was cut back to step 2 and continued
 
 
+@pytest.mark.slow  # trains (tiny preset): 10-30 s
 def test_a_diverging_loss_stops_with_the_last_good_checkpoint(trained, tmp_path):
     run = tmp_path / "run"
     with pytest.raises(SystemExit) as err:  # Adam steps of 1e30: the loss is inf by step 2
@@ -108,6 +110,7 @@ def test_a_diverging_loss_stops_with_the_last_good_checkpoint(trained, tmp_path)
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["1"]
 
 
+@pytest.mark.slow  # trains (tiny preset): 10-30 s
 def test_resume_on_another_dataset_is_refused_unless_asked(trained, tmp_path, capsys):
     run = _copy_run(trained, tmp_path)
     run_json = (run / train.RUN_NAME).read_bytes()
