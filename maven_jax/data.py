@@ -3,8 +3,9 @@
 Layout (docs/design.md, "Dataset folder"): `root/meta.json` and
 `root/{split}-{i:05d}-of-{n:05d}.npz`; inside a shard, trajectory `k` stores field `f` under the
 key `"{k:04d}.{f}"`. Writes are atomic (temp file in the same folder, fsync, `os.replace`), so a
-crash never leaves a half-written shard under its final name. Reads never unpickle, keep at most
-two shards open and validate every trajectory they return; every problem raises
+crash never leaves a half-written shard under its final name. Reads never unpickle, read only
+regular files, check every size a zip directory or .npy header claims before reading it, keep at
+most two shards open and validate every trajectory they return; every problem raises
 `DatasetError("<file>: trajectory <k>: field <name>: <problem>")`, so a broken dataset is found at
 its source, not as a NaN hours into training.
 """
