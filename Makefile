@@ -7,7 +7,6 @@ STAMP := $(VENV)/.installed
 PY := $(VENV)/bin/python
 
 DATASETS := mbd dp cg
-MODELS := maven mgn fignet maven_a maven_b maven_c
 
 MODEL ?= maven
 DATA ?= data/$(DATASET)
@@ -18,15 +17,11 @@ RESUME ?=
 QUICK ?=
 
 # Argument checks run when the Makefile is read, so a typo fails at once (before any install).
+# Models are checked by the Python CLI against maven_jax.models.REGISTRY (one-line error).
 one_of = $(and $(filter 1,$(words $(1))),$(filter $(1),$(2)))
 ifneq ($(filter train data,$(MAKECMDGOALS)),)
 ifeq ($(call one_of,$(DATASET),$(DATASETS)),)
 $(error unknown DATASET='$(DATASET)'; known: $(DATASETS))
-endif
-endif
-ifneq ($(filter train,$(MAKECMDGOALS)),)
-ifeq ($(call one_of,$(MODEL),$(MODELS)),)
-$(error unknown MODEL='$(MODEL)'; known: $(MODELS))
 endif
 endif
 ifneq ($(filter eval,$(MAKECMDGOALS)),)
@@ -38,9 +33,10 @@ endif
 .PHONY: help .venv test train data eval bench clean-venv
 
 help:
-	@echo "make train DATASET=<$(DATASETS)> [MODEL=<$(MODELS)>] [STEPS=N] [RUN=dir] [DATA=dir]"
+	@echo "make train DATASET=<$(DATASETS)> [MODEL=name] [STEPS=N] [RUN=dir] [DATA=dir]"
 	@echo "           [PRESET=small|tiny|paper] [RESUME=1 to continue RUN from its last checkpoint]"
 	@echo "make test | make data DATASET=... [DATA=dir] | make eval RUN=dir | make bench [QUICK=1]"
+	@if [ -x $(PY) ]; then echo "models:"; $(PY) -m maven_jax.models; fi
 
 .venv: $(STAMP)
 

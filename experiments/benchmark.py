@@ -31,10 +31,11 @@ from experiments import evaluate as ev
 from experiments import input_pipeline as ip
 from experiments import train
 from experiments.configs.base import DATASETS
-from maven_jax import features, meshgen
+from maven_jax import meshgen
 from maven_jax import scene as scene_lib
 from maven_jax.data import NodeType
 from maven_jax.mesh import boundary_facets
+from maven_jax.models import REGISTRY, get_model
 from maven_jax.simulator import DataSpec, Simulator, model_config
 
 SCHEMA_VERSION = 1
@@ -66,7 +67,6 @@ RECORD_KEYS = (
     "model", "scene", "device", "ms_per_step", "compile_s", "peak_mem_mb", "gflops_per_step",
     "achieved_gflops", "matmul_gflops", "train_steps_per_s", "fem_s_per_step",
 )
-MODELS = ("maven", "mgn", "fignet", "maven_a", "maven_b", "maven_c")
 # Dense-matmul probe shapes (m, k, n): MAVEN's layer shapes and the large square compute limit.
 MATMUL_SHAPES = {"layer_4096x384x96": (4096, 384, 96), "layer_2000x192x96": (2000, 192, 96),
                  "square_8192x1024x1024": (8192, 1024, 1024)}
@@ -307,7 +307,7 @@ class Options(NamedTuple):
     """What one benchmark run measures and how long it spends on it."""
 
     jobs: tuple[tuple[str, str], ...] = tuple((m, s) for s in SCENES for m in (
-        *MODELS, "maven@48x4", "maven@32x3"))
+        *REGISTRY, "maven@48x4", "maven@32x3"))
     rollout_steps: int = 20  # T of the timed rollout
     repeats: int = 5  # median over this many rollouts / step calls
     train_steps: int = 3  # timed training steps (after one warm-up step)
@@ -319,8 +319,7 @@ class Options(NamedTuple):
 def parse_model(spec: str) -> tuple[str, tuple[int, int] | None]:
     """'maven' -> ('maven', None); 'maven@48x4' -> ('maven', (latent 48, layers 4))."""
     name, _, size = spec.partition("@")
-    if name not in MODELS:
-        raise ValueError(f"unknown model {name!r}; known: {', '.join(MODELS)}")
+    get_model(name)
     if not size:
         return name, None
     latent, _, layers = size.partition("x")
@@ -369,21 +368,6 @@ def unrolled_variables(variables: dict, layers: int) -> dict:
     return {"params": params, "norm": variables["norm"]}
 
 
-def geometry_features(sim: Simulator) -> Callable:
-    """The per-step geometry of the model: element geometry (cells, facets, sorted vectors,
-    normals) for element models, mesh-edge geometry for node models (+ element features for C)."""
-    if not sim.node_based:
-        return lambda s, p: features.step_geometry(s, p)
-
-    def node_geometry(s, p):
-        out = [features.mesh_edge_features(s, p, *features.mesh_edges(s))]
-        if sim.config.name == "maven_c":
-            out.append(features.vertex_geometry(s, *features.element_features(s, p)))
-        return out
-
-    return node_geometry
-
-
 def step_flops(sim: Simulator, variables: dict, ep: ip.Episode, layers: int) -> float:
     """FLOPs of one step at `layers` layers from steps compiled with 1 and 2 unrolled layers,
     F(L) = F(1) + (L-1)(F(2) - F(1)) (XLA's cost analysis counts a scanned layer once)."""
@@ -408,14 +392,14 @@ def split_ms(sim: Simulator, variables: dict, ep: ip.Episode, repeats: int) -> d
     search, and the network (encoders, the message-passing layers, decoder)."""
     pos = jnp.asarray(ep.world_pos[1])
     out = {}
-    for part, fn in (("geometry", geometry_features(sim)), ("contact", sim.contacts)):
+    for part, fn in (("geometry", sim.model.geometry), ("contact", sim.contacts)):
         if part == "contact" and not sim.capacity(ep.scene):
             out[part] = 0.0
             continue
         c = compile_fn(fn, ep.scene, pos)
         out[part] = 1e3 * median_time(c.fn, ep.scene, pos, repeats=repeats)
     args = network_inputs(sim, variables, ep)
-    net = compile_fn(lambda p, a: sim.model.apply({"params": p}, *a), variables["params"], args)
+    net = compile_fn(lambda p, a: sim.network.apply({"params": p}, *a), variables["params"], args)
     out["message_passing"] = 1e3 * median_time(net.fn, variables["params"], args,
                                                repeats=repeats)
     return out
@@ -794,7 +778,7 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[Options, argparse.Nam
     a = p.parse_args(argv)
     base = Options()._asdict() | (QUICK if a.quick else {})
     if a.models or a.scenes:
-        models = tuple(a.models.split(",")) if a.models else MODELS
+        models = tuple(a.models.split(",")) if a.models else tuple(REGISTRY)
         scenes = tuple(a.scenes.split(",")) if a.scenes else tuple(SCENES)
         for m in models:
             try:

@@ -20,8 +20,9 @@ from tqdm import tqdm
 
 from maven_jax.data import NodeType
 from maven_jax.meshgen import hex_box
+from maven_jax.models import REGISTRY
 from maven_jax.scene import make_scene, pad_vertices
-from maven_jax.simulator import MODELS, DataSpec, Sample, Simulator, State, model_config
+from maven_jax.simulator import DataSpec, Sample, Simulator, State, model_config
 
 MBD_SPEC = DataSpec(fields=("stress", "peeq"), input_fields=("stress", "peeq"), r_facet=0.3,
                     r_world=1.0, noise_std=0.1)
@@ -68,7 +69,7 @@ def model_info(name: str, scene, sample, layers: int, scan: bool) -> dict:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--models", default=",".join(MODELS))
+    p.add_argument("--models", default=",".join(REGISTRY))
     p.add_argument("--layers", type=int, default=15)
     p.add_argument("--unrolled", action="store_true", help="unrolled layers instead of nn.scan")
     args = p.parse_args(argv)

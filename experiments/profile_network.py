@@ -71,7 +71,7 @@ def main(argv=None) -> None:
     ep = ip.with_capacity([ep], ip.fit_capacity([ep], sim, progress=False))[0]
     variables = bench.init_variables(sim, ep)
     args = (variables["params"], bench.network_inputs(sim, variables, ep))
-    net = jax.jit(lambda params, x: sim.model.apply({"params": params}, *x))
+    net = jax.jit(lambda params, x: sim.network.apply({"params": params}, *x))
     total = op_times(net, args, a.calls)
     sources = op_sources(net.lower(*args).compile().as_text())
     dots = sum(us for op, us in total.items() if _DOT.match(op))

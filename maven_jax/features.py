@@ -13,9 +13,9 @@ import jax.numpy as jnp
 
 from maven_jax import geometry
 from maven_jax.contact import ContactPairs
-from maven_jax.data import NodeType
 from maven_jax.nn import node_type_one_hot, segment_mean
 from maven_jax.scene import Scene
+from maven_jax.types import NodeType
 
 
 class StepGeometry(NamedTuple):

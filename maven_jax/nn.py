@@ -13,9 +13,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from maven_jax.data import NodeType
+from maven_jax.types import NodeType
 
-NODE_TYPES = (NodeType.NORMAL, NodeType.OBSTACLE, NodeType.HANDLE)
 STD_EPSILON = 1e-8
 REL_EPSILON = 1e-2
 MAX_COUNT = 1e8  # rows after which a normaliser stops accumulating (MGN: 1e6 calls)
@@ -116,8 +115,8 @@ def masked_softmax(logits: jnp.ndarray, mask: jnp.ndarray, axis: int = -1) -> jn
 
 
 def node_type_one_hot(node_type: jnp.ndarray) -> jnp.ndarray:
-    """[V] codes -> [V,3] one-hot over (NORMAL, OBSTACLE, HANDLE)."""
-    return jnp.stack([node_type == int(t) for t in NODE_TYPES], axis=-1).astype(jnp.float32)
+    """[V] codes -> [V,3] one-hot over `NodeType` in its order (NORMAL, OBSTACLE, HANDLE)."""
+    return jnp.stack([node_type == int(t) for t in NodeType], axis=-1).astype(jnp.float32)
 
 
 class NormStats(NamedTuple):

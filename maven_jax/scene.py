@@ -20,8 +20,8 @@ import flax.struct
 import jax
 import numpy as np
 
-from maven_jax.data import NodeType
 from maven_jax.mesh import MAX_CELL_FACETS, Topology, build_topology, contact_vertices
+from maven_jax.types import NodeType
 
 
 class Bucket(NamedTuple):

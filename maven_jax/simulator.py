@@ -3,6 +3,9 @@
 This module is the contract the training pipeline and user code rely on (docs/design.md,
 "Models and simulator"). Everything is a pure function of (variables, scene, arrays): one step
 runs inside one jit with static shapes, contacts and geometry recomputed on device every step.
+It knows no model by name: the model (`maven_jax.models.REGISTRY[config.name]`) names its contact
+search, its raw features and its network; normalisers, noise, targets, loss, integration and
+rollout are the same for every model.
 
     sim = Simulator(model_config("maven"), DataSpec(fields=("stress",), ...))
     variables = sim.init(rng, scene, sample)
@@ -15,21 +18,15 @@ import dataclasses
 from typing import Any, NamedTuple
 
 import chex
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from maven_jax import features as feat
-from maven_jax.contact import (
-    DEFAULT_SEARCH,
-    ContactPairs,
-    SearchConfig,
-    find_facet_contacts,
-    find_world_edges,
-)
-from maven_jax.data import NodeType
-from maven_jax.maven import AGGREGATORS, Maven, MavenInputs
-from maven_jax.mgn import MeshGraphNet, MgnInputs
+from maven_jax.contact import ContactPairs, find_facet_contacts, find_world_edges
+from maven_jax.models import REGISTRY, get_model
+from maven_jax.models.base import Model, ModelConfig, Raw, Step
 from maven_jax.nn import (
     NormStats,
     denormalize,
@@ -40,45 +37,36 @@ from maven_jax.nn import (
     position_noise,
 )
 from maven_jax.scene import Scene
+from maven_jax.types import PHYSICAL_FIELDS, NodeType
 
-FIELDS = ("stress", "peeq")  # optional physical fields, order fixed
-MODELS = ("maven", "mgn", "fignet", "maven_a", "maven_b", "maven_c")
-_NODE_MODELS = ("mgn", "maven_c")
-
-
-class ModelConfig(NamedTuple):
-    """Static model settings. `model_config(name)` gives each model's defaults."""
-
-    name: str = "maven"  # one of MODELS
-    latent: int = 96  # 128 for mgn
-    layers: int = 15
-    mlp_layers: int = 2  # hidden layers per MLP, LayerNorm on outputs (MGN convention)
-    processor_mlp_layers: int = 1  # hidden layers of the MAVEN/FIGNet processor MLPs (~3.1M)
-    aggregator: str = "paper"  # | "equivariant"
-    scan_layers: bool = True  # nn.scan over processor layers (compile time flat in depth)
-    contact: SearchConfig = DEFAULT_SEARCH  # broad phase of the contact search
+TARGETS = ("velocity", "acceleration")  # see ModelConfig.target
+# Each contact search: (function, DataSpec radius, Scene capacity attribute).
+_SEARCHES = {"facets": (find_facet_contacts, "r_facet", "contact_capacity"),
+             "world_edges": (find_world_edges, "r_world", "world_capacity")}
 
 
 def model_config(name: str, **overrides) -> ModelConfig:
-    """The paper's configuration of a model (latent 128 for MGN, 96 otherwise), with overrides."""
-    if name not in MODELS:
-        raise ValueError(f"unknown model {name!r}; known: {', '.join(MODELS)}")
-    return ModelConfig(name=name, **{"latent": 128 if name == "mgn" else 96, **overrides})
+    """The paper's configuration of a registered model (its latent and depth), with overrides."""
+    m = get_model(name)
+    return ModelConfig(name=name, **{"latent": m.latent, "layers": m.layers, **overrides})
 
 
 @dataclasses.dataclass(frozen=True)
 class DataSpec:
     """What a dataset provides and needs (paper Table 4)."""
 
-    fields: tuple[str, ...] = ()  # subset of FIELDS present in the data, in FIELDS order
+    fields: tuple[str, ...] = ()  # subset of PHYSICAL_FIELDS in the data, in that order
     input_fields: tuple[str, ...] = ()  # fields fed as inputs
     r_facet: float = 0.0  # facet contact radius r_F
     r_world: float = 0.0  # world-edge radius r_W (node baselines)
     noise_std: float = 0.0  # training noise on positions
+    noise_history: float = 0.0  # share of that noise also on frame t-1: 0 = MGN (the velocity
+    #                             input carries all of it), 1 = a clean velocity input
 
     def __post_init__(self):
-        if tuple(f for f in FIELDS if f in self.fields) != tuple(self.fields):
-            raise ValueError(f"fields {self.fields} must be a subset of {FIELDS} in that order")
+        if tuple(f for f in PHYSICAL_FIELDS if f in self.fields) != tuple(self.fields):
+            raise ValueError(f"fields {self.fields} must be a subset of {PHYSICAL_FIELDS} in "
+                             "that order")
         if not set(self.input_fields) <= set(self.fields):
             raise ValueError(f"input_fields {self.input_fields} must be among fields {self.fields}")
 
@@ -115,9 +103,6 @@ class RolloutInfo(NamedTuple):
     #                                field at that step, -1 when the step is finite
 
 
-Raw = dict[str, tuple[jnp.ndarray, jnp.ndarray]]  # feature name -> (values [...,D], mask [...])
-
-
 def _frozen(variables) -> dict[str, NormStats]:
     """Normaliser statistics without gradient: they are accumulated, never trained."""
     return jax.lax.stop_gradient(variables["norm"])
@@ -145,24 +130,19 @@ class Simulator:
     spec: DataSpec
 
     def __post_init__(self):
-        if self.config.name not in MODELS:
-            raise ValueError(f"unknown model {self.config.name!r}; known: {', '.join(MODELS)}")
-        if self.config.aggregator not in AGGREGATORS:
-            raise ValueError(f"unknown aggregator {self.config.aggregator!r}; "
-                             f"known: {', '.join(AGGREGATORS)}")
+        get_model(self.config.name).check(self.config)
+        if self.config.target not in TARGETS:
+            raise ValueError(f"unknown target {self.config.target!r}; known: {', '.join(TARGETS)}")
 
     @property
-    def node_based(self) -> bool:
-        return self.config.name in _NODE_MODELS
+    def model(self) -> Model:
+        """The registered model this simulator runs."""
+        return REGISTRY[self.config.name]
 
     @property
-    def model(self):
-        c, nf = self.config, len(self.spec.fields)
-        if self.node_based:
-            return MeshGraphNet(c.latent, c.layers, c.mlp_layers, nf, c.scan_layers)
-        return Maven(c.latent, c.layers, c.mlp_layers, c.processor_mlp_layers, nf, c.aggregator,
-                     c.scan_layers,
-                     use_cells=c.name != "fignet", geometric_weights=c.name != "maven_a")
+    def network(self) -> nn.Module:
+        """The model's flax module: `network.apply(params, scene, inputs)` -> (Δx, Δfields)."""
+        return self.model.network(self.config, len(self.spec.fields))
 
     # ------------------------------------------------------------ features
 
@@ -172,76 +152,44 @@ class Simulator:
 
     def capacity(self, scene: Scene) -> int:
         """Static pair slots of this model's contact search in `scene` (0: nothing to search)."""
-        return scene.world_capacity if self.node_based else scene.contact_capacity
+        search = _SEARCHES.get(self.model.search)
+        return getattr(scene, search[2]) if search else 0
 
     def contacts(self, scene: Scene, pos) -> ContactPairs | None:
-        """This model's contact search at positions pos [V,3]: world edges for the node models,
-        facet pairs for the element models; None (nothing traced) when the scene cannot touch."""
-        if not self.capacity(scene):
+        """This model's contact search at positions pos [V,3] (facet pairs or world edges, as
+        the model names); None (nothing traced) when the scene cannot touch."""
+        capacity = self.capacity(scene)
+        if not capacity:
             return None
-        if self.node_based:
-            return find_world_edges(scene, pos, self.spec.r_world, scene.world_capacity,
-                                    self.config.contact)
-        return find_facet_contacts(scene, pos, self.spec.r_facet, scene.contact_capacity,
-                                   self.config.contact)
+        find, radius, _ = _SEARCHES[self.model.search]
+        return find(scene, pos, getattr(self.spec, radius), capacity, self.config.contact)
 
-    def _raw(self, scene: Scene, prev_pos, pos, next_pos, fields) -> tuple[Raw, Any]:
-        """Raw features of one step and the structure the model needs besides them."""
+    def _raw(self, scene: Scene, prev_pos, pos, next_pos, fields) -> tuple[Step, Raw, Any]:
+        """(the step handed to the model, with its contact search done; the model's raw feature
+        groups; the structure it needs besides them)."""
         scene = jax.tree_util.tree_map(jnp.asarray, scene)  # a closed-over scene holds numpy
-        vmask = scene.vertex_mask
-        vertex = feat.vertex_features(scene, prev_pos, pos, self._input_fields(fields))
-        scripted = feat.scripted_features(scene, pos, next_pos)
-        pairs = self.contacts(scene, pos)
-        if self.node_based:
-            parts = [vertex, scripted]
-            if self.config.name == "maven_c":
-                parts.append(feat.vertex_geometry(scene, *feat.element_features(scene, pos)))
-            s, r, m = feat.mesh_edges(scene)
-            raw = {"vertex": (jnp.concatenate(parts, -1), vmask),
-                   "mesh_edge": (feat.mesh_edge_features(scene, pos, s, r, m), m)}
-            if pairs is not None:
-                raw["world_edge"] = (feat.world_edge_features(pos, pairs), pairs.mask)
-            return raw, (s, r, m, pairs)
-        geom = feat.step_geometry(scene, pos)
-        raw = {
-            "vertex": (vertex, vmask),
-            "scripted": (scripted, feat.is_scripted(scene)),
-            "cell": (geom.cell, scene.cell_mask),
-            "facet": (geom.facet, scene.facet_mask),
-            "cell_vec": (geom.cell_vec, geom.cell_vmask & scene.cell_mask[:, None]),
-            "facet_vec": (geom.facet_vec, geom.facet_vmask & scene.facet_mask[:, None]),
-            "cell_facet": (geom.cell_facet, scene.cell_facet_mask & scene.cell_mask[:, None]),
-        }
-        if pairs is not None:
-            raw["contact"] = (feat.contact_features(geom, pairs), pairs.mask)
-        return raw, (geom, pairs)
+        step = Step(scene, prev_pos, pos, next_pos, self._input_fields(fields),
+                    self.contacts(scene, pos))
+        return (step, *self.model.features(step))
 
-    def _model_inputs(self, norm: dict[str, NormStats], scene: Scene, raw: Raw, extra) -> tuple:
-        """Normalised model arguments: (MgnInputs,) or (scene, MavenInputs)."""
+    def _network_args(self, norm: dict[str, NormStats], step: Step, raw: Raw,
+                      structure) -> tuple:
+        """(scene, the model's normalised inputs): the `network.apply` arguments."""
         n = {k: normalize(norm[k], x, m) for k, (x, m) in raw.items()}
-        if self.node_based:
-            s, r, m, pairs = extra
-            return MgnInputs(n["vertex"], n["mesh_edge"], s, r, m, n.get("world_edge"), pairs),
-        geom, pairs = extra
-        geom = geom._replace(cell_vec=n["cell_vec"], facet_vec=n["facet_vec"],
-                             cell_facet=n["cell_facet"])
-        cell, facet = n["cell"], n["facet"]
-        if self.config.name == "maven_b":
-            cell, facet = jnp.zeros_like(cell), jnp.zeros_like(facet)
-        return scene, MavenInputs(n["vertex"], cell, facet,
-                                      feat.facet_scripted(geom, n["scripted"]), geom,
-                                      n.get("contact"), pairs)
+        return step.scene, self.model.inputs(step, n, structure)
 
     def network_inputs(self, variables, scene: Scene, prev_pos, pos, next_pos, fields):
-        """(the `model.apply` arguments of one step, its contact pairs): features, contact search
-        and normalisation, i.e. everything of a step before the network."""
-        raw, extra = self._raw(scene, prev_pos, pos, next_pos, fields)
-        return self._model_inputs(_frozen(variables), scene, raw, extra), extra[-1]
+        """(the `network.apply` arguments of one step, its contact pairs): features, contact
+        search and normalisation, i.e. everything of a step before the network."""
+        step, raw, structure = self._raw(scene, prev_pos, pos, next_pos, fields)
+        return self._network_args(_frozen(variables), step, raw, structure), step.pairs
 
     def _forward(self, variables, scene: Scene, prev_pos, pos, next_pos, fields):
         """Normalised prediction [V, 3+nf] of one step and its contact pairs."""
         args, pairs = self.network_inputs(variables, scene, prev_pos, pos, next_pos, fields)
-        dx, df = self.model.apply({"params": variables["params"]}, *args)
+        dx, df = self.network.apply({"params": variables["params"]}, *args)
+        v, nf = pos.shape[0], len(self.spec.fields)
+        chex.assert_shape([dx, df], [(v, 3), (v, nf)])
         return jnp.concatenate([dx, df], -1), pairs
 
     # ------------------------------------------------------------ public API
@@ -253,17 +201,19 @@ class Simulator:
 
     def _init(self, rng: jax.Array, scene: Scene, sample: Sample) -> dict:
         wp = sample.world_pos
-        raw, extra = self._raw(scene, wp[0], wp[1], wp[2], sample.fields[0])
+        step, raw, structure = self._raw(scene, wp[0], wp[1], wp[2], sample.fields[0])
         norm = {k: norm_init(x.shape[-1]) for k, (x, _) in raw.items()}
         norm["target"] = norm_init(3 + len(self.spec.fields))
-        args = self._model_inputs(norm, scene, raw, extra)
-        params = self.model.init(rng, *args)["params"]
+        params = self.network.init(rng, *self._network_args(norm, step, raw, structure))["params"]
         return {"params": params, "norm": norm}
 
     def _training_step_inputs(self, scene: Scene, sample: Sample, rng):
         normal = _normal(scene)
         noise = position_noise(rng, sample.world_pos[1], normal, self.spec.noise_std)
         frames, target_dx = noisy_inputs(sample.world_pos, noise)
+        frames = frames.at[0].add(self.spec.noise_history * noise)
+        if self.config.target == "acceleration":
+            target_dx = target_dx - (frames[1] - frames[0])
         target = jnp.concatenate([target_dx, sample.fields[1] - sample.fields[0]], -1)
         return frames, target, normal
 
@@ -271,7 +221,7 @@ class Simulator:
         """Accumulate every normaliser on this (noisy) sample, as MGN does while training."""
         self._check(scene, sample)
         frames, target, normal = self._training_step_inputs(scene, sample, rng)
-        raw, _ = self._raw(scene, frames[0], frames[1], frames[2], sample.fields[0])
+        _, raw, _ = self._raw(scene, frames[0], frames[1], frames[2], sample.fields[0])
         new = {k: norm_update(norm[k], x, m) for k, (x, m) in raw.items()}
         new["target"] = norm_update(norm["target"], target, normal)
         return new
@@ -310,7 +260,10 @@ class Simulator:
         delta = denormalize(_frozen(variables)["target"], pred)
         normal = _normal(scene)[:, None]
         scripted = feat.is_scripted(scene)[:, None]
-        pos = jnp.where(normal, state.pos + delta[:, :3],
+        dx = delta[:, :3]
+        if self.config.target == "acceleration":
+            dx = dx + (state.pos - state.prev_pos)
+        pos = jnp.where(normal, state.pos + dx,
                         jnp.where(scripted, next_kinematic, state.pos))
         fields = jnp.where(normal, state.fields + delta[:, 3:], state.fields)
         bad = scene.vertex_mask & ~(jnp.all(jnp.isfinite(pos), -1)

@@ -1,10 +1,9 @@
-"""MAVEN and its element variants: output shapes (jitted = not jitted), aggregation weights,
-vertex relabelling invariance (equivariant exactly, paper mode without sort ties), scan =
-unrolled layers, and what the ablation switches remove."""
+"""MAVEN and its element variants: aggregation weights, vertex relabelling in the equivariant
+mode, scan = unrolled layers, and what the ablation switches remove (the contract checks shared by
+every model are in test_models.py)."""
 
 from __future__ import annotations
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,24 +20,8 @@ from test_simulator import (
     trained_variables,
 )
 
-from maven_jax.maven import ElementWeights
+from maven_jax.models.maven import ElementWeights
 from maven_jax.simulator import Simulator, model_config
-
-
-class MavenShapes(chex.TestCase):
-    @chex.variants(with_jit=True, without_jit=True)
-    def test_module_outputs(self):
-        sim = Simulator(model_config("maven", **SMALL), SPEC)
-        scene, sample = make_case(tiny_trajectory())
-        variables = trained_variables(sim)
-        wp = sample.world_pos
-        raw, extra = sim._raw(scene, wp[0], wp[1], wp[2], sample.fields[0])
-        args = sim._model_inputs(variables["norm"], scene, raw, extra)
-        dx, df = self.variant(sim.model.apply)({"params": variables["params"]}, *args)
-        v = scene.node_type.shape[0]
-        chex.assert_shape([dx, df], [(v, 3), (v, 1)])
-        chex.assert_type([dx, df], [jnp.float32, jnp.float32])
-        chex.assert_tree_all_finite((dx, df))
 
 
 @pytest.mark.parametrize("mode", ["paper", "equivariant"])
@@ -60,9 +43,9 @@ def test_element_weights_are_a_partition_of_unity(mode):
         assert not np.allclose(wp, w[1:3, perm], atol=1e-4)
 
 
-@pytest.mark.parametrize("mode", ["paper", "equivariant"])
-def test_vertex_relabelling_permutes_the_prediction(mode):
-    sim = Simulator(model_config("maven", **SMALL, aggregator=mode), SPEC)
+def test_vertex_relabelling_permutes_the_prediction_equivariant_mode():
+    """(paper mode, the default, is checked for every model in test_models.py)"""
+    sim = Simulator(model_config("maven", **SMALL, aggregator="equivariant"), SPEC)
     perm, ((p0, f0, c0), (p1, f1, c1)) = relabelled_steps(sim, seed=5)
     assert c0 == c1 > 0
     np.testing.assert_allclose(p1[perm], p0, atol=2e-5)

@@ -1,28 +1,19 @@
-"""MeshGraphNets baseline and Model C: exact vertex relabelling equivariance, scan = unrolled,
-world edges carry the contact, and Model C's vertex geometry against a numpy average."""
+"""MeshGraphNets baseline and Model C: scan = unrolled, world edges carry the contact, and Model
+C's vertex geometry against a numpy average (shared contract checks: test_models.py)."""
 
 from __future__ import annotations
 
 import jax
 import numpy as np
 from test_simulator import (
-    SMALL,
     SPEC,
     make_case,
-    relabelled_steps,
     scanned_and_unrolled_steps,
     tiny_trajectory,
 )
 
 from maven_jax import features as feat
-from maven_jax.simulator import Simulator, model_config
-
-
-def test_vertex_relabelling_permutes_the_prediction():
-    sim = Simulator(model_config("mgn", **SMALL), SPEC)
-    perm, ((p0, _, c0), (p1, _, c1)) = relabelled_steps(sim, seed=7)
-    assert c0 == c1 > 0
-    np.testing.assert_allclose(p1[perm], p0, atol=2e-5)
+from maven_jax.simulator import Simulator
 
 
 def test_scan_equals_unrolled_layers_and_world_edges_matter():

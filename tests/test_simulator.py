@@ -1,6 +1,7 @@
-"""The simulator contract: padding invariance, translation invariance, no contact path without
-anything to touch, no stress head without stress, finite gradients, overfitting one scene,
-rollout semantics (scripted / clamped / jit / vmap) and the README's Python API example."""
+"""The simulator contract: no stress head without stress, batched normaliser statistics,
+rollout semantics (scripted / clamped / jit / vmap), parameter budgets and the README's Python API
+example; the helpers here are shared by the per-model tests (`test_models.py` runs the contract
+checks on every registered model)."""
 
 from __future__ import annotations
 
@@ -12,11 +13,10 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-import pytest
 
 from maven_jax.data import NodeType
 from maven_jax.meshgen import hex_box, tet_box
+from maven_jax.models import REGISTRY
 from maven_jax.scene import Bucket, make_scene, pad_vertices, stack_scenes
 from maven_jax.simulator import DataSpec, Sample, Simulator, State, model_config
 
@@ -140,68 +140,9 @@ def _state(sample: Sample) -> State:
     return State(sample.world_pos[0], sample.world_pos[1], sample.fields[0])
 
 
-@pytest.mark.parametrize("name", ["maven", "mgn"])
-def test_padding_invariance(name):
-    sim = Simulator(model_config(name, **SMALL), SPEC)
-    variables = trained_variables(sim)
-    traj = tiny_trajectory()
-    scene, sample = make_case(traj)
-    b = scene.bucket
-    big = b._replace(vertices=b.vertices * 2, cells=b.cells * 2, facets=b.facets + 16,
-                     edges=b.edges * 2, contacts=b.contacts * 2, world_edges=b.world_edges * 2,
-                     contact_receivers=b.contact_receivers * 2, world_senders=b.world_senders * 2)
-    scene2, sample2 = make_case(traj, bucket=big)
-    step = jitted(sim, "step")
-    s1, i1 = step(variables, scene, _state(sample), sample.world_pos[2])
-    s2, i2 = step(variables, scene2, _state(sample2), sample2.world_pos[2])
-    n = len(traj["mesh_pos"])
-    assert int(i1.num_contacts) == int(i2.num_contacts) > 0
-    np.testing.assert_allclose(s1.pos[:n], s2.pos[:n], atol=1e-5)
-    np.testing.assert_allclose(s1.fields[:n], s2.fields[:n], atol=1e-4)
-    # the noise draw depends on V, so the loss is compared without training noise
-    quiet = Simulator(sim.config, DataSpec(**{**SPEC.__dict__, "noise_std": 0.0}))
-    key = jax.random.PRNGKey(3)
-    l1, l2 = (jitted(quiet, "loss")(variables, sc, sa, key)[0]
-              for sc, sa in ((scene, sample), (scene2, sample2)))
-    np.testing.assert_allclose(l1, l2, rtol=1e-5)
-
-
-@pytest.mark.parametrize("name", ["maven", "mgn"])
-def test_translation_invariance(name):
-    """Shifting everything by 1e3 leaves Δx unchanged up to float32 input quantisation: at 1e3 a
-    float32 coordinate is only known to 6e-5, so we allow 2 % of the largest |Δx| (~1e-2 here)."""
-    sim = Simulator(model_config(name, **SMALL), SPEC)
-    variables = trained_variables(sim)
-    traj = tiny_trajectory()
-    shifted = {**traj, "mesh_pos": traj["mesh_pos"] + 1e3, "world_pos": traj["world_pos"] + 1e3}
-    out = []
-    for tr in (traj, shifted):
-        scene, sample = make_case(tr)
-        s, info = jitted(sim, "step")(variables, scene, _state(sample), sample.world_pos[2])
-        out.append((np.asarray(s.pos - sample.world_pos[1]), int(info.num_contacts)))
-    n = len(traj["mesh_pos"])
-    (d0, c0), (d1, c1) = out
-    assert c0 == c1 and c0 > 0
-    assert np.max(np.abs(d0[:n] - d1[:n])) <= 2e-2 * np.max(np.abs(d0[:n]))
-
-
-@pytest.mark.parametrize("name", ["maven", "mgn"])
-def test_no_contact_path_without_anything_to_touch(name):
-    sim = Simulator(model_config(name, **SMALL), SPEC)
-    texts = {}
-    for plate in (True, False):
-        scene, sample = make_case(tiny_trajectory(plate=plate, tets=plate))
-        variables = jax.eval_shape(sim._init, jax.random.PRNGKey(0), scene, sample)
-        assert scene.has_contact == plate
-        texts[plate] = str(jax.make_jaxpr(sim.loss)(variables, scene, sample,
-                                                    jax.random.PRNGKey(0)))
-    fn = "find_world_edges" if name == "mgn" else "find_facet_contacts"
-    assert fn in texts[True] and fn not in texts[False]
-
-
 def test_no_stress_head_without_stress():
     traj = tiny_trajectory()
-    for name in ("maven", "mgn"):
+    for name in REGISTRY:
         heads = {}
         for spec in (SPEC, DataSpec(r_facet=0.1, r_world=0.25)):
             sim = Simulator(model_config(name, **SMALL), spec)
@@ -221,23 +162,6 @@ def _batch(seeds=(0, 1)):
     return cases, stack_scenes([c[0] for c in cases]), samples
 
 
-@pytest.mark.parametrize("name", ["maven", "mgn"])
-def test_gradients_finite_on_a_batch(name):
-    sim = Simulator(model_config(name, **SMALL), SPEC)
-    _, scenes, samples = _batch()
-    variables = trained_variables(sim)
-    keys = jax.random.split(jax.random.PRNGKey(1), 2)
-
-    def batch_loss(v):
-        return jnp.mean(jax.vmap(sim.loss, in_axes=(None, 0, 0, 0))(v, scenes, samples, keys)[0])
-
-    loss, grads = jax.jit(jax.value_and_grad(batch_loss))(variables)
-    assert np.isfinite(float(loss))
-    for leaf in jax.tree_util.tree_leaves(grads):
-        assert bool(jnp.all(jnp.isfinite(leaf)))
-    assert float(optax.global_norm(grads["params"])) > 0
-
-
 def test_update_normalizers_batch_equals_serial():
     sim = Simulator(model_config("maven", **SMALL), SPEC)
     cases, scenes, samples = _batch()
@@ -249,33 +173,6 @@ def test_update_normalizers_batch_equals_serial():
     batched = jax.jit(sim.update_normalizers_batch)(norm0, scenes, samples, keys)
     chex.assert_trees_all_close(serial, batched, rtol=1e-5, atol=1e-6)
     assert float(serial["vertex"].count) > float(norm0["vertex"].count)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name", ["maven", "mgn"])
-def test_overfit_one_scene(name):
-    """100 Adam steps on one sample drive the one-step loss down >= 10x."""
-    spec = DataSpec(**{**SPEC.__dict__, "noise_std": 0.0})
-    sim = Simulator(model_config(name, **SMALL), spec)
-    variables = trained_variables(Simulator(sim.config, SPEC))
-    scene, sample = make_case(tiny_trajectory())
-    opt = optax.adam(3e-3)
-    key = jax.random.PRNGKey(0)
-    loss_fn = lambda p: sim.loss({"params": p, "norm": variables["norm"]}, scene, sample, key)[0]
-
-    @jax.jit
-    def update(params, state):
-        loss, g = jax.value_and_grad(loss_fn)(params)
-        u, state = opt.update(g, state, params)
-        return optax.apply_updates(params, u), state, loss
-
-    params, state = variables["params"], opt.init(variables["params"])
-    first = None
-    for _ in range(100):
-        params, state, loss = update(params, state)
-        first = float(loss) if first is None else first
-    final = float(jax.jit(loss_fn)(params))
-    assert final <= first / 10, (first, final)
 
 
 def test_rollout_semantics():

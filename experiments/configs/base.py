@@ -17,6 +17,7 @@ import ast
 import ml_collections
 
 from maven_jax.contact import DEFAULT_SEARCH
+from maven_jax.models import REGISTRY
 
 # Paper Table 4 (+ SPEC §3): outputs (besides Δx), inputs, radii, training noise, node types.
 DATASETS = {
@@ -28,15 +29,8 @@ DATASETS = {
                node_types=("NORMAL", "OBSTACLE", "HANDLE")),  # cone base held on the table
 }
 
-# Paper Table 3 (SPEC §3: MAVEN hidden 96 x 15 layers, MGN 128 x 15, MLPs of two hidden layers).
-MODELS = {
-    "maven": dict(latent=96, layers=15),
-    "mgn": dict(latent=128, layers=15),
-    "fignet": dict(latent=96, layers=15),
-    "maven_a": dict(latent=96, layers=15),
-    "maven_b": dict(latent=96, layers=15),
-    "maven_c": dict(latent=96, layers=15),
-}
+# Paper Table 3 (SPEC §3: MAVEN hidden 96 x 15 layers, MGN 128 x 15), from the model registry.
+MODELS = {name: dict(latent=m.latent, layers=m.layers) for name, m in REGISTRY.items()}
 
 # Per preset: model size as (latent divisor, layers), training and dataset-generation budget.
 # Learning rate: Adam, exponential decay lr[0] -> lr[1] over the run (paper: 1e-4 -> 1e-5 over

@@ -1,4 +1,5 @@
-"""MAVEN (paper §3, SPEC §3) and its element-based variants as one flax module.
+"""MAVEN (paper §3, SPEC §3) and its variants: one flax module with switches, and the registered
+entries `maven`, `fignet`, `maven_a`, `maven_b`, `maven_c`.
 
 Vertices, cells and facets are nodes. Per step (once, shared by all layers): encoders of vertex,
 cell, facet, scripted and face-face contact features, and the aggregation weights a_{e,v}
@@ -7,20 +8,26 @@ geometric aggregation, facet stage (contacts, scripted motion, adjacent cells), 
 (its facets), geometric disaggregation to vertices (weighted average) with residual + FFN.
 
 Switches: `geometric_weights=False` is Model A (degree averages instead of learned weights);
-Model B zeroes the cell/facet input features before the call (see `maven_jax.simulator`);
-`use_cells=False` is the FIGNet adaptation (facets only, propagation through vertices).
+`geometric_features=False` is Model B (cell/facet input features replaced by zeros);
+`use_cells=False` is the FIGNet adaptation (facets only, propagation through vertices). Model C
+(no cell/facet nodes) is the MeshGraphNets network on vertex inputs that carry MAVEN's cell and
+facet features averaged onto the vertices (`maven_jax.models.mgn.MeshGraphNetModel`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import chex
 import flax.linen as nn
 import jax.numpy as jnp
 
+from maven_jax import features as feat
 from maven_jax.contact import ContactPairs
 from maven_jax.features import StepGeometry
+from maven_jax.models.base import Model, ModelConfig, Raw, Step
+from maven_jax.models.mgn import MeshGraphNetModel
 from maven_jax.nn import FFN, MLP, Decoder, layer_stack, masked_softmax, segment_sum
 from maven_jax.scene import Scene
 
@@ -147,12 +154,16 @@ class Maven(nn.Module):
     scan_layers: bool = True
     use_cells: bool = True
     geometric_weights: bool = True
+    geometric_features: bool = True
 
     @nn.compact
     def __call__(self, scene: Scene, x: MavenInputs):
         g = x.geom
         num_v = x.vertex.shape[0]
         chex.assert_shape(x.facet_scripted, (g.facet_idx.shape[0], 16))
+        chex.assert_shape([x.cell, x.facet], [(g.cell_idx.shape[0], 4), (g.facet_idx.shape[0], 4)])
+        cell, facet = (x.cell, x.facet) if self.geometric_features else \
+            (jnp.zeros_like(x.cell), jnp.zeros_like(x.facet))
         mlp = lambda name: MLP(self.latent, self.latent, self.mlp_layers, name=name)
         weights = lambda name: ElementWeights(self.latent, self.aggregator, self.mlp_layers,
                                               name=name)
@@ -170,13 +181,13 @@ class Maven(nn.Module):
                 if self.geometric_weights else _uniform(cf_mask)
             a_fc = jnp.take_along_axis(a_cf[scene.facet_cells], g.facet_cell_slot[..., None],
                                        axis=-1)[..., 0] * scene.facet_cell_mask
-            h_cell = mlp("cell_encoder")(x.cell)
+            h_cell = mlp("cell_encoder")(cell)
             deg = segment_sum(a_cv.reshape(-1), g.cell_idx.reshape(-1), num_v)
         else:
             deg = segment_sum(a_fv.reshape(-1), g.facet_idx.reshape(-1), num_v)
         ctx = _Context(
             h_cell=h_cell,
-            h_facet=mlp("facet_encoder")(x.facet),
+            h_facet=mlp("facet_encoder")(facet),
             h_scripted=mlp("scripted_encoder")(x.facet_scripted),
             h_contact=None if x.contact is None else mlp("contact_encoder")(x.contact),
             a_cv=a_cv, a_fv=a_fv, a_cf=a_cf, a_fc=a_fc,
@@ -187,3 +198,68 @@ class Maven(nn.Module):
         h = layer_stack(MavenLayer, self.layers, self.scan_layers, h, ctx, latent=self.latent,
                         mlp_layers=self.processor_mlp_layers, use_cells=self.use_cells)
         return Decoder(self.latent, self.num_fields, self.mlp_layers, name="decoder")(h)
+
+
+@dataclasses.dataclass(frozen=True)
+class MavenModel(Model):
+    """A registered element model: `Maven` with its switches, facet-pair contact search."""
+
+    search: str = "facets"
+    use_cells: bool = True
+    geometric_weights: bool = True
+    geometric_features: bool = True
+
+    def check(self, config: ModelConfig) -> None:
+        super().check(config)
+        if config.aggregator not in AGGREGATORS:
+            raise ValueError(f"unknown aggregator {config.aggregator!r}; "
+                             f"known: {', '.join(AGGREGATORS)}")
+
+    def geometry(self, scene: Scene, pos: jnp.ndarray) -> StepGeometry:
+        return feat.step_geometry(scene, pos)
+
+    def features(self, step: Step) -> tuple[Raw, StepGeometry]:
+        scene, pairs = step.scene, step.pairs
+        geom = self.geometry(scene, step.pos)
+        raw = {
+            "vertex": (feat.vertex_features(scene, step.prev_pos, step.pos, step.input_fields),
+                       scene.vertex_mask),
+            "scripted": (feat.scripted_features(scene, step.pos, step.next_pos),
+                         feat.is_scripted(scene)),
+            "cell": (geom.cell, scene.cell_mask),
+            "facet": (geom.facet, scene.facet_mask),
+            "cell_vec": (geom.cell_vec, geom.cell_vmask & scene.cell_mask[:, None]),
+            "facet_vec": (geom.facet_vec, geom.facet_vmask & scene.facet_mask[:, None]),
+            "cell_facet": (geom.cell_facet, scene.cell_facet_mask & scene.cell_mask[:, None]),
+        }
+        if pairs is not None:
+            raw["contact"] = (feat.contact_features(geom, pairs), pairs.mask)
+        return raw, geom
+
+    def inputs(self, step: Step, normalised: dict[str, jnp.ndarray],
+               geom: StepGeometry) -> MavenInputs:
+        n = normalised
+        geom = geom._replace(cell_vec=n["cell_vec"], facet_vec=n["facet_vec"],
+                             cell_facet=n["cell_facet"])
+        return MavenInputs(n["vertex"], n["cell"], n["facet"],
+                           feat.facet_scripted(geom, n["scripted"]), geom, n.get("contact"),
+                           step.pairs)
+
+    def network(self, config: ModelConfig, num_fields: int) -> Maven:
+        c = config
+        return Maven(c.latent, c.layers, c.mlp_layers, c.processor_mlp_layers, num_fields,
+                     c.aggregator, c.scan_layers, use_cells=self.use_cells,
+                     geometric_weights=self.geometric_weights,
+                     geometric_features=self.geometric_features)
+
+
+MAVEN = MavenModel("maven", "MAVEN: vertices, cells and facets as nodes, geometric aggregation",
+                   latent=96)
+FIGNET = MavenModel("fignet", "FIGNet adaptation: facets only, vertex -> facet -> vertex",
+                    latent=96, use_cells=False)
+MODEL_A = MavenModel("maven_a", "Model A: degree averages instead of learned geometric weights",
+                     latent=96, geometric_weights=False)
+MODEL_B = MavenModel("maven_b", "Model B: cell and facet input features replaced by zeros",
+                     latent=96, geometric_features=False)
+MODEL_C = MeshGraphNetModel("maven_c", "Model C: no cell/facet nodes; their features averaged "
+                            "onto vertices, node message passing", latent=96, vertex_geometry=True)

@@ -1,0 +1,99 @@
+"""The contract every model implements, so that `maven_jax.simulator.Simulator` runs any of them
+without knowing which.
+
+A model is a registered `Model` (an entry of `maven_jax.models.REGISTRY`) that says
+- its `name` and paper defaults (`latent`, `layers`);
+- which contact search it needs (`search`: facet pairs, world edges or none), which the
+  simulator runs and hands back inside the `Step`;
+- the raw feature groups it needs from a step (`features`: name -> (values, mask); the simulator
+  keeps one online normaliser per group, so group names are part of a checkpoint);
+- how the normalised groups become its network's inputs (`inputs`), and the network itself
+  (`network`): a flax module called as `network(scene, inputs)` that returns normalised
+  (Δx [V,3], Δfields [V,nf]).
+
+Everything model-independent (normalisers, training noise, targets, loss, integration, rollout)
+stays in the simulator. The layout follows graphcast's `predictor_base` (one interface, the
+wrappers around it) and LagrangeBench's `models/base.py` (features, noise and integration kept
+out of every model).
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from maven_jax.contact import DEFAULT_SEARCH, ContactPairs, SearchConfig
+from maven_jax.scene import Scene
+
+SEARCHES = ("facets", "world_edges", "none")  # what `Model.search` may name
+Raw = dict[str, tuple[jnp.ndarray, jnp.ndarray]]  # feature group -> (values [...,D], mask [...])
+
+
+class ModelConfig(NamedTuple):
+    """Static model settings. `maven_jax.simulator.model_config(name)` gives a model's defaults."""
+
+    name: str = "maven"  # a key of maven_jax.models.REGISTRY
+    latent: int = 96  # 128 for mgn
+    layers: int = 15
+    mlp_layers: int = 2  # hidden layers per MLP, LayerNorm on outputs (MGN convention)
+    processor_mlp_layers: int = 1  # hidden layers of the MAVEN/FIGNet processor MLPs (~3.1M)
+    aggregator: str = "paper"  # | "equivariant"
+    scan_layers: bool = True  # nn.scan over processor layers (compile time flat in depth)
+    contact: SearchConfig = DEFAULT_SEARCH  # broad phase of the contact search
+    target: str = "velocity"  # what the network predicts for NORMAL vertices (see TARGETS):
+    #   "velocity": x^{t+1} - x^t (paper Table 4, first-order update);
+    #   "acceleration": x^{t+1} - 2x^t + x^{t-1}, the correction to constant velocity (MGN's
+    #   second-order update; an all-zero output is constant-velocity extrapolation)
+
+
+class Step(NamedTuple):
+    """What the simulator hands a model for one step: raw positions and inputs, no statistics."""
+
+    scene: Scene
+    prev_pos: jnp.ndarray  # [V,3] frame t-1
+    pos: jnp.ndarray  # [V,3] frame t
+    next_pos: jnp.ndarray  # [V,3] frame t+1 (only kinematic rows are meaningful)
+    input_fields: jnp.ndarray  # [V,n_in] the dataset's input fields at t (paper Table 4)
+    pairs: ContactPairs | None  # result of the model's `search`; None when nothing can touch
+
+
+@dataclasses.dataclass(frozen=True)
+class Model(abc.ABC):
+    """One registered model: its name, defaults, contact search and the three hooks below."""
+
+    name: str
+    description: str  # one line, shown by listings
+    latent: int  # paper width (Table 3)
+    search: str  # one of SEARCHES
+    layers: int = 15  # paper depth
+
+    def __post_init__(self):
+        if self.search not in SEARCHES:
+            raise ValueError(f"{self.name}: unknown search {self.search!r}; known: {SEARCHES}")
+
+    def check(self, config: ModelConfig) -> None:
+        """Refuse settings this model cannot build (ValueError); a model with options of its
+        own extends this."""
+        if config.name != self.name:
+            raise ValueError(f"config for model {config.name!r} given to {self.name!r}")
+
+    @abc.abstractmethod
+    def geometry(self, scene: Scene, pos: jnp.ndarray) -> Any:
+        """The per-step geometry of this model at positions pos [V,3] (shared by all layers)."""
+
+    @abc.abstractmethod
+    def features(self, step: Step) -> tuple[Raw, Any]:
+        """(raw feature groups, structure the network needs besides them) of one step."""
+
+    @abc.abstractmethod
+    def inputs(self, step: Step, normalised: dict[str, jnp.ndarray], structure: Any) -> Any:
+        """The network's inputs (a pytree) from the step, its normalised feature groups and the
+        structure `features` returned."""
+
+    @abc.abstractmethod
+    def network(self, config: ModelConfig, num_fields: int) -> nn.Module:
+        """The flax module, called as `network(scene, inputs)` -> normalised (Δx, Δfields)."""

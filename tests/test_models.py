@@ -1,0 +1,177 @@
+"""The model contract, for every registered model (`maven_jax.models.REGISTRY`): a new entry gets
+these tests without editing this file. Network outputs (jitted = not jitted), vertex relabelling
+permutes the prediction, translation and padding invariance, the contact search the model names
+is traced only when the scene can touch, finite gradients, and overfitting one scene."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from test_simulator import (
+    SMALL,
+    SPEC,
+    _batch,
+    _state,
+    jitted,
+    make_case,
+    relabelled_steps,
+    tiny_trajectory,
+    trained_variables,
+)
+
+from maven_jax.models import REGISTRY, get_model
+from maven_jax.models.base import SEARCHES
+from maven_jax.simulator import DataSpec, Simulator, model_config
+
+NAMES = sorted(REGISTRY)
+
+
+def _sim(name: str, spec: DataSpec = SPEC) -> Simulator:
+    return Simulator(model_config(name, **SMALL), spec)
+
+
+def test_registry_entries_and_defaults():
+    assert {"maven", "mgn", "fignet", "maven_a", "maven_b", "maven_c"} <= set(REGISTRY)
+    for name, m in REGISTRY.items():
+        assert m.name == name and m.search in SEARCHES and m.description
+        c = model_config(name)
+        assert (c.name, c.latent, c.layers) == (name, m.latent, m.layers)
+    assert (model_config("mgn").latent, model_config("maven").latent) == (128, 96)
+    with pytest.raises(ValueError, match="unknown model 'nope'; known: maven, mgn"):
+        get_model("nope")
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_network_outputs_jitted_and_not(name):
+    """One call signature for every model: network(scene, inputs) -> normalised (Δx, Δfields)."""
+    sim = _sim(name)
+    scene, sample = make_case(tiny_trajectory())
+    variables = trained_variables(sim)
+    wp = sample.world_pos
+    args, pairs = sim.network_inputs(variables, scene, wp[0], wp[1], wp[2], sample.fields[0])
+    assert int(pairs.count) > 0
+    apply = lambda p, a: sim.network.apply({"params": p}, *a)
+    plain = apply(variables["params"], args)
+    jit = jax.jit(apply)(variables["params"], args)
+    v = scene.node_type.shape[0]
+    chex.assert_shape(list(plain), [(v, 3), (v, 1)])
+    chex.assert_type(list(plain), [jnp.float32, jnp.float32])
+    chex.assert_tree_all_finite(plain)
+    chex.assert_trees_all_close(plain, jit, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_vertex_relabelling_permutes_the_prediction(name):
+    perm, ((p0, f0, c0), (p1, f1, c1)) = relabelled_steps(_sim(name), seed=5)
+    assert c0 == c1 > 0
+    np.testing.assert_allclose(p1[perm], p0, atol=2e-5)
+    np.testing.assert_allclose(f1[perm], f0, atol=2e-4)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_padding_invariance(name):
+    sim = _sim(name)
+    variables = trained_variables(sim)
+    traj = tiny_trajectory()
+    scene, sample = make_case(traj)
+    b = scene.bucket
+    big = b._replace(vertices=b.vertices * 2, cells=b.cells * 2, facets=b.facets + 16,
+                     edges=b.edges * 2, contacts=b.contacts * 2, world_edges=b.world_edges * 2,
+                     contact_receivers=b.contact_receivers * 2, world_senders=b.world_senders * 2)
+    scene2, sample2 = make_case(traj, bucket=big)
+    step = jitted(sim, "step")
+    s1, i1 = step(variables, scene, _state(sample), sample.world_pos[2])
+    s2, i2 = step(variables, scene2, _state(sample2), sample2.world_pos[2])
+    n = len(traj["mesh_pos"])
+    assert int(i1.num_contacts) == int(i2.num_contacts) > 0
+    np.testing.assert_allclose(s1.pos[:n], s2.pos[:n], atol=1e-5)
+    np.testing.assert_allclose(s1.fields[:n], s2.fields[:n], atol=1e-4)
+    # the noise draw depends on V, so the loss is compared without training noise
+    quiet = Simulator(sim.config, DataSpec(**{**SPEC.__dict__, "noise_std": 0.0}))
+    key = jax.random.PRNGKey(3)
+    l1, l2 = (jitted(quiet, "loss")(variables, sc, sa, key)[0]
+              for sc, sa in ((scene, sample), (scene2, sample2)))
+    np.testing.assert_allclose(l1, l2, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_translation_invariance(name):
+    """Shifting everything by 1e3 leaves Δx unchanged up to float32 input quantisation: at 1e3 a
+    float32 coordinate is only known to 6e-5, so we allow 2 % of the largest |Δx| (~1e-2 here)."""
+    sim = _sim(name)
+    variables = trained_variables(sim)
+    traj = tiny_trajectory()
+    shifted = {**traj, "mesh_pos": traj["mesh_pos"] + 1e3, "world_pos": traj["world_pos"] + 1e3}
+    out = []
+    for tr in (traj, shifted):
+        scene, sample = make_case(tr)
+        s, info = jitted(sim, "step")(variables, scene, _state(sample), sample.world_pos[2])
+        out.append((np.asarray(s.pos - sample.world_pos[1]), int(info.num_contacts)))
+    n = len(traj["mesh_pos"])
+    (d0, c0), (d1, c1) = out
+    assert c0 == c1 and c0 > 0
+    assert np.max(np.abs(d0[:n] - d1[:n])) <= 2e-2 * np.max(np.abs(d0[:n]))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_contact_search_traced_only_when_the_scene_can_touch(name):
+    sim = _sim(name)
+    texts = {}
+    for plate in (True, False):
+        scene, sample = make_case(tiny_trajectory(plate=plate, tets=plate))
+        variables = jax.eval_shape(sim._init, jax.random.PRNGKey(0), scene, sample)
+        assert scene.has_contact == plate
+        texts[plate] = str(jax.make_jaxpr(sim.loss)(variables, scene, sample,
+                                                    jax.random.PRNGKey(0)))
+    searches = {"facets": "find_facet_contacts", "world_edges": "find_world_edges"}
+    for search, fn in searches.items():
+        assert (fn in texts[True]) == (sim.model.search == search)
+        assert fn not in texts[False]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_gradients_finite_on_a_batch(name):
+    sim = _sim(name)
+    _, scenes, samples = _batch()
+    variables = trained_variables(sim)
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+
+    def batch_loss(v):
+        return jnp.mean(jax.vmap(sim.loss, in_axes=(None, 0, 0, 0))(v, scenes, samples, keys)[0])
+
+    loss, grads = jax.jit(jax.value_and_grad(batch_loss))(variables)
+    assert np.isfinite(float(loss))
+    for leaf in jax.tree_util.tree_leaves(grads):
+        assert bool(jnp.all(jnp.isfinite(leaf)))
+    assert float(optax.global_norm(grads["params"])) > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", NAMES)
+def test_overfit_one_scene(name):
+    """100 Adam steps on one sample drive the one-step loss down >= 10x."""
+    spec = DataSpec(**{**SPEC.__dict__, "noise_std": 0.0})
+    sim = _sim(name, spec)
+    variables = trained_variables(Simulator(sim.config, SPEC))
+    scene, sample = make_case(tiny_trajectory())
+    opt = optax.adam(3e-3)
+    key = jax.random.PRNGKey(0)
+    loss_fn = lambda p: sim.loss({"params": p, "norm": variables["norm"]}, scene, sample, key)[0]
+
+    @jax.jit
+    def update(params, state):
+        loss, g = jax.value_and_grad(loss_fn)(params)
+        u, state = opt.update(g, state, params)
+        return optax.apply_updates(params, u), state, loss
+
+    params, state = variables["params"], opt.init(variables["params"])
+    first = None
+    for _ in range(100):
+        params, state, loss = update(params, state)
+        first = float(loss) if first is None else first
+    final = float(jax.jit(loss_fn)(params))
+    assert final <= first / 10, (first, final)
