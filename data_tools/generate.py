@@ -276,7 +276,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     for flag, value, least in (("--train", a.train, 0), ("--valid", a.valid, 0),
                                ("--test", a.test, 0), ("--workers", a.workers, 1),
-                               ("--steps", a.steps, 1)):
+                               ("--steps", a.steps, 2)):  # 3 frames: t-1, t, t+1
         if value is not None and value < least:
             p.error(f"{flag} must be at least {least}, got {value}")
     try:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from maven_jax.data import FIELDS, MIN_FRAMES, Dataset, DatasetError, NodeType
+from maven_jax.data import FIELDS, Dataset, DatasetError, NodeType
 from maven_jax.mesh import build_topology
 
 SIZES = (
@@ -46,9 +46,8 @@ def _scene_sizes(traj: dict[str, np.ndarray]) -> dict[str, int]:
 
 
 def summarize(root: str | Path, limit: int | None = None) -> dict:
-    """Read (and validate, as training does: at least MIN_FRAMES frames per trajectory) a
-    dataset and return its summary as a JSON-able dict."""
-    ds = Dataset(root, min_frames=MIN_FRAMES)
+    """Read (and validate) a dataset and return its summary as a JSON-able dict."""
+    ds = Dataset(root)
     float_fields = [f for f in ds.fields if FIELDS[f]["dtype"].startswith("float")]
     splits = {}
     for name in ds.splits:

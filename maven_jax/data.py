@@ -71,8 +71,8 @@ _CELL_FIELDS = {"cells_tet": "tet4", "cells_hex": "hex8"}
 _SPLIT_NAME = re.compile(r"^[A-Za-z0-9_]+$")
 _KEY = re.compile(r"^(\d{4})\.([a-z_]+)\.npy$")
 _SHARD_CACHE = 2
-# A learned step reads frames t-1 and t and predicts t+1: what training and evaluation need
-# (`Dataset(root, min_frames=MIN_FRAMES)`); the format itself allows one frame.
+# A learned step reads frames t-1 and t and predicts t+1: a shorter trajectory can be neither
+# trained nor evaluated on, so it is refused when written and when read.
 MIN_FRAMES = 3
 # Coordinates beyond this many rest-scene sizes from the origin leave float32 a resolution
 # coarser than ~1e-3 of the scene; any value (coordinate, field, cell volume) beyond MAX_FIELD
@@ -192,8 +192,7 @@ def _check_volumes(mesh_pos: np.ndarray, cells: np.ndarray, name: str, where: st
 
 
 def validate_trajectory(
-    traj: Mapping[str, Any], where: str, element_types: Iterable[str] = ELEMENT_TYPES,
-    min_frames: int = 1,
+    traj: Mapping[str, Any], where: str, element_types: Iterable[str] = ELEMENT_TYPES
 ) -> dict[str, np.ndarray]:
     """Check one trajectory; return it with absent topology tables filled in and facets widened.
 
@@ -222,9 +221,9 @@ def validate_trajectory(
     size = {k: v[0] for k, v in dims.items()}
     if size["T"] < 1 or size["V"] < 1:
         raise _fail(where, "world_pos", f"empty: {size['T']} frames, {size['V']} vertices")
-    if size["T"] < min_frames:
+    if size["T"] < MIN_FRAMES:
         raise _fail(where, "world_pos", f"{size['T']} frames: a learned step needs at least "
-                    f"{min_frames} (t-1, t, t+1)")
+                    f"{MIN_FRAMES} (t-1, t, t+1)")
     _check_magnitudes(out, where)
 
     node_type = out["node_type"]
@@ -539,10 +538,9 @@ class Split:
     At most two shards are open at a time (LRU); every returned trajectory is validated.
     """
 
-    def __init__(self, root: Path, name: str, meta: Mapping[str, Any], min_frames: int = 1):
+    def __init__(self, root: Path, name: str, meta: Mapping[str, Any]):
         self.name = name
         self.meta = meta
-        self.min_frames = min_frames
         info = meta["splits"][name]
         self.paths = [
             shard_path(root, name, i, info["num_shards"]) for i in range(info["num_shards"])
@@ -605,7 +603,7 @@ class Split:
                     traj[name] = _read_member(zf, member)
                 except _CORRUPT as e:
                     raise _fail(where, name, f"corrupt data ({e})") from None
-        return validate_trajectory(traj, where, self.meta["element_types"], self.min_frames)
+        return validate_trajectory(traj, where, self.meta["element_types"])
 
     def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
         for i in range(len(self)):
@@ -623,12 +621,10 @@ class Dataset:
 
     `ds.split(name)` -> `Split` (cached), `ds.splits` split names, `ds.fields` stored field names
     (`"stress" in ds.fields` tells whether stress exists), `ds.meta` the validated meta dict.
-    `min_frames=MIN_FRAMES` refuses trajectories too short to train or evaluate on.
     """
 
-    def __init__(self, root: str | os.PathLike, min_frames: int = 1):
+    def __init__(self, root: str | os.PathLike):
         self.root = Path(root)
-        self.min_frames = min_frames
         path = self.root / META_NAME
         if _regular_size(path, "meta.json") > MAX_META_BYTES:
             raise DatasetError(f"{path}: larger than {MAX_META_BYTES >> 20} MiB; not a meta.json")
@@ -690,7 +686,7 @@ class Dataset:
         if name not in self.meta["splits"]:
             raise DatasetError(f"{self.root / META_NAME}: no split '{name}'; have {self.splits}")
         if name not in self._splits:
-            self._splits[name] = Split(self.root, name, self.meta, self.min_frames)
+            self._splits[name] = Split(self.root, name, self.meta)
         return self._splits[name]
 
     def close(self) -> None:

@@ -335,12 +335,13 @@ def test_written_files_follow_the_umask(tmp_path, make_trajectory, make_meta):
     assert shard.stat().st_mode & 0o777 == meta.stat().st_mode & 0o777 == 0o640
 
 
-def test_too_short_to_train_on_is_refused_when_asked(tmp_path, make_trajectory, make_meta):
-    """1-2 frames are a valid dataset, but no training sample (t-1, t, t+1) or rollout."""
+def test_too_short_to_train_on_is_refused(tmp_path, make_trajectory, make_meta):
+    """1-2 frames give no training sample (t-1, t, t+1) and no rollout: refused on both sides."""
+    with pytest.raises(data.DatasetError, match="trajectory 0: field world_pos: 2 frames"):
+        data.write_shard(tmp_path / "w", "train", 0, 1, [make_trajectory(num_frames=2)])
     trajs = [_stored(make_trajectory(num_frames=n, seed=n)) for n in (3, 2)]
     path = _write_raw(tmp_path, trajs, make_meta({"train": 2}, {"train": 1}))
-    assert len(data.Dataset(tmp_path).split("train")[1]["world_pos"]) == 2
-    split = data.Dataset(tmp_path, min_frames=data.MIN_FRAMES).split("train")
+    split = data.Dataset(tmp_path).split("train")
     assert len(split[0]["world_pos"]) == 3
     with pytest.raises(data.DatasetError) as err:
         split[1]

@@ -166,7 +166,8 @@ def test_unreadable_or_other_record_is_named_in_one_line(tmp_path):
 
 
 @pytest.mark.parametrize(("args", "problem"), [
-    (["--steps", "0"], "--steps must be at least 1, got 0"),
+    (["--steps", "0"], "--steps must be at least 2, got 0"),
+    (["--steps", "1"], "--steps must be at least 2, got 1"),
     (["--train", "-1"], "--train must be at least 0, got -1"),
     (["--workers", "0"], "--workers must be at least 1, got 0"),
 ])

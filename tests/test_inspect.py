@@ -67,7 +67,10 @@ def test_cli_refuses_a_negative_limit(tiny_dataset, capsys):
 
 def test_cli_refuses_trajectories_too_short_to_train_on(tmp_path, make_trajectory, make_meta,
                                                         capsys):
-    data.write_shard(tmp_path, "train", 0, 1, [make_trajectory(3), make_trajectory(2)])
+    trajs = [make_trajectory(3), make_trajectory(2)]  # the second written past write_shard
+    np.savez(data.shard_path(tmp_path, "train", 0, 1),
+             **{f"{k:04d}.{f}": np.asarray(v, data.FIELDS[f]["dtype"])
+                for k, t in enumerate(trajs) for f, v in t.items()})
     data.write_meta(tmp_path, make_meta({"train": 2}, {"train": 1}))
     assert inspect.main([str(tmp_path)]) == 1
     err = capsys.readouterr().err.splitlines()[-1]  # after the progress bar
