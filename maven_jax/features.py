@@ -10,6 +10,8 @@ from typing import NamedTuple
 
 import chex
 import jax.numpy as jnp
+import jraph
+import numpy as np
 
 from maven_jax import geometry
 from maven_jax.contact import ContactPairs
@@ -129,6 +131,22 @@ def mesh_edge_features(scene: Scene, pos, senders, receivers, mask) -> jnp.ndarr
     feat = jnp.concatenate([dx, geometry.safe_norm(dx, keepdims=True),
                             dr, geometry.safe_norm(dr, keepdims=True)], axis=-1)
     return jnp.where(mask[:, None], feat, 0.0)
+
+
+def to_graphs_tuple(scene: Scene, pos) -> jraph.GraphsTuple:
+    """The mesh graph of one scene at positions pos [V,3] as a `jraph.GraphsTuple`, for
+    jraph-based code: real vertices (node features: position, node type) and both directions of
+    every real mesh edge (edge features: `mesh_edge_features`), padding removed. Host arrays."""
+    n = int(np.sum(np.asarray(scene.vertex_mask)))
+    if not np.asarray(scene.vertex_mask)[:n].all():
+        raise ValueError("real vertices must come first (as make_scene pads)")
+    s, r, m = mesh_edges(scene)
+    keep = np.asarray(m)
+    edge = np.asarray(mesh_edge_features(scene, jnp.asarray(pos), s, r, m))[keep]
+    return jraph.GraphsTuple(
+        nodes={"pos": np.asarray(pos)[:n], "node_type": np.asarray(scene.node_type)[:n]},
+        edges={"features": edge}, senders=np.asarray(s)[keep], receivers=np.asarray(r)[keep],
+        globals=None, n_node=np.array([n]), n_edge=np.array([int(keep.sum())]))
 
 
 def world_edge_features(pos, pairs: ContactPairs) -> jnp.ndarray:

@@ -9,8 +9,6 @@ reduce to the triangle ones; a tet stored in a width-8 cell row uses the tet bra
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -142,39 +140,3 @@ def cell_surface_area(x: jnp.ndarray, nverts: jnp.ndarray) -> jnp.ndarray:
     tet = jnp.sum(facet_area(x[..., TET_FACES, :]), axis=-1)
     hex_ = jnp.sum(facet_area(x[..., HEX_FACES, :]), axis=-1)
     return jnp.where(nverts == 4, tet, hex_)
-
-
-class ElementGeometry(NamedTuple):
-    """Per-step geometry of every cell and facet of a padded scene (zero on padded entries)."""
-
-    cell_volume: jnp.ndarray  # [C]
-    cell_area: jnp.ndarray  # [C] total surface area
-    cell_centroid: jnp.ndarray  # [C,3]
-    cell_vectors: jnp.ndarray  # [C,8,3] centroid -> vertex, zero on unused slots
-    facet_area: jnp.ndarray  # [F]
-    facet_perimeter: jnp.ndarray  # [F]
-    facet_centroid: jnp.ndarray  # [F,3]
-    facet_vectors: jnp.ndarray  # [F,4,3]
-    facet_normal: jnp.ndarray  # [F,3] unit, zero where degenerate
-
-
-def element_geometry(pos: jnp.ndarray, scene) -> ElementGeometry:
-    """All element geometry of `scene` (a `maven_jax.scene.Scene`) at vertex positions pos [V,3]."""
-    xc = pos[scene.cells]
-    xf = pos[scene.facets]
-    cm = scene.cell_mask.astype(pos.dtype)
-    fm = scene.facet_mask.astype(pos.dtype)
-    c_cen, c_vec = centroid_vectors(xc, scene.cell_vmask)
-    f_cen, f_vec = centroid_vectors(xf, scene.facet_vmask)
-    normal, _ = facet_normal(xf)
-    return ElementGeometry(
-        cell_volume=cell_volume(xc, scene.cell_nverts) * cm,
-        cell_area=cell_surface_area(xc, scene.cell_nverts) * cm,
-        cell_centroid=c_cen * cm[:, None],
-        cell_vectors=c_vec * cm[:, None, None],
-        facet_area=facet_area(xf) * fm,
-        facet_perimeter=facet_perimeter(xf) * fm,
-        facet_centroid=f_cen * fm[:, None],
-        facet_vectors=f_vec * fm[:, None, None],
-        facet_normal=normal * fm[:, None],
-    )

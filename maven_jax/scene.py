@@ -116,11 +116,6 @@ def _bucket(topology: Topology, num_vertices: int, tables: dict[str, np.ndarray]
     )
 
 
-def merge_buckets(buckets) -> Bucket:
-    """Elementwise max: one bucket that fits every scene of a group."""
-    return Bucket(*(max(b[i] for b in buckets) for i in range(len(Bucket._fields))))
-
-
 @flax.struct.dataclass
 class Scene:
     """Static padded topology of one scene (or a batch of scenes, leading axis)."""
@@ -273,17 +268,6 @@ def scene_from_trajectory(traj: dict, bucket: Bucket | None = None, **kwargs) ->
         bucket=bucket,
         **kwargs,
     )
-
-
-def trajectory_bucket(traj: dict, **kwargs) -> Bucket:
-    """Bucket of a dataset trajectory dict."""
-    topo = build_topology(
-        traj.get("cells_tet"),
-        traj.get("cells_hex"),
-        traj.get("obstacle_facets"),
-        traj["mesh_pos"].shape[0],
-    )
-    return bucket_for(topo, traj["mesh_pos"].shape[0], np.asarray(traj["node_type"]), **kwargs)
 
 
 def pad_vertices(a: np.ndarray, num_vertices: int, axis: int = 0) -> np.ndarray:

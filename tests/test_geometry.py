@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
-from maven_jax import geometry, meshgen, scene
+from maven_jax import features, geometry, meshgen, scene
 
 UNIT_HEX = np.array(
     [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1.0]]
@@ -95,10 +95,12 @@ def test_rigid_motion_invariance_with_large_offset():
     rot = Rotation.random(random_state=3).as_matrix()
     moved = pts @ rot.T + 1e3
     sc = scene.make_scene(pts, np.zeros(len(pts)), None, cells, None)
-    geom = jax.jit(geometry.element_geometry)
-    a = geom(jnp.asarray(pts, jnp.float32), sc)
-    b = geom(jnp.asarray(moved, jnp.float32), sc)
-    for name in ("cell_volume", "cell_area", "facet_area", "facet_perimeter"):
+    geom = jax.jit(features.step_geometry)
+    v = sc.bucket.vertices
+    a = geom(sc, jnp.asarray(scene.pad_vertices(pts, v), jnp.float32))
+    b = geom(sc, jnp.asarray(scene.pad_vertices(moved, v), jnp.float32))
+    # (volume, surface area) per cell and (area, perimeter) per facet, current and rest
+    for name in ("cell", "facet"):
         np.testing.assert_allclose(
             getattr(b, name), getattr(a, name), rtol=2e-3, atol=1e-4, err_msg=name
         )
@@ -176,9 +178,9 @@ def test_padding_does_not_change_real_entries():
             vertices=2 * b.vertices, cells=3 * b.cells, facets=2 * b.facets, edges=2 * b.edges
         ),
     )
-    geom = jax.jit(geometry.element_geometry)
-    ga = geom(jnp.asarray(scene.pad_vertices(pts, b.vertices), jnp.float32), small)
-    gb = geom(jnp.asarray(scene.pad_vertices(pts, 2 * b.vertices), jnp.float32), big)
+    geom = jax.jit(features.step_geometry)
+    ga = geom(small, jnp.asarray(scene.pad_vertices(pts, b.vertices), jnp.float32))
+    gb = geom(big, jnp.asarray(scene.pad_vertices(pts, 2 * b.vertices), jnp.float32))
     nc, nf = int(small.cell_mask.sum()), int(small.facet_mask.sum())
     for name, value in ga._asdict().items():
         n = nc if name.startswith("cell") else nf
@@ -186,7 +188,8 @@ def test_padding_does_not_change_real_entries():
         np.testing.assert_allclose(
             getattr(gb, name)[:n], value[:n], rtol=1e-6, atol=1e-7, err_msg=name
         )
-        assert np.all(np.asarray(getattr(gb, name)[n:]) == 0), name
+    # padded elements have zero features
+    assert np.all(np.asarray(gb.cell)[nc:] == 0) and np.all(np.asarray(gb.facet)[nf:] == 0)
 
 
 @pytest.mark.parametrize("perm", list(itertools.permutations(range(3)))[:3])

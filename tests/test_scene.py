@@ -1,9 +1,10 @@
-"""Size buckets, padded scene conventions and batching."""
+"""Size buckets, padded scene conventions, batching and the jraph export."""
 
+import jraph
 import numpy as np
 import pytest
 
-from maven_jax import meshgen, scene
+from maven_jax import features, meshgen, scene
 
 
 def test_bucket_size_rule():
@@ -68,8 +69,6 @@ def test_bucket_too_small_and_stacking():
     assert batch.contact_capacity == a.contact_capacity
     with pytest.raises(ValueError, match="one bucket"):
         scene.stack_scenes([a, scene.make_scene(pts, nt, None, hexes, obstacle)])
-    merged = scene.merge_buckets([own, big, own._replace(facets=own.facets + 1)])
-    assert merged == big._replace(facets=own.facets + 1)
 
 
 def test_trajectory_helpers():
@@ -82,7 +81,6 @@ def test_trajectory_helpers():
         "obstacle_facets": obstacle,
     }
     sc = scene.scene_from_trajectory(traj)
-    assert sc.bucket == scene.trajectory_bucket(traj)
     world = np.ones((5, len(pts), 3))
     padded = scene.pad_vertices(world, sc.bucket.vertices, axis=1)
     assert padded.shape == (5, sc.bucket.vertices, 3) and padded[:, len(pts) :].sum() == 0
@@ -125,3 +123,32 @@ def test_untouchable_scene_has_empty_tables():
     b = sc.bucket
     assert (b.contact_receivers, b.contact_senders, b.world_receivers, b.world_senders) == (0,) * 4
     assert sc.contact_receivers.shape == (0,) and sc.world_sender_mask.shape == (0,)
+
+
+def test_graphs_tuple_export_is_the_real_mesh_graph():
+    """The jraph export of a padded scene holds the real vertices and both directions of every
+    hex edge (12 per hex, shared ones once) and plate-triangle edge, whatever the bucket, and
+    jraph's own batching takes it."""
+    pts, nt, hexes, obstacle = _bar_with_plate()
+    small = scene.make_scene(pts, nt, None, hexes, obstacle)
+    b = small.bucket
+    big = scene.make_scene(pts, nt, None, hexes, obstacle,
+                           bucket=b._replace(vertices=2 * b.vertices, edges=2 * b.edges))
+    hex_edges = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4),
+                 (0, 4), (1, 5), (2, 6), (3, 7)]
+    undirected = {frozenset((int(h[i]), int(h[j]))) for h in hexes for i, j in hex_edges}
+    undirected |= {frozenset((int(t[i]), int(t[(i + 1) % 3]))) for t in obstacle for i in range(3)}
+    expected = {(a, c) for e in undirected for a, c in (tuple(e), tuple(e)[::-1])}
+    graphs = []
+    for sc in (small, big):
+        pos = scene.pad_vertices(pts.astype(np.float32) + 0.1, sc.bucket.vertices)
+        g = features.to_graphs_tuple(sc, pos)
+        assert g.n_node.tolist() == [len(pts)] and g.n_edge.tolist() == [len(expected)]
+        assert set(zip(g.senders.tolist(), g.receivers.tolist())) == expected
+        np.testing.assert_array_equal(g.nodes["node_type"], nt)
+        np.testing.assert_allclose(g.edges["features"][:, :3],
+                                   g.nodes["pos"][g.senders] - g.nodes["pos"][g.receivers],
+                                   atol=1e-6)
+        graphs.append(g)
+    both = jraph.batch(graphs)
+    assert both.n_node.tolist() == [len(pts)] * 2 and both.senders.max() == 2 * len(pts) - 1

@@ -26,7 +26,7 @@ from experiments import benchmark as bench
 from experiments import evaluate as ev
 from experiments import input_pipeline as ip
 from experiments import train
-from maven_jax import features, geometry
+from maven_jax import features
 from maven_jax import scene as scene_lib
 from maven_jax.contact import facet_distance, find_facet_contacts
 from maven_jax.data import NodeType
@@ -178,7 +178,6 @@ def _finite_tree(tree) -> bool:
 def test_slivers_and_nearly_inverted_hex_give_finite_geometry_and_predictions(trained, rollout):
     ep = trained.episode
     pos = _degenerate_positions(ep)
-    assert _finite_tree(geometry.element_geometry(jnp.asarray(pos), ep.scene))
     geom = jax.jit(features.step_geometry)(ep.scene, jnp.asarray(pos))
     assert _finite_tree(geom)
     volume = np.asarray(geom.cell)[0, 0]
