@@ -15,6 +15,8 @@ STEPS ?=
 PRESET ?=
 RESUME ?=
 QUICK ?=
+MINUTES ?=
+SEEDS ?= 0,1,2
 
 # Argument checks run when the Makefile is read, so a typo fails at once (before any install).
 # Models are checked by the Python CLI against maven_jax.models.REGISTRY (one-line error).
@@ -30,12 +32,14 @@ $(error make eval needs RUN=<run dir> (or DATASET=... for runs/DATASET-MODEL))
 endif
 endif
 
-.PHONY: help .venv test train data eval bench clean-venv
+.PHONY: help .venv test train data eval bench study clean-venv
 
 help:
 	@echo "make train DATASET=<$(DATASETS)> [MODEL=name] [STEPS=N] [RUN=dir] [DATA=dir]"
 	@echo "           [PRESET=small|tiny|paper] [RESUME=1 to continue RUN from its last checkpoint]"
-	@echo "make test | make data DATASET=... [DATA=dir] | make eval RUN=dir | make bench [QUICK=1]"
+	@echo "           [MINUTES=m: wall-clock training budget]"
+	@echo "make test | make data DATASET=... [DATA=dir] | make eval RUN=dir [DATA=other dataset dir]"
+	@echo "make bench [QUICK=1] | make study [DATASET=mbd] [STEPS=N] [SEEDS=0,1,2]"
 	@if [ -x $(PY) ]; then echo "models:"; $(PY) -m maven_jax.models; fi
 
 .venv: $(STAMP)
@@ -51,14 +55,20 @@ test: $(STAMP)
 
 train: $(STAMP)
 	$(PY) -m experiments.train --dataset $(DATASET) --model $(MODEL) \
-		$(if $(STEPS),--steps $(STEPS)) $(if $(PRESET),--preset $(PRESET)) \
+		$(if $(STEPS),--steps $(STEPS)) $(if $(MINUTES),--minutes $(MINUTES)) \
+		$(if $(PRESET),--preset $(PRESET)) \
 		$(if $(RESUME),--resume) --run $(RUN) --data $(DATA)
 
 data: $(STAMP)
 	$(PY) -m data_tools.generate $(DATASET) --out $(DATA) --preset small --workers 2
 
 eval: $(STAMP)
-	$(PY) -m experiments.evaluate --run $(RUN)
+	$(PY) -m experiments.evaluate --run $(RUN) \
+		$(if $(filter command line,$(origin DATA)),--data $(DATA))
+
+study: $(STAMP)
+	$(PY) -m experiments.study --dataset $(or $(DATASET),mbd) --seeds $(SEEDS) \
+		$(if $(STEPS),--steps $(STEPS)) $(if $(filter command line,$(origin DATA)),--data $(DATA))
 
 bench: $(STAMP)
 	$(PY) -m experiments.benchmark $(if $(QUICK),--quick)

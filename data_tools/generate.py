@@ -24,7 +24,9 @@ from tqdm import tqdm
 FAMILIES = ("mbd", "dp", "cg")
 SPLITS = ("train", "valid", "test")
 # Default split sizes per preset (train, valid, test).
-DEFAULT_SPLITS = {"tiny": (2, 1, 1), "small": (16, 2, 2), "paper": (800, 100, 100)}
+# (train, valid, test) trajectories per preset; small: >= 10 test trajectories so that a test
+# error is more than noise (docs/training.md), generated in ~5 min on two cores.
+DEFAULT_SPLITS = {"tiny": (2, 1, 1), "small": (48, 6, 12), "paper": (800, 100, 100)}
 MAX_ATTEMPTS = 5
 UNITS = {
     "mbd": {"length": "mm", "stress": "MPa", "time": "load step"},

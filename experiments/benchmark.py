@@ -27,9 +27,8 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from experiments import evaluate as ev
 from experiments import input_pipeline as ip
-from experiments import train
+from experiments import rollouts, train
 from experiments.configs.base import DATASETS
 from maven_jax import meshgen
 from maven_jax import scene as scene_lib
@@ -371,7 +370,7 @@ def unrolled_variables(variables: dict, layers: int) -> dict:
 def step_flops(sim: Simulator, variables: dict, ep: ip.Episode, layers: int) -> float:
     """FLOPs of one step at `layers` layers from steps compiled with 1 and 2 unrolled layers,
     F(L) = F(1) + (L-1)(F(2) - F(1)) (XLA's cost analysis counts a scanned layer once)."""
-    state, nxt = ev.initial_state(ep), ep.world_pos[2]
+    state, nxt = rollouts.initial_state(ep), ep.world_pos[2]
     flops = []
     for n in (1, 2):
         s = Simulator(sim.config._replace(layers=n, scan_layers=False), sim.spec)
@@ -382,7 +381,7 @@ def step_flops(sim: Simulator, variables: dict, ep: ip.Episode, layers: int) -> 
 
 def network_inputs(sim: Simulator, variables: dict, ep: ip.Episode):
     """The normalised model arguments of the first rollout step (what the network consumes)."""
-    state, nxt = ev.initial_state(ep), ep.world_pos[2]
+    state, nxt = rollouts.initial_state(ep), ep.world_pos[2]
     inputs = lambda v, scene, *a: sim.network_inputs(v, scene, *a)[0]
     return jax.jit(inputs)(variables, ep.scene, state.prev_pos, state.pos, nxt, state.fields)
 
@@ -448,8 +447,8 @@ def bench_record(model: str, bench: BenchScene, opts: Options, device: str) -> d
     variables = init_variables(sim, ep)
     lap("init")
     T = opts.rollout_steps
-    state = ev.initial_state(ep)
-    kin = ev.scripted_positions(ep._replace(world_pos=ep.world_pos[:T + 2]), T)
+    state = rollouts.initial_state(ep)
+    kin = rollouts.scripted_positions(ep._replace(world_pos=ep.world_pos[:T + 2]), T)
     args = jax.device_put((variables, ep.scene, state, kin))
     roll = compile_fn(sim.rollout, *args)
     run_s, probe_gflops = paired_times(roll.fn, args, matmul_probe(MATMUL_SHAPES[LIMIT_PROBE]),

@@ -1,11 +1,14 @@
-"""Evaluate a run: `python -m experiments.evaluate --run DIR` -> `RUN/metrics.json` + pictures.
+"""Evaluate a run: `python -m experiments.evaluate --run DIR [--data OTHER]` -> metrics + pictures.
 
-Full autoregressive rollouts on the test split with the simulator's jitted `lax.scan` rollout,
-started from the first two true frames, kinematic vertices following their scripted positions.
-Errors per SPEC §4 (`experiments.metrics`), ms/step timed after compilation over whole rollouts
-(one compile per bucket: every rollout runs the split's longest horizon, extra steps are cut
-off), the number of rollouts that went non-finite (left out of the RMSE, counted) and the steps
-with a contact-capacity overflow.
+Full autoregressive rollouts of a split (`experiments.rollouts`: vmapped per size bucket, started
+from the first two true frames, kinematic vertices on their script), errors per SPEC §4 with the
+spread over trajectories, and the constant-velocity reference on the same frames. ms/step is timed
+after compilation on single-trajectory rollouts (what a user calling `Simulator.rollout` pays).
+Rollouts that went non-finite are left out of the RMSE and counted.
+
+`--data OTHER` evaluates the run on another dataset folder of the same family (fresh scenes) and
+writes `RUN/metrics-<OTHER name>.json`, never `RUN/metrics.json`; a folder whose family, units,
+fields or node types do not fit the run is refused in one line.
 """
 
 from __future__ import annotations
@@ -20,23 +23,25 @@ import numpy as np
 import tqdm
 
 from experiments import input_pipeline as ip
-from experiments import metrics, plots
-from experiments.checkpoint import Checkpointer
+from experiments import metrics, plots, rollouts
+from experiments.checkpoint import Checkpointer, CheckpointError
 from experiments.configs import config_from_dict
 from experiments.train import (
     CONFIG_NAME,
     LOG_NAME,
     RUN_NAME,
+    RunError,
+    dataset_family,
     enable_compilation_cache,
     init_state,
     make_optimizer,
     make_simulator,
 )
-from maven_jax.data import Dataset, NodeType
-from maven_jax.simulator import State
+from maven_jax.data import META_NAME, Dataset, DatasetError
 
 METRICS_NAME = "metrics.json"
 ROLLOUT_DIR = "rollouts"
+TIMED_ROLLOUTS = 3  # single-trajectory rollouts timed for ms/step
 
 
 def device_name() -> str:
@@ -46,76 +51,62 @@ def device_name() -> str:
     return f"{kind} ({len(devices)} device{'s' * (len(devices) > 1)})"
 
 
-def initial_state(episode: ip.Episode) -> State:
-    """Rollout start: frames 0 and 1 of the trajectory (positions, fields at frame 1)."""
-    return State(prev_pos=episode.world_pos[0], pos=episode.world_pos[1],
-                 fields=episode.fields[1])
-
-
-def scripted_positions(episode: ip.Episode, num_steps: int) -> np.ndarray:
-    """[num_steps,Vp,3] positions of frames 2.. (kinematic rows are the script), padded past the
-    end by repeating the last frame."""
-    future = episode.world_pos[2:]
-    extra = num_steps - future.shape[0]
-    return np.concatenate([future, np.repeat(future[-1:], extra, axis=0)]) if extra else future
-
-
-def normal_mask(scene) -> np.ndarray:
-    """[Vp] bool: real NORMAL vertices (where the error is measured)."""
-    return np.asarray(scene.vertex_mask) & (np.asarray(scene.node_type) == int(NodeType.NORMAL))
-
-
-def constant_velocity(episode: ip.Episode, num_steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Reference rollout without a model: NORMAL vertices keep their last velocity, kinematic
-    ones follow the script, fields stay at frame 1. Anchors what a learned error is worth."""
-    normal = normal_mask(episode.scene)[:, None]
-    script = scripted_positions(episode, num_steps)
-    prev, pos = episode.world_pos[0], episode.world_pos[1]
-    out = []
-    for k in range(num_steps):
-        prev, pos = pos, np.where(normal, 2 * pos - prev, script[k])
-        out.append(pos)
-    return np.stack(out), np.repeat(episode.fields[1:2], num_steps, axis=0)
-
-
-def frame_errors(episode: ip.Episode, pos, fields, field_names) -> dict[str, np.ndarray]:
-    """Per-frame RMSE {"pos": [T-2], field: [T-2]} of a rollout against the trajectory."""
-    mask = normal_mask(episode.scene)
-    steps = episode.num_frames - 2
-    out = {"pos": np.asarray(metrics.frame_rmse(pos[:steps], episode.world_pos[2:], mask))}
-    for k, name in enumerate(field_names):
-        out[name] = np.asarray(metrics.frame_rmse(fields[:steps, :, k:k + 1],
-                                                  episode.fields[2:, :, k:k + 1], mask))
-    return out
-
-
 def format_table(rows: list[dict]) -> str:
     """Paper-Table-1-like text table: one row per (model, rollout) and a column per field."""
     fields = [f for f in ("pos", "stress", "peeq") if any(f in r["rmse_all"] for r in rows)]
-    head = f"{'Model':<10} {'Rollout':<8}" + "".join(f"{f.capitalize():>14}" for f in fields)
-    lines = [f"Rollout RMSE (x10^3), {rows[0]['dataset']}", head, "-" * len(head)]
+    head = f"{'Model':<10} {'Rollout':<8}" + "".join(f"{f.capitalize():>20}" for f in fields)
+    lines = [f"Rollout RMSE (x10^3, mean ± std over trajectories), {rows[0]['dataset']}", head,
+             "-" * len(head)]
     for r in rows:
         for label, key in (("50", "rmse_50"), ("ALL", "rmse_all")):
-            cells = "".join(f"{_fmt(r[key].get(f)):>14}" for f in fields)
+            std = r.get(f"{key}_std", {})
+            cells = "".join(f"{_fmt(r[key].get(f), std.get(f)):>20}" for f in fields)
             lines.append(f"{r['model']:<10} {label:<8}{cells}")
     return "\n".join(lines)
 
 
-def _fmt(v) -> str:
-    return "n/a" if v is None else f"{v:,.2f}"
+def _fmt(v, std=None) -> str:
+    if v is None:
+        return "n/a"
+    return f"{v:,.2f}" if std is None else f"{v:,.1f} ± {std:,.1f}"
 
 
-def load_run(run_dir: Path, step: int | None = None):
-    """(config, simulator, spec, variables, step) of a run's best (or given) checkpoint."""
-    config = config_from_dict(json.loads((run_dir / CONFIG_NAME).read_text()))
-    data_dir = Path(json.loads((run_dir / RUN_NAME).read_text())["data"])
-    ds = Dataset(data_dir)
+def read_run_file(path: Path) -> dict:
+    """A JSON file of a run folder, or RunError (one line) naming what is wrong."""
+    if not path.parent.is_dir():
+        raise RunError(f"{path.parent}: no such run folder")
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise RunError(f"{path.parent}: not a run folder (no {path.name})") from None
+    except (OSError, ValueError) as e:
+        raise RunError(f"{path}: unreadable ({e})") from None
+
+
+def trained_data_dir(run_dir: Path, data: str | Path | None = None) -> tuple[Path, bool]:
+    """(the dataset folder a run was trained on, whether `data` is that dataset, moved): from
+    RUN/run.json, or `data` when its fingerprint is the recorded one."""
+    info = read_run_file(run_dir / RUN_NAME)
+    if data is not None and info.get("data_fingerprint") == Dataset(data).fingerprint():
+        return Path(data), True
+    trained = Path(info["data"])
+    if not (trained / META_NAME).exists():
+        raise RunError(f"{run_dir} was trained on {trained}, which holds no dataset now; pass "
+                       f"--data with the folder it moved to")
+    return trained, False
+
+
+def load_run(run_dir: Path, step: int | None = None, data_dir: Path | None = None):
+    """(config, dataset, spec, simulator, variables, step) of a run's best (or given) checkpoint;
+    `data_dir` is where its training dataset is (default: where run.json says)."""
+    config = config_from_dict(read_run_file(run_dir / CONFIG_NAME))
+    ds = Dataset(data_dir or trained_data_dir(run_dir)[0])
     spec = ip.data_spec(config, ds.fields)
     sim = make_simulator(config, spec)
     ckpt = Checkpointer(run_dir / "checkpoints", config.to_dict(), keep=config.train.keep)
     step = ckpt.best_step() if step is None else step
     if step is None:
-        raise SystemExit(f"{run_dir}: no checkpoint to evaluate")
+        raise RunError(f"{run_dir}: no checkpoint to evaluate")
     template_eps = ip.load_episodes(ds.split("train"), spec, config.data.node_types,
                                     config.data.contact_factor, limit=1, progress=False,
                                     capacity=config.data.contact_capacity)
@@ -126,91 +117,146 @@ def load_run(run_dir: Path, step: int | None = None):
     return config, ds, spec, sim, {"params": state.params, "norm": state.norm}, step
 
 
-def evaluate_run(run_dir: str | Path, step: int | None = None, progress: bool = True) -> dict:
-    """Roll out the test split, write RUN/metrics.json and pictures, print the table."""
-    run_dir = Path(run_dir)
-    config, ds, spec, sim, variables, step = load_run(run_dir, step)
-    episodes = ip.load_episodes(ds.split(config.eval.split), spec, config.data.node_types,
-                                config.data.contact_factor, limit=config.eval.max_trajectories,
-                                progress=progress, capacity=config.data.contact_capacity)
-    horizon = max(ep.num_frames for ep in episodes) - 2
+def check_compatible(trained: Dataset, other: Dataset, spec, split: str) -> None:
+    """Refuse (DatasetError, one line) a dataset the run cannot be evaluated on."""
+    where = str(other.root)
+    family, other_family = dataset_family(trained.meta), dataset_family(other.meta)
+    if other_family != family:
+        raise DatasetError(f"{where}: {other_family} data ({other.meta['name']!r}), the run "
+                           f"was trained on {family} data")
+    if other.meta["units"] != trained.meta["units"]:
+        raise DatasetError(f"{where}: units {other.meta['units']}, the run was trained on "
+                           f"{trained.meta['units']}")
+    missing = [f for f in spec.fields if f not in other.fields]
+    if missing:
+        raise DatasetError(f"{where}: no field {', '.join(missing)}, which the run predicts")
+    if split not in other.splits:
+        raise DatasetError(f"{where}: no split {split!r} (has {', '.join(other.splits)})")
+
+
+def time_rollouts(sim, variables, episodes) -> tuple[float, float]:
+    """(ms per step, compile s) of single-trajectory rollouts of the first episodes."""
     rollout = jax.jit(sim.rollout)
-    compiled, compile_s = {}, 0.0
-    per_field: dict[str, list[np.ndarray]] = {}
-    baseline: dict[str, list[np.ndarray]] = {}
-    run_s, run_steps, nonfinite, overflow_steps, overflow_pairs = 0.0, 0, 0, 0, 0
-    out_dir = run_dir / ROLLOUT_DIR
-    out_dir.mkdir(exist_ok=True)
-    for i, ep in enumerate(tqdm.tqdm(episodes, desc="rollouts", disable=not progress)):
-        args = (variables, ep.scene, initial_state(ep), scripted_positions(ep, horizon))
-        args = jax.device_put(args)
-        if ep.scene.bucket not in compiled:
+    compiled, compile_s, run_s, steps = {}, 0.0, 0.0, 0
+    for ep in episodes[:TIMED_ROLLOUTS]:
+        n = ep.num_frames - 2
+        args = jax.device_put((variables, ep.scene, rollouts.initial_state(ep),
+                               rollouts.scripted_positions(ep, n)))
+        key = (ep.scene.bucket, n)
+        if key not in compiled:
             t0 = time.perf_counter()
-            compiled[ep.scene.bucket] = rollout.lower(*args).compile()
+            compiled[key] = rollout.lower(*args).compile()
             compile_s += time.perf_counter() - t0
         t0 = time.perf_counter()
-        traj, info = jax.block_until_ready(compiled[ep.scene.bucket](*args))
-        run_s += time.perf_counter() - t0
-        run_steps += horizon
-        steps = ep.num_frames - 2
-        pos, fields = np.asarray(traj.pos), np.asarray(traj.fields)
-        finite = np.asarray(info.finite)[:steps]
-        overflow = np.asarray(info.contact_overflow)[:steps]
-        overflow_steps += int(np.sum(overflow > 0))
-        overflow_pairs += int(np.sum(overflow))
-        if i == config.eval.plot_trajectory:
-            np.savez(out_dir / f"{config.eval.split}_{i:04d}.npz", pos=pos[:steps],
-                     fields=fields[:steps], finite=finite)
-        for name, err in frame_errors(ep, *constant_velocity(ep, steps), spec.fields).items():
-            baseline.setdefault(name, []).append(err)
-        if not finite.all():
-            nonfinite += 1
-            continue
-        for name, err in frame_errors(ep, pos, fields, spec.fields).items():
-            per_field.setdefault(name, []).append(err)
-    if per_field:
-        summary = metrics.summarize(per_field)
+        jax.block_until_ready(compiled[key](*args))
+        run_s, steps = run_s + time.perf_counter() - t0, steps + n
+    return 1e3 * run_s / max(steps, 1), compile_s
+
+
+def summarize(errors: rollouts.Errors, field_names) -> dict:
+    """Mean (SPEC §4) and spread over trajectories of the model and of constant velocity."""
+    good = [e for e in errors.model if e is not None]
+    if good:
+        summary = {**metrics.summarize(_by_field(good)), **rollouts.spread(good)}
     else:
-        names = ("pos", *spec.fields)
-        summary = {"rmse_50": dict.fromkeys(names), "rmse_all": dict.fromkeys(names)}
+        names = ("pos", *field_names)
+        summary = {k: dict.fromkeys(names) for k in ("rmse_50", "rmse_all")}
+    base = {**metrics.summarize(_by_field(errors.baseline)), **rollouts.spread(errors.baseline)}
+    summary.update({f"baseline_{k}": v for k, v in base.items()})
+    summary["per_trajectory"] = [
+        None if e is None else {f: metrics.SCALE * metrics.dataset_error([v]) for f, v in e.items()}
+        for e in errors.model]
+    return summary
+
+
+def _by_field(per_traj) -> dict[str, list[np.ndarray]]:
+    return {f: [e[f] for e in per_traj] for f in per_traj[0]}
+
+
+def metrics_path(run_dir: Path, data: Path | None) -> Path:
+    """RUN/metrics.json for the run's own data, RUN/metrics-<folder name>.json for another."""
+    return run_dir / (METRICS_NAME if data is None else f"metrics-{Path(data).name}.json")
+
+
+def evaluate_run(run_dir: str | Path, step: int | None = None, progress: bool = True,
+                 data: str | Path | None = None) -> dict:
+    """Roll out the test split (of the run's data or of `data`), write the metrics file and
+    pictures, print the table."""
+    run_dir = Path(run_dir)
+    trained, moved = trained_data_dir(run_dir, data)
+    data = None if moved else data  # the run's own dataset in a new folder: its own metrics
+    config, ds, spec, sim, variables, step = load_run(run_dir, step, trained)
+    split = config.eval.split
+    if data is not None:
+        other = Dataset(data)
+        check_compatible(ds, other, spec, split)
+        ds = other
+    try:
+        episodes = ip.load_episodes(ds.split(split), spec, config.data.node_types,
+                                    config.data.contact_factor,
+                                    limit=config.eval.max_trajectories, progress=progress,
+                                    capacity=config.data.contact_capacity)
+    except ValueError as e:
+        raise DatasetError(f"{ds.root}: {e}") from None
+    with tqdm.tqdm(total=1, desc=f"rollouts ({len(episodes)} trajectories)",
+                   disable=not progress) as bar:
+        outs = rollouts.run_rollouts(sim, variables, episodes)
+        errors = rollouts.rollout_errors(episodes, outs, spec.fields)
+        bar.update(1)
+    ms_per_step, compile_s = time_rollouts(sim, variables, episodes)
+    out_dir = run_dir / ROLLOUT_DIR
+    out_dir.mkdir(exist_ok=True)
+    i = config.eval.plot_trajectory
+    if data is None and i < len(episodes):
+        np.savez(out_dir / f"{split}_{i:04d}.npz", pos=outs[i].pos, fields=outs[i].fields,
+                 finite=outs[i].finite)
+    overflow = [o.contact_overflow for o in outs]
     result = {
         "dataset": config.dataset,
         "model": config.model.name,
         "num_params": int(sim.num_params(variables)),
-        **summary,
-        "ms_per_step": 1e3 * run_s / max(run_steps, 1),
+        **summarize(errors, spec.fields),
+        "ms_per_step": ms_per_step,
         "device": device_name(),
         "preset": config.preset,
         "checkpoint_step": int(step),
-        "split": config.eval.split,
+        "data": str(Path(ds.root).absolute()),
+        "split": split,
         "num_trajectories": len(episodes),
-        "nonfinite_rollouts": nonfinite,
+        "nonfinite_rollouts": sum(e is None for e in errors.model),
         "rmse_excludes_nonfinite": True,
-        "contact_overflow_steps": overflow_steps,
-        "contact_overflow_pairs": overflow_pairs,
-        "rollout_steps": horizon,
+        "contact_overflow_steps": int(sum(np.sum(o > 0) for o in overflow)),
+        "contact_overflow_pairs": int(sum(np.sum(o) for o in overflow)),
         "compile_s": compile_s,
         "baseline": "constant velocity (positions), constant fields",
-        **{f"baseline_{k}": v for k, v in metrics.summarize(baseline).items()},
     }
-    (run_dir / METRICS_NAME).write_text(json.dumps(result, indent=2) + "\n")
-    reference = {"model": "const.vel.", "rmse_50": result["baseline_rmse_50"],
-                 "rmse_all": result["baseline_rmse_all"]}
+    path = metrics_path(run_dir, data)
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    reference = {"model": "const.vel.", **{k[len("baseline_"):]: v for k, v in result.items()
+                                           if k.startswith("baseline_")}}
     print(format_table([result, reference]))
-    pictures = plots.draw_run(run_dir, ds.split(config.eval.split), config, spec)
-    print(f"metrics: {run_dir / METRICS_NAME}\ncheckpoints: {run_dir / 'checkpoints'}\n"
-          f"training log: {run_dir / LOG_NAME}\npictures: " + ", ".join(map(str, pictures)))
+    pictures = plots.draw_run(run_dir, ds.split(split), config, spec) if data is None else []
+    print(f"metrics: {path}\ncheckpoints: {run_dir / 'checkpoints'}\n"
+          f"training log: {run_dir / LOG_NAME}" +
+          ("\npictures: " + ", ".join(map(str, pictures)) if pictures else ""))
     return result
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", required=True, help="run folder written by experiments.train")
-    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: best)")
+    p.add_argument("--step", type=int, default=None,
+                   help="checkpoint step (default: the best by validation rollout error)")
+    p.add_argument("--data", default=None,
+                   help="another dataset folder of the same family; writes "
+                        "RUN/metrics-<folder name>.json instead of RUN/metrics.json")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
     enable_compilation_cache()
-    evaluate_run(args.run, args.step, progress=not args.quiet)
+    try:
+        evaluate_run(args.run, args.step, progress=not args.quiet, data=args.data)
+    except (DatasetError, CheckpointError, RunError) as e:
+        raise SystemExit(f"error: {e}") from None
 
 
 if __name__ == "__main__":

@@ -58,6 +58,7 @@ def data_spec(config, dataset_fields: Sequence[str]) -> DataSpec:
         r_facet=float(config.data.r_facet),
         r_world=float(config.data.r_world),
         noise_std=float(config.data.noise_std),
+        noise_history=float(config.data.noise_history),
     )
 
 
@@ -145,11 +146,13 @@ def with_capacity(episodes: Sequence[Episode], capacity: int) -> list[Episode]:
             if capacity and ep.scene.has_contact else ep for ep in episodes]
 
 
-def sample_at(episode: Episode, t: int) -> Sample:
-    """The training window at time t (1 <= t <= T-2): frames t-1, t, t+1 and fields t, t+1."""
-    if not 1 <= t <= episode.num_frames - 2:
-        raise ValueError(f"window t={t} outside [1, {episode.num_frames - 2}]")
-    return Sample(world_pos=episode.world_pos[t - 1:t + 2], fields=episode.fields[t:t + 2])
+def sample_at(episode: Episode, t: int, history: int = 0) -> Sample:
+    """The training window at time t (1 + history <= t <= T-2): frames t-1-history .. t+1 and
+    fields t-history .. t+1 (`history` pushforward frames, `Simulator.pushforward`)."""
+    if not 1 + history <= t <= episode.num_frames - 2:
+        raise ValueError(f"window t={t} outside [{1 + history}, {episode.num_frames - 2}]")
+    return Sample(world_pos=episode.world_pos[t - 1 - history:t + 2],
+                  fields=episode.fields[t - history:t + 2])
 
 
 class Batch(NamedTuple):
@@ -163,17 +166,20 @@ class BatchSampler:
     """Deterministic batches of `batch_size` windows whose scenes share one bucket.
 
     A bucket group is drawn with probability proportional to its number of windows, then windows
-    uniformly (with replacement) inside it, so every window is equally likely.
+    uniformly (with replacement) inside it, so every window is equally likely. With `history`
+    pushforward frames a window needs that many frames before it.
     """
 
-    def __init__(self, episodes: Sequence[Episode], batch_size: int, seed: int):
+    def __init__(self, episodes: Sequence[Episode], batch_size: int, seed: int,
+                 history: int = 0):
         self.episodes = list(episodes)
         self.batch_size = batch_size
         self.seed = seed
+        self.history = history
         groups: dict[Bucket, list[tuple[int, int]]] = {}
         for i, ep in enumerate(self.episodes):
             groups.setdefault(ep.scene.bucket, []).extend((i, t) for t in
-                                                          range(1, ep.num_frames - 1))
+                                                          range(1 + history, ep.num_frames - 1))
         self.groups = [np.asarray(w, np.int64) for w in groups.values() if w]
         if not self.groups:
             raise ValueError("no training windows: every trajectory has fewer than 3 frames")
@@ -192,13 +198,13 @@ class BatchSampler:
         return group[rng.integers(0, len(group), self.batch_size)]
 
     def batch(self, step: int, stream: int = 0) -> Batch:
-        return make_batch(self.episodes, self.windows(step, stream))
+        return make_batch(self.episodes, self.windows(step, stream), self.history)
 
 
-def make_batch(episodes: Sequence[Episode], windows: np.ndarray) -> Batch:
+def make_batch(episodes: Sequence[Episode], windows: np.ndarray, history: int = 0) -> Batch:
     """Stack the scenes and windows [(trajectory, t), ...] (one bucket) into a `Batch`."""
     scene = stack_scenes([episodes[i].scene for i, _ in windows])
-    samples = [sample_at(episodes[i], int(t)) for i, t in windows]
+    samples = [sample_at(episodes[i], int(t), history) for i, t in windows]
     sample = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *samples)
     chex.assert_tree_shape_prefix(sample, (len(windows),))
     return Batch(scene=scene, sample=sample)

@@ -34,6 +34,7 @@ import optax
 import tqdm
 
 from experiments import input_pipeline as ip
+from experiments import rollouts
 from experiments.checkpoint import Checkpointer, CheckpointError, ConfigMismatch
 from experiments.configs import apply_overrides, check_name, get_config, known
 from maven_jax.contact import SearchConfig
@@ -226,6 +227,13 @@ def lock_run(run_dir: Path):
 CONVERTED_FAMILY = {"deforming_plate": "dp", "cavity_grasping": "cg"}
 
 
+def dataset_family(meta: dict) -> str:
+    """The scene family of a dataset from its meta.json name ('mbd-small' -> 'mbd',
+    'deforming_plate' -> 'dp'); any other name is a family of its own."""
+    name = meta["name"]
+    return CONVERTED_FAMILY.get(name, name.split("-")[0])
+
+
 def check_data(config: ml_collections.ConfigDict, run_dir: Path, data_dir: Path,
                resuming: bool, other_data: bool = False) -> str:
     """Refuse a dataset whose meta.json name or length unit contradicts the dataset config, or
@@ -236,7 +244,7 @@ def check_data(config: ml_collections.ConfigDict, run_dir: Path, data_dir: Path,
     ds = Dataset(data_dir)
     meta_path = data_dir / META_NAME
     name, length = ds.meta["name"], ds.meta["units"].get("length")
-    family = CONVERTED_FAMILY.get(name, name.split("-")[0])
+    family = dataset_family(ds.meta)
     if family in UNITS and family != config.dataset:
         raise DatasetError(f"{meta_path}: dataset '{name}' is {family} data, not "
                            f"{config.dataset}; pass --dataset {family}")
@@ -284,6 +292,7 @@ class Trainer:
     tx: optax.GradientTransformation
     sampler: ip.BatchSampler
     valid: list
+    valid_episodes: list  # validation trajectories rolled out to choose checkpoints
     sharding: jax.sharding.NamedSharding
 
     @classmethod
@@ -299,16 +308,17 @@ class Trainer:
         if not config.data.contact_capacity:
             config.data.contact_capacity = ip.fit_capacity(train_eps, sim, progress=progress)
             train_eps = ip.with_capacity(train_eps, config.data.contact_capacity)
-        sampler = ip.BatchSampler(train_eps, t.batch_size, t.seed)
-        valid_sampler = ip.BatchSampler(load("valid", config.data.contact_capacity),
-                                        t.batch_size, t.seed)
+        sampler = ip.BatchSampler(train_eps, t.batch_size, t.seed, t.pushforward)
+        valid_eps = load("valid", config.data.contact_capacity)
+        valid_sampler = ip.BatchSampler(valid_eps, t.batch_size, t.seed)
         valid = [valid_sampler.batch(k, VALID_STREAM) for k in range(t.valid_batches)]
+        valid_eps = valid_eps[:t.valid_rollouts] if t.valid_rollouts else valid_eps
         sharding = ip.batch_sharding(devices)
         n = sharding.mesh.size
         if t.batch_size % n:
             raise ValueError(f"train.batch_size {t.batch_size} is not divisible by the {n} "
                              f"devices of the data-parallel mesh")
-        return cls(config, spec, sim, make_optimizer(config), sampler, valid, sharding)
+        return cls(config, spec, sim, make_optimizer(config), sampler, valid, valid_eps, sharding)
 
     def place(self, batch: ip.Batch) -> ip.Batch:
         return jax.device_put(batch, self.sharding)
@@ -365,35 +375,65 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
     valid_sim = make_simulator(config, dataclasses.replace(trainer.spec, noise_std=0.0))
     valid_fn = make_valid_loss(valid_sim)
     valid_batches = [trainer.place(b) for b in trainer.valid]
+    valid_rollout = rollouts.batched_rollout(valid_sim)
     lr = optax.exponential_decay(t.lr_init, max(t.steps, 1), t.lr_final / t.lr_init)
 
-    t0, last_t, last_step = time.perf_counter(), time.perf_counter(), start
+    def validate(state: TrainState, done: int, train_s: float) -> None:
+        """One-step loss and rollout error on the validation split; the checkpoint is kept by
+        the rollout error (SPEC §3: one-step loss does not rank rollouts)."""
+        valid_loss = float(np.mean([valid_fn(state, b) for b in valid_batches]))
+        variables = {"params": state.params, "norm": state.norm}
+        eps = trainer.valid_episodes
+        errors = rollouts.rollout_errors(
+            eps, rollouts.run_rollouts(valid_sim, variables, eps, valid_rollout),
+            trainer.spec.fields)
+        score = rollouts.selection_score(errors.model)
+        log.write(step=done, valid_loss=valid_loss, valid_rollout=score,
+                  valid_rollout_baseline=rollouts.selection_score(errors.baseline),
+                  train_s=train_s)
+        ckpt.save(done, state, score)
+
+    budget_s = 60.0 * t.minutes if t.minutes else float("inf")
+    train_s = previous_train_seconds(read_log(log.path), start) if latest is not None else 0.0
+    mark, last_step, last_log_s = time.perf_counter(), start, train_s
     prefetch = ip.Prefetcher(trainer.sampler.batch, start, t.steps, t.prefetch, trainer.place)
     bar = tqdm.tqdm(total=t.steps, initial=start, desc="train", disable=not progress)
     with prefetch as batches, bar:
         for step, batch in batches:
             state, metrics = step_fn(state, batch)
             done = step + 1
-            if done % t.log_every == 0 or done == t.steps:
+            out_of_time = train_s + time.perf_counter() - mark >= budget_s
+            if done % t.log_every == 0 or done == t.steps or out_of_time:
                 scalars = _scalars(jax.device_get(metrics))
                 check_finite(scalars, done, ckpt)
                 now = time.perf_counter()
-                rate = (done - last_step) / max(now - last_t, 1e-9)
-                last_t, last_step = now, done
-                log.write(step=done, lr=float(lr(step)), steps_per_s=rate,
-                          elapsed_s=now - t0, **scalars)
+                train_s, mark = train_s + now - mark, now
+                rate = (done - last_step) / max(train_s - last_log_s, 1e-9)
+                last_step, last_log_s = done, train_s
+                log.write(step=done, lr=float(lr(step)), steps_per_s=rate, train_s=train_s,
+                          **scalars)
                 bar.set_postfix(loss=f"{scalars['loss']:.4g}", steps_per_s=f"{rate:.2f}")
-            if done % t.checkpoint_every == 0 or done == t.steps:
-                valid_loss = float(np.mean([valid_fn(state, b) for b in valid_batches]))
-                log.write(step=done, valid_loss=valid_loss)
-                ckpt.save(done, state, valid_loss)
+            if done % t.checkpoint_every == 0 or done == t.steps or out_of_time:
+                train_s += time.perf_counter() - mark
+                validate(state, done, train_s)
+                mark = time.perf_counter()  # validation time is not training time
             bar.update(1)
+            if out_of_time:
+                print(f"stopped at step {done}: the {t.minutes:g}-minute training budget is "
+                      f"spent", flush=True)
+                break
     log.close()
     if start == t.steps and latest is None:
-        ckpt.save(t.steps, state, float(np.mean([valid_fn(state, b) for b in valid_batches])))
+        validate(state, t.steps, train_s)
     ckpt.close()
     lock.close()
     return state
+
+
+def previous_train_seconds(entries: list[dict], step: int) -> float:
+    """Training seconds spent up to `step` by earlier processes of a resumed run (from its log)."""
+    return max((e["train_s"] for e in entries if "train_s" in e and e["step"] <= step),
+               default=0.0)
 
 
 def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict]:
@@ -403,6 +443,10 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict
     p.add_argument("--model", default="maven", help=f"one of {', '.join(known('model'))}")
     p.add_argument("--preset", default="small", help=f"one of {', '.join(known('preset'))}")
     p.add_argument("--steps", type=int, default=None, help="training steps (train.steps)")
+    p.add_argument("--minutes", type=float, default=None,
+                   help="wall-clock training budget in minutes (train.minutes; validation and "
+                        "compilation not counted): training stops at the first of --steps and "
+                        "--minutes, and the learning-rate schedule still spans --steps")
     p.add_argument("--run", default=None, help="run folder (default runs/DATASET-MODEL)")
     p.add_argument("--data", default=None, help="dataset folder (default data/DATASET); "
                                                 "generated when missing or empty")
@@ -424,6 +468,8 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict
         p.error(str(e))
     if args.steps is not None:
         config.train.steps = args.steps
+    if args.minutes is not None:
+        config.train.minutes = args.minutes
     for key in POSITIVE_TRAIN_KEYS:
         if not config.train[key] >= 1:
             p.error(f"train.{key} must be at least 1, got {config.train[key]}")

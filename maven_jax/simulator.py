@@ -72,10 +72,11 @@ class DataSpec:
 
 
 class Sample(NamedTuple):
-    """One training example (time t) of one padded scene."""
+    """One training example (time t) of one padded scene; with k pushforward frames the window
+    starts k frames earlier (`Simulator.loss` rolls the model over them first)."""
 
-    world_pos: jnp.ndarray  # [3,V,3] frames t-1, t, t+1 (kinematic rows of t+1 are the script)
-    fields: jnp.ndarray  # [2,V,nf] frames t, t+1 in DataSpec.fields order
+    world_pos: jnp.ndarray  # [3+k,V,3] frames t-1-k .. t+1 (kinematic rows of t+1: the script)
+    fields: jnp.ndarray  # [2+k,V,nf] frames t-k .. t+1 in DataSpec.fields order
 
 
 class State(NamedTuple):
@@ -218,8 +219,10 @@ class Simulator:
         return frames, target, normal
 
     def update_normalizers(self, norm: dict, scene: Scene, sample: Sample, rng) -> dict:
-        """Accumulate every normaliser on this (noisy) sample, as MGN does while training."""
+        """Accumulate every normaliser on this (noisy) sample, as MGN does while training (the
+        last window of a pushforward sample: true frames only)."""
         self._check(scene, sample)
+        sample = Sample(sample.world_pos[-3:], sample.fields[-2:])
         frames, target, normal = self._training_step_inputs(scene, sample, rng)
         _, raw, _ = self._raw(scene, frames[0], frames[1], frames[2], sample.fields[0])
         new = {k: norm_update(norm[k], x, m) for k, (x, m) in raw.items()}
@@ -233,10 +236,27 @@ class Simulator:
 
         return jax.lax.scan(body, norm, (scenes, samples, rngs))[0]
 
+    def pushforward(self, variables, scene: Scene, sample: Sample) -> Sample:
+        """The last window of `sample` with frames t-1, t (and fields t) replaced by the model's
+        own rollout over the k earlier frames, without gradient (the pushforward trick,
+        Brandstetter et al. 2022): the trained step starts from the errors the model makes."""
+        k = sample.world_pos.shape[0] - 3
+        if k == 0:
+            return sample
+        frozen = jax.lax.stop_gradient(variables)
+        state = State(sample.world_pos[0], sample.world_pos[1], sample.fields[0])
+        state, _ = jax.lax.scan(lambda s, nxt: (self.step(frozen, scene, s, nxt)[0], None),
+                                state, sample.world_pos[2:2 + k])
+        state = jax.lax.stop_gradient(state)
+        return Sample(jnp.stack([state.prev_pos, state.pos, sample.world_pos[-1]]),
+                      jnp.stack([state.fields, sample.fields[-1]]))
+
     def loss(self, variables, scene: Scene, sample: Sample, rng) -> tuple[jnp.ndarray, dict]:
         """One-step MSE on normalised targets over NORMAL vertices (sum over components, mean
-        over vertices), with training noise and the MGN target correction."""
+        over vertices), with training noise and the MGN target correction, after `pushforward`
+        when the sample holds earlier frames."""
         self._check(scene, sample)
+        sample = self.pushforward(variables, scene, sample)
         frames, target, normal = self._training_step_inputs(scene, sample, rng)
         pred, pairs = self._forward(variables, scene, frames[0], frames[1], frames[2],
                                     sample.fields[0])
@@ -295,5 +315,6 @@ class Simulator:
 
     def _check(self, scene: Scene, sample: Sample):
         v = scene.node_type.shape[-1]
-        chex.assert_shape(sample.world_pos, (3, v, 3))
-        chex.assert_shape(sample.fields, (2, v, len(self.spec.fields)))
+        k = sample.world_pos.shape[0] - 3
+        chex.assert_shape(sample.world_pos, (3 + max(k, 0), v, 3))
+        chex.assert_shape(sample.fields, (2 + k, v, len(self.spec.fields)))

@@ -3,6 +3,13 @@ dataset folder written with `maven_jax.data`."""
 
 from __future__ import annotations
 
+import fcntl
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -78,3 +85,48 @@ def make_trajectory():
 def make_meta():
     """`tiny_meta` as a fixture: make_meta(splits, shards, stress=True)."""
     return tiny_meta
+
+
+# The tiny end-to-end training run shared by the training, faults and study tests.
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN_CLI = [sys.executable, "-m", "experiments.train", "--dataset", "mbd", "--model", "maven",
+             "--preset", "tiny", "--quiet"]
+
+
+def train_env(cache: Path, devices: int = 1) -> dict:
+    """Environment of a training subprocess: CPU, its own compilation cache, `devices` devices."""
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache), PYTHONUNBUFFERED="1",
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PLATFORMS="cpu")
+    if devices > 1:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    return env
+
+
+def run_train(args, cache, devices=1, timeout=600) -> subprocess.CompletedProcess:
+    """`python -m experiments.train` on the tiny preset with extra `args`."""
+    return subprocess.run(TRAIN_CLI + args, cwd=ROOT, env=train_env(cache, devices),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="session")
+def shared(tmp_path_factory) -> Path:
+    """A folder shared by all xdist workers of this session (or this process without xdist)."""
+    base = tmp_path_factory.getbasetemp()
+    return (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "train_shared"
+
+
+@pytest.fixture(scope="session")
+def reference(shared) -> dict:
+    """The uninterrupted reference run: generates data/, trains run/, evaluates; once."""
+    shared.mkdir(parents=True, exist_ok=True)
+    with open(shared / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        record = shared / "reference.json"
+        if not record.exists():
+            proc = run_train(["--run", str(shared / "run"), "--data", str(shared / "data")],
+                             shared / "xla")
+            record.write_text(json.dumps({"rc": proc.returncode, "out": proc.stdout,
+                                          "err": proc.stderr[-5000:]}))
+    out = json.loads(record.read_text())
+    assert out["rc"] == 0, out["err"]
+    return dict(out, run=shared / "run", data=shared / "data", cache=shared / "xla")

@@ -62,7 +62,7 @@ def test_flops_extrapolated_from_one_and_two_layers_match_an_unrolled_compile():
     variables = bench.init_variables(sim, ep)
     estimate = bench.step_flops(sim, variables, ep, 3)
     unrolled = Simulator(sim.config._replace(scan_layers=False), spec)
-    state = bench.ev.initial_state(ep)
+    state = bench.rollouts.initial_state(ep)
     exact = bench.compile_fn(unrolled.step, bench.unrolled_variables(variables, 3), ep.scene,
                              state, ep.world_pos[2]).flops
     scanned = bench.compile_fn(sim.step, variables, ep.scene, state, ep.world_pos[2]).flops

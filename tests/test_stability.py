@@ -23,9 +23,8 @@ import optax
 import pytest
 
 from experiments import benchmark as bench
-from experiments import evaluate as ev
 from experiments import input_pipeline as ip
-from experiments import train
+from experiments import rollouts, train
 from maven_jax import features
 from maven_jax import scene as scene_lib
 from maven_jax.contact import facet_distance, find_facet_contacts
@@ -88,7 +87,7 @@ def rollout(trained):
     """The jitted rollout, always over ROLLOUT steps (one compile per bucket and dtype)."""
     roll = jax.jit(trained.sim.rollout)
     return lambda variables, ep, state=None: roll(variables, ep.scene,
-                                                  state or ev.initial_state(ep),
+                                                  state or rollouts.initial_state(ep),
                                                   _kinematic(ep, ROLLOUT))
 
 
@@ -246,7 +245,7 @@ def _rollout_float64(variables: dict, workdir) -> np.ndarray:
         flax.serialization.to_state_dict(jax.device_get(variables))))
     code = (
         "import sys, flax.serialization, jax, jax.numpy as jnp, numpy as np\n"
-        "from experiments import evaluate as ev\n"
+        "from experiments import rollouts\n"
         "from experiments import input_pipeline as ip\n"
         "from tests.test_stability import ROLLOUT, _kinematic, _model_and_episode\n"
         "assert jax.config.jax_enable_x64\n"
@@ -257,7 +256,7 @@ def _rollout_float64(variables: dict, workdir) -> np.ndarray:
         "wide = lambda x: jnp.asarray(x, jnp.float64) if np.asarray(x).dtype.kind == 'f' "
         "else jnp.asarray(x)\n"
         "v, ep = jax.tree_util.tree_map(wide, (v, ep))\n"
-        "traj, _ = jax.jit(sim.rollout)(v, ep.scene, ev.initial_state(ep), "
+        "traj, _ = jax.jit(sim.rollout)(v, ep.scene, rollouts.initial_state(ep), "
         "wide(_kinematic(ep, ROLLOUT)))\n"
         "assert traj.pos.dtype == jnp.float64\n"
         "np.save(sys.argv[2], np.asarray(traj.pos))\n"

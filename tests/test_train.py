@@ -7,70 +7,28 @@ tests below (across pytest-xdist workers too). Against it:
 - a resume with a different config is refused, naming the key.
 """
 
-import fcntl
 import json
 import math
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
+from conftest import ROOT, TRAIN_CLI, run_train, train_env
 
 from experiments import train
 from experiments.checkpoint import Checkpointer
 from experiments.configs import get_config
 
-ROOT = Path(__file__).resolve().parents[1]
-CLI = [sys.executable, "-m", "experiments.train", "--dataset", "mbd", "--model", "maven",
-       "--preset", "tiny", "--quiet"]
 # 2 devices vs 1: the batch mean is reduced in another order. Measured over 30 steps: loss
 # curves within 3e-7 relative. Parameters: within 2e-5 absolute, the largest gap in a bias that
 # feeds a softmax (its gradient is zero up to round-off, which Adam's normalisation scales up to
 # lr-sized steps); everything else within 1e-6.
 DP_LOSS_RTOL = 1e-5
 DP_PARAM_ATOL = 5e-5
-
-
-def _env(cache: Path, devices: int = 1) -> dict:
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache), PYTHONUNBUFFERED="1",
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PLATFORMS="cpu")
-    if devices > 1:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
-    return env
-
-
-def _run(args, cache, devices=1, timeout=600) -> subprocess.CompletedProcess:
-    return subprocess.run(CLI + args, cwd=ROOT, env=_env(cache, devices), capture_output=True,
-                          text=True, timeout=timeout)
-
-
-@pytest.fixture(scope="session")
-def shared(tmp_path_factory) -> Path:
-    """A folder shared by all xdist workers of this session (or this process without xdist)."""
-    base = tmp_path_factory.getbasetemp()
-    return (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "train_shared"
-
-
-@pytest.fixture(scope="session")
-def reference(shared) -> dict:
-    """The uninterrupted reference run: generates data/, trains run/, evaluates; once."""
-    shared.mkdir(parents=True, exist_ok=True)
-    with open(shared / "lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        record = shared / "reference.json"
-        if not record.exists():
-            proc = _run(["--run", str(shared / "run"), "--data", str(shared / "data")],
-                        shared / "xla")
-            record.write_text(json.dumps({"rc": proc.returncode, "out": proc.stdout,
-                                          "err": proc.stderr[-5000:]}))
-    out = json.loads(record.read_text())
-    assert out["rc"] == 0, out["err"]
-    return dict(out, run=shared / "run", data=shared / "data", cache=shared / "xla")
 
 
 def _train_losses(run: Path) -> dict[int, float]:
@@ -132,11 +90,11 @@ def test_end_to_end_generates_trains_and_evaluates(reference):
 
 
 @pytest.mark.slow
-def test_sigkill_then_resume_matches_uninterrupted_run(reference, tmp_path):
+def test_sigkill_then_resume_matches_uninterruptedrun_train(reference, tmp_path):
     run = tmp_path / "run"
     args = ["--run", str(run), "--data", str(reference["data"]), "--no-eval",
             "--config.train.checkpoint_every=5"]
-    proc = subprocess.Popen(CLI + args, cwd=ROOT, env=_env(reference["cache"]),
+    proc = subprocess.Popen(TRAIN_CLI + args, cwd=ROOT, env=train_env(reference["cache"]),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 400
     while not (run / "checkpoints" / "5").exists() and proc.poll() is None:
@@ -148,7 +106,7 @@ def test_sigkill_then_resume_matches_uninterrupted_run(reference, tmp_path):
     killed_at, _ = _final_state(run)
     assert killed_at < 30
 
-    resumed = _run(args + ["--resume"], reference["cache"])
+    resumed = run_train(args + ["--resume"], reference["cache"])
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert f"resumed {run} from step {killed_at}" in resumed.stdout
     step, state = _final_state(run)
@@ -165,7 +123,7 @@ def test_sigkill_then_resume_matches_uninterrupted_run(reference, tmp_path):
 @pytest.mark.slow
 def test_two_devices_give_the_single_device_loss_curve(reference, tmp_path):
     run = tmp_path / "run2dev"
-    proc = _run(["--run", str(run), "--data", str(reference["data"]), "--no-eval"],
+    proc = run_train(["--run", str(run), "--data", str(reference["data"]), "--no-eval"],
                 reference["cache"], devices=2)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads((run / train.RUN_NAME).read_text())["devices"] == 2
@@ -184,15 +142,15 @@ def test_two_devices_give_the_single_device_loss_curve(reference, tmp_path):
 def test_resume_refuses_another_config_or_a_missing_flag(reference, tmp_path):
     run = tmp_path / "copy"
     subprocess.run(["cp", "-r", str(reference["run"]), str(run)], check=True)
-    proc = _run(["--run", str(run), "--data", str(reference["data"]), "--resume",
+    proc = run_train(["--run", str(run), "--data", str(reference["data"]), "--resume",
                  "--config.model.latent=8"], reference["cache"])
     assert proc.returncode != 0
     assert "model.latent: checkpoint 16, now 8" in proc.stderr
-    proc = _run(["--run", str(run), "--data", str(reference["data"])], reference["cache"])
+    proc = run_train(["--run", str(run), "--data", str(reference["data"])], reference["cache"])
     assert proc.returncode != 0 and "pass --resume" in proc.stderr
     # refused before any data work: a missing data directory is neither generated nor read
     missing = tmp_path / "no_data"
-    proc = _run(["--run", str(run), "--data", str(missing)], reference["cache"])
+    proc = run_train(["--run", str(run), "--data", str(missing)], reference["cache"])
     assert proc.returncode != 0 and "pass --resume" in proc.stderr and not missing.exists()
 
 
@@ -203,9 +161,9 @@ def test_dp_and_cg_train_end_to_end_like_mbd(tmp_path, dataset):
     checkpoint, evaluate (tiny preset, 4 steps)."""
     args = ["--dataset", dataset, "--steps", "4", "--run", str(tmp_path / "run"), "--data",
             str(tmp_path / "data")]
-    proc = subprocess.run([*CLI[:3], "--model", "maven", "--preset", "tiny", "--quiet", *args],
-                          cwd=ROOT, env=_env(tmp_path / "xla"), capture_output=True, text=True,
-                          timeout=900)
+    proc = subprocess.run([*TRAIN_CLI[:3], "--model", "maven", "--preset", "tiny", "--quiet",
+                           *args], cwd=ROOT, env=train_env(tmp_path / "xla"), capture_output=True,
+                          text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["dataset"] == dataset and m["nonfinite_rollouts"] == 0

@@ -16,6 +16,7 @@ import ast
 
 import ml_collections
 
+from data_tools.generate import DEFAULT_SPLITS
 from maven_jax.contact import DEFAULT_SEARCH
 from maven_jax.models import REGISTRY
 
@@ -32,21 +33,18 @@ DATASETS = {
 # Paper Table 3 (SPEC §3: MAVEN hidden 96 x 15 layers, MGN 128 x 15), from the model registry.
 MODELS = {name: dict(latent=m.latent, layers=m.layers) for name, m in REGISTRY.items()}
 
-# Per preset: model size as (latent divisor, layers), training and dataset-generation budget.
-# Learning rate: Adam, exponential decay lr[0] -> lr[1] over the run (paper: 1e-4 -> 1e-5 over
-# 1M steps). The 1,200-step `small` run starts 10x higher: in a short trial on the generated
-# mbd data it reached a lower validation loss than 1e-4 -> 1e-5 in the same number of steps
-# (the earlier 400-step run at 1e-4 ended at validation loss 1.81; this preset reaches 0.90).
+# Per preset: model size as (latent divisor, layers), training budget and the generator preset
+# of its dataset (split sizes: `data_tools.generate.DEFAULT_SPLITS`). Learning rate: Adam,
+# exponential decay lr[0] -> lr[1] over the run (paper: 1e-4 -> 1e-5 over 1M steps). The
+# `small` preset (MAVEN 32 x 3, 1,000 steps at 1e-3 -> 1e-4) is what the measurements in
+# docs/training.md chose for two CPU cores: the checkpoint is picked by validation rollout error.
 PRESETS = {
     "paper": dict(latent_div=1, layers=15, steps=1_000_000, lr=(1e-4, 1e-5), norm_warmup=1000,
-                  checkpoint_every=10_000, log_every=100, valid_batches=16,
-                  gen=dict(preset="paper", train=800, valid=100, test=100)),
-    "small": dict(latent_div=2, layers=4, steps=1200, lr=(1e-3, 1e-4), norm_warmup=20,
-                  checkpoint_every=100, log_every=10, valid_batches=4,
-                  gen=dict(preset="small", train=16, valid=2, test=2)),
+                  checkpoint_every=10_000, log_every=100, valid_batches=16, gen="paper"),
+    "small": dict(latent_div=3, layers=3, steps=1000, lr=(1e-3, 1e-4), norm_warmup=20,
+                  checkpoint_every=100, log_every=10, valid_batches=4, gen="small"),
     "tiny": dict(latent_div=6, layers=2, steps=30, lr=(1e-4, 1e-5), norm_warmup=2,
-                 checkpoint_every=10, log_every=1, valid_batches=1,
-                 gen=dict(preset="tiny", train=2, valid=1, test=1)),
+                 checkpoint_every=10, log_every=1, valid_batches=1, gen="tiny"),
 }
 
 
@@ -79,9 +77,10 @@ def get_config(dataset: str = "mbd", model: str = "maven",
             "mlp_layers": 2,
             "aggregator": "paper",
             "scan_layers": True,
+            "target": "velocity",
             "contact": DEFAULT_SEARCH._asdict(),
         },
-        "data": dict(spec, contact_factor=2.0, contact_capacity=0),
+        "data": dict(spec, noise_history=0.0, contact_factor=2.0, contact_capacity=0),
         "train": {
             "steps": p["steps"],
             "batch_size": 8,
@@ -93,6 +92,9 @@ def get_config(dataset: str = "mbd", model: str = "maven",
             "keep": 3,
             "log_every": p["log_every"],
             "valid_batches": p["valid_batches"],
+            "valid_rollouts": 0,  # validation trajectories rolled out per checkpoint (0 = all)
+            "minutes": 0.0,  # wall-clock training budget (0 = none): stops early, checkpointed
+            "pushforward": 0,  # model-rolled frames before each trained step (0 = plain one-step)
             "prefetch": 2,
         },
         "eval": {
@@ -101,13 +103,14 @@ def get_config(dataset: str = "mbd", model: str = "maven",
             "plot_trajectory": 0,
             "plot_frames": 4,
         },
-        "generate": dict(p["gen"], seed=0, workers=2),
+        "generate": dict(zip(("train", "valid", "test"), DEFAULT_SPLITS[p["gen"]]),
+                         preset=p["gen"], seed=0, workers=2),
     })
 
 
 # Keys that may change between a checkpoint and a resumed run: they do not affect the result.
 RESUMABLE_KEYS = ("train.checkpoint_every", "train.keep", "train.log_every", "train.prefetch",
-                  "eval", "generate")
+                  "train.minutes", "eval", "generate")
 
 
 def _parse_value(text: str):

@@ -1,0 +1,244 @@
+"""The seeded study (paper Tables 1-2 at CPU scale): every model x seeds at one budget.
+
+    python -m experiments.study [--dataset mbd] [--models maven,mgn,...] [--seeds 0,1,2]
+                                [--steps N] [--data data/mbd] [--runs runs/study]
+
+Each (model, seed) trains with `experiments.train` at the `small` preset (same data, steps,
+batch, schedule; only the architecture and the seed differ) and is evaluated on the test split.
+Its result goes to `docs/study/<dataset>-<model>-<preset>-<steps>-s<seed>.json` when it finishes,
+so the study grows across sessions even when run folders are lost: a run whose result file
+exists is skipped, an interrupted one resumes from its checkpoints. `docs/study.json` (SPEC §5)
+and `docs/study.md` (mean ± std over seeds, the constant-velocity row, a learning-curve plot)
+are rebuilt from all result files of the chosen budget every time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from experiments.configs import check_name, known  # noqa: E402
+from experiments.evaluate import METRICS_NAME  # noqa: E402
+from experiments.train import CONFIG_NAME, LOG_NAME, read_log  # noqa: E402
+
+FIELDS = ("pos", "stress", "peeq")
+CURVE_MODELS = ("maven", "mgn")  # drawn in the learning-curve plot
+
+
+def run_name(dataset: str, model: str, preset: str, steps: int, seed: int) -> str:
+    return f"{dataset}-{model}-{preset}-{steps}-s{seed}"
+
+
+def train_command(dataset: str, model: str, preset: str, steps: int, seed: int, data: Path,
+                  run: Path, resume: bool) -> list[str]:
+    """The `experiments.train` command line of one study run."""
+    return ["-m", "experiments.train", "--dataset", dataset, "--model", model, "--preset", preset,
+            "--steps", str(steps), "--config.train.seed=" + str(seed), "--run", str(run),
+            "--data", str(data), "--quiet", *(["--resume"] if resume else [])]
+
+
+def learning_curve(log: Sequence[dict]) -> list[list[float]]:
+    """[[training minutes, validation rollout pos RMSE x10³], ...] of a run's checkpoints."""
+    return [[e["train_s"] / 60.0, e["valid_rollout"]] for e in log if "valid_rollout" in e]
+
+
+def result_record(run: Path, seed: int, preset: str, command: str) -> dict:
+    """The study record of a finished run (SPEC §5 `runs` entry, plus spread and curve)."""
+    m = json.loads((run / METRICS_NAME).read_text())
+    config = json.loads((run / CONFIG_NAME).read_text())
+    log = read_log(run / LOG_NAME)
+    train = [e for e in log if "loss" in e]
+    keys = ("rmse_50", "rmse_all", "rmse_50_std", "rmse_all_std", "baseline_rmse_50",
+            "baseline_rmse_all")
+    return {
+        "model": m["model"], "dataset": m["dataset"], "seed": seed, "preset": preset,
+        "latent": config["model"]["latent"], "layers": config["model"]["layers"],
+        "num_params": m["num_params"], "train_steps": train[-1]["step"],
+        "train_minutes": train[-1]["train_s"] / 60.0, "ms_per_step": m["ms_per_step"],
+        **{k: m[k] for k in keys}, "checkpoint_step": m["checkpoint_step"],
+        "num_trajectories": m["num_trajectories"], "nonfinite_rollouts": m["nonfinite_rollouts"],
+        "device": m["device"], "curve": learning_curve(log), "command": command,
+    }
+
+
+def run_one(dataset: str, model: str, preset: str, steps: int, seed: int, data: Path,
+            runs: Path, results: Path) -> Path:
+    """Train + evaluate one (model, seed) unless its result file exists; return that file."""
+    name = run_name(dataset, model, preset, steps, seed)
+    out = results / f"{name}.json"
+    if out.exists():
+        return out
+    run = runs / name
+    resume = (run / "checkpoints").is_dir() and any((run / "checkpoints").iterdir())
+    cmd = train_command(dataset, model, preset, steps, seed, data, run, resume)
+    print(f"$ python {shlex.join(cmd)}", flush=True)
+    subprocess.run([sys.executable, *cmd], check=True)
+    record = result_record(run, seed, preset,
+                           "python " + shlex.join(cmd[:-1] if resume else cmd))
+    results.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=1) + "\n")
+    tmp.replace(out)
+    return out
+
+
+def load_results(results: Path, dataset: str, preset: str, steps: int) -> list[dict]:
+    """The result records of one budget (dataset, preset, steps)."""
+    return [json.loads(p.read_text())
+            for p in sorted(results.glob(f"{dataset}-*-{preset}-{steps}-s*.json"))]
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample std (ddof=1; 0 for a single value)."""
+    a = np.asarray(values, np.float64)
+    return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
+
+
+def by_model(records: Sequence[dict]) -> dict[str, list[dict]]:
+    out: dict[str, list[dict]] = {}
+    for r in records:
+        out.setdefault(r["model"], []).append(r)
+    return {m: out[m] for m in known("model") if m in out}
+
+
+def constant_velocity(records: Sequence[dict]) -> dict:
+    """{dataset: {"rmse_50", "rmse_all"}}: the baseline, identical for every run of a dataset
+    (same test frames)."""
+    out = {}
+    for r in records:
+        out.setdefault(r["dataset"], {"rmse_50": r["baseline_rmse_50"],
+                                      "rmse_all": r["baseline_rmse_all"]})
+    return out
+
+
+def _pm(values: Sequence[float], spec: str = ",.1f") -> str:
+    m, s = mean_std(values)
+    return f"{m:{spec}} ± {s:{spec}}"
+
+
+def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
+    groups = by_model(records)
+    cv = next(iter(constant_velocity(records).values()))
+    fields = [f for f in FIELDS if f in cv["rmse_all"]]
+    first = records[0]
+    steps, preset = first["train_steps"], first["preset"]
+    lines = [
+        f"# Seeded study: {first['dataset']}, {steps} training steps per run",
+        "",
+        "Generated by `python -m experiments.study` from `docs/study/*.json`; do not edit by hand.",
+        "",
+        f"- Budget, identical for every run: {steps} steps, batch 8, the `{preset}` preset's "
+        "schedule; runs differ only in the model and the seed. Train minutes are wall-clock on "
+        f"{first['device']} (validation rollouts excluded).",
+        f"- Test split: {first['num_trajectories']} trajectories; errors x10³ per SPEC §4, "
+        "mean ± std over seeds (sample std). Checkpoints chosen by validation rollout error.",
+        "",
+        "| model | seeds | latent x layers | params | ms/step | train min | " +
+        " | ".join(f"{f} 50 | {f} ALL" for f in fields) + " |",
+        "| --- " * (6 + 2 * len(fields)) + "|",
+    ]
+    for model, rs in groups.items():
+        cells = []
+        for f in fields:
+            cells += [_pm([r["rmse_50"][f] for r in rs]), _pm([r["rmse_all"][f] for r in rs])]
+        ms = _pm([r["ms_per_step"] for r in rs], ".1f")
+        minutes = _pm([r["train_minutes"] for r in rs], ".1f")
+        lines.append(f"| {model} | {len(rs)} | {rs[0]['latent']} x {rs[0]['layers']} | "
+                     f"{rs[0]['num_params']:,} | {ms} | {minutes} | " + " | ".join(cells) + " |")
+    lines.append("| constant velocity | - | - | 0 | - | - | " + " | ".join(
+        f"{cv['rmse_50'][f]:,.1f} | {cv['rmse_all'][f]:,.1f}" for f in fields) + " |")
+    lines += ["", "Position error relative to constant velocity (mean over seeds; < 1 is better):",
+              ""]
+    for model, rs in groups.items():
+        r50 = np.mean([r["rmse_50"]["pos"] for r in rs]) / cv["rmse_50"]["pos"]
+        rall = np.mean([r["rmse_all"]["pos"] for r in rs]) / cv["rmse_all"]["pos"]
+        lines.append(f"- {model}: 50 steps {r50:.2f}, whole rollout {rall:.2f}")
+    if plot:
+        lines += ["", f"![validation rollout error vs training minutes]({plot})"]
+    lines += ["", "## Commands", "", "```sh", command, "```", "",
+              "Each run's own command is in its `docs/study/<run>.json` (`command`)."]
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(records: Sequence[dict], out: Path) -> Path | None:
+    """Validation rollout error vs training minutes for the CURVE_MODELS runs."""
+    groups = {m: rs for m, rs in by_model(records).items() if m in CURVE_MODELS}
+    if not groups:
+        return None
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for k, (model, rs) in enumerate(groups.items()):
+        for j, r in enumerate(rs):
+            minutes, err = zip(*r["curve"]) if r["curve"] else ((), ())
+            ax.plot(minutes, err, "o-", ms=2, lw=1, color=f"C{k}",
+                    label=model if j == 0 else None, alpha=0.8)
+    ax.set_xlabel("training minutes")
+    ax.set_ylabel("validation rollout pos RMSE (x10³)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def write_report(records: Sequence[dict], docs: Path, command: str) -> None:
+    """docs/study.json (SPEC §5 schema) and docs/study.md (+ docs/study_curve.png)."""
+    keys = ("model", "dataset", "seed", "latent", "layers", "num_params", "train_steps",
+            "train_minutes", "ms_per_step", "rmse_50", "rmse_all")
+    study = {"runs": [{k: r[k] for k in keys} for r in records],
+             "constant_velocity": constant_velocity(records), "command": command}
+    (docs / "study.json").write_text(json.dumps(study, indent=1) + "\n")
+    plot = plot_curves(records, docs / "study_curve.png")
+    (docs / "study.md").write_text(markdown(records, command, plot.name if plot else None))
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--dataset", default="mbd", help=f"one of {', '.join(known('dataset'))}")
+    p.add_argument("--models", default=",".join(known("model")),
+                   help="comma-separated models (default: all)")
+    p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
+    p.add_argument("--steps", type=int, default=1200, help="training steps of every run")
+    p.add_argument("--preset", default="small", help=f"one of {', '.join(known('preset'))}")
+    p.add_argument("--data", type=Path, default=None, help="dataset folder (default data/DATASET)")
+    p.add_argument("--runs", type=Path, default=Path("runs/study"), help="run folders")
+    p.add_argument("--docs", type=Path, default=Path("docs"), help="where study.{json,md} go")
+    p.add_argument("--report-only", action="store_true", help="rebuild the pages, train nothing")
+    a = p.parse_args(argv)
+    try:
+        check_name("dataset", a.dataset)
+        check_name("preset", a.preset)
+        models = [check_name("model", m) for m in a.models.split(",") if m]
+        seeds = [int(s) for s in a.seeds.split(",") if s]
+    except ValueError as e:
+        p.error(str(e))
+    data = a.data or Path(f"data/{a.dataset}")
+    results = a.docs / "study"
+    if not a.report_only:
+        for seed in seeds:  # all models of seed 0 first: a partial study compares models
+            for model in models:
+                run_one(a.dataset, model, a.preset, a.steps, seed, data, a.runs, results)
+    records = load_results(results, a.dataset, a.preset, a.steps)
+    if not records:
+        raise SystemExit(f"error: no study results in {results} for {a.dataset} at {a.steps} steps")
+    command = (f"python -m experiments.study --dataset {a.dataset} --models {','.join(models)} "
+               f"--seeds {','.join(map(str, seeds))} --preset {a.preset} --steps {a.steps} "
+               f"--data {data}")
+    write_report(records, a.docs, command)
+    print(f"study: {a.docs / 'study.md'} ({len(records)} runs)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""Rollouts shared by evaluation and checkpoint selection (`experiments.rollouts`), and the
+acceleration target: against analytic values (constant velocity is exact on uniform motion, a
+zero correction is constant velocity) and a second method (vmapped = one by one)."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import benchmark as bench
+from experiments import input_pipeline as ip
+from experiments import metrics, rollouts
+from maven_jax import scene as scene_lib
+from maven_jax.simulator import Simulator, model_config
+
+
+def _episode(traj: dict, spec, frames: int | None = None) -> ip.Episode:
+    scene = scene_lib.scene_from_trajectory(traj)
+    v = scene.bucket.vertices
+    fields = np.concatenate([traj[f] for f in spec.fields], -1)
+    wp = traj["world_pos"][:frames]
+    return ip.Episode(scene, scene_lib.pad_vertices(wp, v, 1),
+                      scene_lib.pad_vertices(fields[:frames], v, 1), traj["mesh_pos"].shape[0])
+
+
+@pytest.fixture(scope="module")
+def setup():
+    spec = bench.data_spec("mbd")
+    traj = bench.mbd_scene(10, (1, 2, 4), (2.0, 6.0, 20.0)).traj
+    sim = Simulator(model_config("maven", latent=8, layers=1), spec)
+    eps = [_episode(traj, spec), _episode(traj, spec, frames=7)]  # two horizons, one bucket
+    variables = sim.init(jax.random.PRNGKey(0), eps[0].scene, ip.sample_at(eps[0], 1))
+    return sim, eps, variables
+
+
+def test_constant_velocity_is_exact_on_uniform_motion(setup):
+    _, eps, _ = setup
+    ep = eps[0]
+    v = np.float32(0.01) * np.array([1.0, -2.0, 0.5], np.float32)
+    steps = np.arange(ep.num_frames, dtype=np.float32)[:, None, None]
+    moving = ep._replace(world_pos=ep.world_pos[:1] + steps * v)
+    pos, _ = rollouts.constant_velocity(moving, moving.num_frames - 2)
+    err = rollouts.frame_errors(moving, pos, np.zeros((len(pos), pos.shape[1], 2)), ())
+    np.testing.assert_allclose(err["pos"], 0.0, atol=1e-5)
+
+
+def test_batched_rollouts_equal_single_rollouts(setup):
+    sim, eps, variables = setup
+    outs = rollouts.run_rollouts(sim, variables, eps)
+    single = jax.jit(sim.rollout)
+    for ep, out in zip(eps, outs):
+        n = ep.num_frames - 2
+        assert out.pos.shape[0] == n and out.finite.all()
+        traj, _ = single(variables, ep.scene, rollouts.initial_state(ep),
+                         rollouts.scripted_positions(ep, n))
+        np.testing.assert_allclose(out.pos, np.asarray(traj.pos), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(out.fields, np.asarray(traj.fields), rtol=1e-5, atol=1e-4)
+
+
+def test_zero_acceleration_correction_is_constant_velocity(setup):
+    """With the acceleration target an all-zero network output (zeroed position head, identity
+    normaliser) integrates to exactly the constant-velocity reference."""
+    _, eps, _ = setup
+    spec = bench.data_spec("mbd")
+    sim = Simulator(model_config("maven", latent=8, layers=1, target="acceleration"), spec)
+    ep = eps[0]
+    variables = sim.init(jax.random.PRNGKey(1), ep.scene, ip.sample_at(ep, 1))
+    head = variables["params"]["decoder"]["pos_head"]
+    variables["params"]["decoder"]["pos_head"] = jax.tree_util.tree_map(np.zeros_like, head)
+    out = rollouts.run_rollouts(sim, variables, [ep])[0]
+    cv, _ = rollouts.constant_velocity(ep, ep.num_frames - 2)
+    normal = rollouts.normal_mask(ep.scene)
+    np.testing.assert_allclose(out.pos[:, normal], cv[:, normal], atol=2e-5)
+
+
+def test_unknown_target_is_refused():
+    with pytest.raises(ValueError, match="unknown target 'jerk'; known: velocity, acceleration"):
+        Simulator(model_config("maven", target="jerk"), bench.data_spec("mbd"))
+
+
+def test_errors_spread_and_selection_score():
+    a = {"pos": np.full(60, 1.0), "stress": np.full(60, 2.0)}
+    b = {"pos": np.r_[np.full(50, 3.0), np.full(10, 9.0)], "stress": np.full(60, 2.0)}
+    s = rollouts.spread([a, b])
+    assert s["rmse_50_std"]["pos"] == pytest.approx(1e3)  # per-trajectory 1 and 3 (x10³)
+    assert s["rmse_all_std"]["pos"] == pytest.approx(1.5e3)  # 1 and 4
+    assert s["rmse_all_std"]["stress"] == 0.0
+    assert rollouts.selection_score([a, b]) == pytest.approx(
+        metrics.SCALE * metrics.dataset_error([a["pos"], b["pos"]]))
+    assert rollouts.selection_score([a, None]) == float("inf")
+
+
+def test_pushforward_rolls_the_model_over_the_earlier_frames(setup):
+    """k pushforward frames = k model steps before the trained window: with the constant-velocity
+    model (acceleration target, zero head) on uniform motion they reproduce the true frames, and
+    with k = 0 the sample is unchanged."""
+    _, eps, _ = setup
+    spec = bench.data_spec("mbd")
+    sim = Simulator(model_config("maven", latent=8, layers=1, target="acceleration"), spec)
+    ep = eps[0]
+    steps = np.arange(ep.num_frames, dtype=np.float32)[:, None, None]
+    ep = ep._replace(world_pos=ep.world_pos[:1] + steps * np.float32(0.01))
+    variables = sim.init(jax.random.PRNGKey(1), ep.scene, ip.sample_at(ep, 1))
+    head = variables["params"]["decoder"]["pos_head"]
+    variables["params"]["decoder"]["pos_head"] = jax.tree_util.tree_map(np.zeros_like, head)
+    plain = ip.sample_at(ep, 5)
+    assert sim.pushforward(variables, ep.scene, plain) is plain
+    pushed = sim.pushforward(variables, ep.scene, ip.sample_at(ep, 5, history=3))
+    real = np.asarray(ep.scene.vertex_mask)  # padding rows are not moved by a step
+    np.testing.assert_allclose(np.asarray(pushed.world_pos)[:, real], plain.world_pos[:, real],
+                               atol=1e-5)
+    assert pushed.fields.shape == plain.fields.shape
+    with pytest.raises(ValueError, match=r"window t=3 outside \[4, 8\]"):
+        ip.sample_at(ep, 3, history=3)

@@ -1,0 +1,119 @@
+"""Choosing checkpoints by validation rollout, the wall-clock budget, evaluation on another
+dataset folder, and the seeded study (`experiments.study`), on the tiny generated dataset of
+`tests/test_train.py`'s reference run."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT, run_train, train_env
+
+from data_tools.generate import generate
+from experiments import study, train
+from experiments.checkpoint import Checkpointer
+
+
+def _record(model: str, seed: int, pos50: float, pos_all: float) -> dict:
+    return {"model": model, "dataset": "mbd", "seed": seed, "preset": "small", "latent": 32,
+            "layers": 3, "num_params": 1000, "train_steps": 10, "train_minutes": 1.0 + seed,
+            "ms_per_step": 5.0, "rmse_50": {"pos": pos50}, "rmse_all": {"pos": pos_all},
+            "baseline_rmse_50": {"pos": 100.0}, "baseline_rmse_all": {"pos": 400.0},
+            "num_trajectories": 12, "device": "cpu (1 device)",
+            "curve": [[0.5, 300.0], [1.0, 200.0]]}
+
+
+def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
+    records = [_record("maven", 0, 40.0, 100.0), _record("maven", 1, 60.0, 300.0),
+               _record("mgn", 0, 80.0, 500.0)]
+    study.write_report(records, tmp_path, "python -m experiments.study ...")
+    page = (tmp_path / "study.md").read_text()
+    assert "| maven | 2 | 32 x 3 | 1,000 | 5.0 ± 0.0 | 1.5 ± 0.7 | 50.0 ± 14.1 | 200.0 ± 141.4 |" \
+        in page
+    assert "| mgn | 1 |" in page and "| constant velocity | - | - | 0 | - | - | 100.0 | 400.0 |" \
+        in page
+    assert "- maven: 50 steps 0.50, whole rollout 0.50" in page
+    saved = json.loads((tmp_path / "study.json").read_text())
+    assert set(saved) == {"runs", "constant_velocity", "command"}
+    assert saved["constant_velocity"] == {"mbd": {"rmse_50": {"pos": 100.0},
+                                                  "rmse_all": {"pos": 400.0}}}
+    assert {k for r in saved["runs"] for k in r} == {
+        "model", "dataset", "seed", "latent", "layers", "num_params", "train_steps",
+        "train_minutes", "ms_per_step", "rmse_50", "rmse_all"}
+    assert (tmp_path / "study_curve.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_checkpoint_is_chosen_by_validation_rollout_and_minutes_stop_training(reference,
+                                                                             tmp_path):
+    log = train.read_log(reference["run"] / train.LOG_NAME)
+    valid = {e["step"]: e["valid_rollout"] for e in log if "valid_rollout" in e}
+    assert sorted(valid) == [10, 20, 30] and all(math.isfinite(v) for v in valid.values())
+    assert all("valid_rollout_baseline" in e for e in log if "valid_rollout" in e)
+    config = json.loads((reference["run"] / train.CONFIG_NAME).read_text())
+    with Checkpointer(reference["run"] / "checkpoints", config) as ck:
+        assert ck.best_step() == min(valid, key=valid.get)
+    metrics = json.loads((reference["run"] / "metrics.json").read_text())
+    assert metrics["checkpoint_step"] == min(valid, key=valid.get)
+
+    run = tmp_path / "budget"
+    proc = run_train(["--run", str(run), "--data", str(reference["data"]), "--no-eval",
+                 "--minutes", "0.0001"], reference["cache"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "stopped at step 1: the 0.0001-minute training budget is spent" in proc.stdout
+    budget_log = train.read_log(run / train.LOG_NAME)
+    assert [e["step"] for e in budget_log] == [1, 1]  # a train line and a validation line
+    assert (run / "checkpoints" / "1").is_dir()
+
+
+@pytest.mark.slow
+def test_eval_on_another_dataset_writes_its_own_metrics(reference, tmp_path):
+    other = tmp_path / "fresh"  # same family, another seed: scenes the run never saw
+    generate("mbd", str(other), 0, 0, 2, seed=7, workers=1, preset="tiny")
+    run = tmp_path / "run"
+    subprocess.run(["cp", "-r", str(reference["run"]), str(run)], check=True)
+    own = (run / "metrics.json").read_bytes()
+    cmd = [sys.executable, "-m", "experiments.evaluate", "--run", str(run), "--quiet"]
+    proc = subprocess.run(cmd + ["--data", str(other)], cwd=ROOT, env=train_env(reference["cache"]),
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (run / "metrics.json").read_bytes() == own
+    m = json.loads((run / "metrics-fresh.json").read_text())
+    assert m["data"] == str(other.absolute()) and m["num_trajectories"] == 2
+    for key in ("rmse_50", "rmse_all", "rmse_50_std", "baseline_rmse_50", "baseline_rmse_all"):
+        assert all(math.isfinite(v) for v in m[key].values()), key
+    assert len(m["per_trajectory"]) == 2
+    per = [t["pos"] for t in m["per_trajectory"]]
+    assert m["rmse_all_std"]["pos"] == pytest.approx(np.std(per), rel=1e-6)
+
+    dp = tmp_path / "dp"
+    generate("dp", str(dp), 0, 0, 1, seed=0, workers=1, preset="tiny")
+    proc = subprocess.run(cmd + ["--data", str(dp)], cwd=ROOT, env=train_env(reference["cache"]),
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode != 0
+    lines = proc.stderr.strip().splitlines()
+    assert lines == [f"error: {dp}: dp data ('dp-tiny'), the run was trained on mbd data"]
+
+
+@pytest.mark.slow
+def test_study_trains_each_run_once_and_writes_the_pages(reference, tmp_path):
+    docs, runs = tmp_path / "docs", tmp_path / "runs"
+    cmd = [sys.executable, "-m", "experiments.study", "--models", "maven", "--seeds", "0,1",
+           "--preset", "tiny", "--steps", "3", "--data", str(reference["data"]),
+           "--runs", str(runs), "--docs", str(docs)]
+    env = train_env(reference["cache"])
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count("$ python -m experiments.train") == 2
+    results = sorted(p.name for p in (docs / "study").iterdir())
+    assert results == ["mbd-maven-tiny-3-s0.json", "mbd-maven-tiny-3-s1.json"]
+    saved = json.loads((docs / "study.json").read_text())
+    assert [(r["model"], r["seed"], r["train_steps"]) for r in saved["runs"]] == [
+        ("maven", 0, 3), ("maven", 1, 3)]
+    assert "| maven | 2 | 16 x 2 |" in (docs / "study.md").read_text()
+    again = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "$ python" not in again.stdout  # finished runs are skipped
