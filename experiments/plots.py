@@ -26,10 +26,22 @@ PLOT_DIR = "plots"
 
 
 def plot_losses(log: Sequence[dict], out: str | Path, title: str = "") -> Path:
-    """Training/validation loss curves from the entries of a training log."""
+    """Training/validation loss curves from the entries of a training log and, beside them, the
+    validation rollout error that chooses the checkpoint (with constant velocity's)."""
     train = [(e["step"], e["loss"]) for e in log if "loss" in e]
     valid = [(e["step"], e["valid_loss"]) for e in log if "valid_loss" in e]
-    fig, ax = plt.subplots(figsize=(6, 4))
+    rollout = [(e["step"], e["valid_rollout"], e.get("valid_rollout_baseline", np.nan))
+               for e in log if "valid_rollout" in e]
+    fig, (ax, ax_r) = plt.subplots(1, 2, figsize=(11, 4))
+    if rollout:
+        steps, err, base = (np.asarray(v) for v in zip(*rollout))
+        ax_r.plot(steps, err, "o-", lw=1.5, label="model")
+        ax_r.plot(steps, base, "--", color="0.5", label="constant velocity")
+        ax_r.set_yscale("log")
+        ax_r.set_xlabel("step")
+        ax_r.set_ylabel("validation rollout pos RMSE (x10³)")
+        ax_r.grid(alpha=0.3)
+        ax_r.legend()
     if train:
         steps, loss = (np.asarray(v) for v in zip(*train))
         ax.plot(steps, loss, lw=0.8, alpha=0.4, label="train (noisy inputs)")
