@@ -21,9 +21,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from maven_jax.cache import enable_compilation_cache
+
 FAMILIES = ("mbd", "dp", "cg")
 SPLITS = ("train", "valid", "test")
-# Default split sizes per preset (train, valid, test).
 # (train, valid, test) trajectories per preset; small: >= 10 test trajectories so that a test
 # error is more than noise (docs/training.md), generated in ~5 min on two cores.
 DEFAULT_SPLITS = {"tiny": (2, 1, 1), "small": (48, 6, 12), "paper": (800, 100, 100)}
@@ -106,15 +107,9 @@ def _element_types(traj: dict) -> list[str]:
     return kinds
 
 
-def enable_compile_cache() -> None:
-    """Persistent XLA compilation cache for generator processes (the CLI and its workers, never
-    a library caller): the solver kernels then compile once per machine, not once per run.
-    Location: $MAVEN_JAX_CACHE or ~/.cache/maven_jax/xla."""
-    import jax
-
-    path = os.environ.get("MAVEN_JAX_CACHE", str(Path.home() / ".cache" / "maven_jax" / "xla"))
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+def _enable_cache() -> None:
+    """The generator's kernels are small: cache them even when they compile in 0.5 s."""
+    enable_compilation_cache(min_compile_s=0.5)
 
 
 def _worker_env() -> dict:
@@ -135,7 +130,7 @@ def _run_tasks(tasks, workers: int):
     os.environ.update(_worker_env())
     try:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=enable_compile_cache) as pool:
+        with ctx.Pool(workers, initializer=_enable_cache) as pool:
             yield from pool.imap_unordered(_task, tasks)
     finally:
         for k, v in saved.items():
@@ -283,7 +278,7 @@ def main(argv=None) -> int:
             p.error(f"{flag} must be at least {least}, got {value}")
     try:
         family_module(a.family)
-        enable_compile_cache()
+        _enable_cache()
         out = generate(a.family, a.out, a.train, a.valid, a.test, a.seed, a.workers, a.preset,
                        a.steps)
     except ValueError as err:

@@ -24,7 +24,7 @@ import tqdm
 
 from experiments import input_pipeline as ip
 from experiments import metrics, plots, rollouts
-from experiments.checkpoint import Checkpointer, CheckpointError
+from experiments.checkpoint import Checkpointer, CheckpointError, ConfigMismatch
 from experiments.configs import config_from_dict
 from experiments.train import (
     CONFIG_NAME,
@@ -32,11 +32,11 @@ from experiments.train import (
     RUN_NAME,
     RunError,
     dataset_family,
-    enable_compilation_cache,
     init_state,
     make_optimizer,
     make_simulator,
 )
+from maven_jax.cache import enable_compilation_cache
 from maven_jax.data import META_NAME, Dataset, DatasetError
 
 METRICS_NAME = "metrics.json"
@@ -53,7 +53,7 @@ def device_name() -> str:
 
 def format_table(rows: list[dict]) -> str:
     """Paper-Table-1-like text table: one row per (model, rollout) and a column per field."""
-    fields = [f for f in ("pos", "stress", "peeq") if any(f in r["rmse_all"] for r in rows)]
+    fields = [f for f in metrics.REPORTED if any(f in r["rmse_all"] for r in rows)]
     head = f"{'Model':<10} {'Rollout':<8}" + "".join(f"{f.capitalize():>20}" for f in fields)
     lines = [f"Rollout RMSE (x10^3, mean ± std over trajectories), {rows[0]['dataset']}", head,
              "-" * len(head)]
@@ -255,7 +255,7 @@ def main(argv=None) -> None:
     enable_compilation_cache()
     try:
         evaluate_run(args.run, args.step, progress=not args.quiet, data=args.data)
-    except (DatasetError, CheckpointError, RunError) as e:
+    except (DatasetError, CheckpointError, ConfigMismatch, RunError) as e:
         raise SystemExit(f"error: {e}") from None
 
 

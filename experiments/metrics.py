@@ -14,7 +14,10 @@ import chex
 import jax.numpy as jnp
 import numpy as np
 
+from maven_jax.types import PHYSICAL_FIELDS
+
 SCALE = 1e3
+REPORTED = ("pos", *PHYSICAL_FIELDS)  # the error fields of a metrics file, in table order
 SHORT = 50  # the "50" rollout horizon of the paper's tables
 
 

@@ -28,11 +28,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments import metrics  # noqa: E402
 from experiments.configs import check_name, known  # noqa: E402
 from experiments.evaluate import METRICS_NAME  # noqa: E402
 from experiments.train import CONFIG_NAME, LOG_NAME, read_log  # noqa: E402
 
-FIELDS = ("pos", "stress", "peeq")
 CURVE_MODELS = ("maven", "mgn")  # drawn in the learning-curve plot
 
 
@@ -130,7 +130,7 @@ def _pm(values: Sequence[float], spec: str = ",.1f") -> str:
 def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
     groups = by_model(records)
     cv = next(iter(constant_velocity(records).values()))
-    fields = [f for f in FIELDS if f in cv["rmse_all"]]
+    fields = [f for f in metrics.REPORTED if f in cv["rmse_all"]]
     first = records[0]
     steps, preset = first["train_steps"], first["preset"]
     lines = [

@@ -37,6 +37,7 @@ from experiments import input_pipeline as ip
 from experiments import rollouts
 from experiments.checkpoint import Checkpointer, CheckpointError, ConfigMismatch
 from experiments.configs import apply_overrides, check_name, get_config, known
+from maven_jax.cache import enable_compilation_cache
 from maven_jax.contact import SearchConfig
 from maven_jax.data import META_NAME, Dataset, DatasetError, atomic_write
 from maven_jax.simulator import DataSpec, ModelConfig, Simulator
@@ -60,12 +61,16 @@ class TrainState:
     rng: jnp.ndarray  # uint32 [2] raw PRNG key
 
 
-def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
-    """Adam with lr decaying exponentially from lr_init to lr_final over train.steps."""
+def lr_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
+    """Learning rate decaying exponentially from lr_init to lr_final over train.steps."""
     t = config.train
-    schedule = optax.exponential_decay(t.lr_init, transition_steps=max(t.steps, 1),
-                                       decay_rate=t.lr_final / t.lr_init)
-    return optax.adam(schedule)
+    return optax.exponential_decay(t.lr_init, transition_steps=max(t.steps, 1),
+                                   decay_rate=t.lr_final / t.lr_init)
+
+
+def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
+    """Adam on `lr_schedule`."""
+    return optax.adam(lr_schedule(config))
 
 
 def make_simulator(config: ml_collections.ConfigDict, spec: DataSpec) -> Simulator:
@@ -376,7 +381,7 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
     valid_fn = make_valid_loss(valid_sim)
     valid_batches = [trainer.place(b) for b in trainer.valid]
     valid_rollout = rollouts.batched_rollout(valid_sim)
-    lr = optax.exponential_decay(t.lr_init, max(t.steps, 1), t.lr_final / t.lr_init)
+    lr = lr_schedule(config)
 
     def validate(state: TrainState, done: int, train_s: float) -> None:
         """One-step loss and rollout error on the validation split; the checkpoint is kept by
@@ -476,14 +481,6 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict
     args.run = Path(args.run or f"runs/{args.dataset}-{args.model}")
     args.data = Path(args.data or f"data/{args.dataset}")
     return args, config
-
-
-def enable_compilation_cache() -> None:
-    """Persist compiled programs (resume, evaluate, a second run of the same shapes start fast);
-    `JAX_COMPILATION_CACHE_DIR` chooses the folder."""
-    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        jax.config.update("jax_compilation_cache_dir",
-                          str(Path.home() / ".cache" / "maven_jax" / "xla"))
 
 
 def main(argv=None) -> None:

@@ -14,12 +14,11 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from conftest import tiny_meta, tiny_trajectory
+from conftest import ROOT, tiny_meta, tiny_trajectory, train_env
 
 from experiments import train
 from maven_jax import data
 
-ROOT = Path(__file__).resolve().parents[1]
 # cg: no physical fields and metre units, like the tiny test scene
 TINY = ["--dataset", "cg", "--preset", "tiny", "--quiet", "--no-eval",
         "--config.train.batch_size=2", "--config.train.checkpoint_every=2"]
@@ -214,3 +213,37 @@ def test_bad_paths_and_counts_are_one_line(trained, tmp_path, capsys):
         with pytest.raises(SystemExit) as err:
             train.parse_args(bad)
         assert err.value.code == 2 and key in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_evaluate_errors_are_one_line_and_a_moved_dataset_is_found(reference, tmp_path):
+    """`make eval` on a missing run, a missing checkpoint step or a dataset that moved: one line
+    each; given the moved folder with --data, the run's own metrics.json is written."""
+    def evaluate(*args):
+        return subprocess.run([sys.executable, "-m", "experiments.evaluate", "--quiet", "--run",
+                               *map(str, args)], cwd=ROOT, env=train_env(reference["cache"]),
+                              capture_output=True, text=True, timeout=600)
+
+    missing = evaluate(tmp_path / "nope")
+    assert missing.returncode != 0
+    assert missing.stderr.strip() == f"error: {tmp_path / 'nope'}: no such run folder"
+    run = tmp_path / "run"
+    shutil.copytree(reference["run"], run)
+    bad_step = evaluate(run, "--step", "999")
+    assert bad_step.returncode != 0 and len(bad_step.stderr.strip().splitlines()) == 1
+    assert "no checkpoint at step 999" in bad_step.stderr and "Traceback" not in bad_step.stderr
+
+    moved = tmp_path / "moved"
+    shutil.copytree(reference["data"], moved)
+    info = json.loads((run / train.RUN_NAME).read_text())
+    info["data"] = str(tmp_path / "gone")
+    (run / train.RUN_NAME).write_text(json.dumps(info))
+    gone = evaluate(run)
+    assert gone.returncode != 0
+    assert gone.stderr.strip() == (f"error: {run} was trained on {tmp_path / 'gone'}, which holds "
+                                   "no dataset now; pass --data with the folder it moved to")
+    (run / "metrics.json").unlink()
+    found = evaluate(run, "--data", moved)
+    assert found.returncode == 0, found.stderr[-3000:]
+    assert json.loads((run / "metrics.json").read_text())["data"] == str(moved.absolute())
+    assert not list(run.glob("metrics-*.json"))
