@@ -176,3 +176,130 @@ def test_cli_refuses_bad_counts(tmp_path, capsys, args, problem):
         main(["mbd", "--out", str(tmp_path / "x"), "--preset", "tiny", *args])
     assert err.value.code == 2 and problem in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def _tiny_cli(out, *extra, seed=5):
+    """CLI arguments of a 4-trajectory, 2-step tiny mbd dataset (train 2, valid 1, test 1)."""
+    return ["mbd", "--out", str(out), "--preset", "tiny", "--train", "2", "--valid", "1",
+            "--test", "1", "--steps", "2", "--seed", str(seed), "--workers", "1", *extra]
+
+
+def _npz_arrays(path) -> dict:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.mark.slow
+def test_three_shards_then_finalize_equal_the_unsharded_dataset(tmp_path, capsys):
+    """--shard 0/3, 1/3, 2/3 + --finalize == one unsharded run, array for array; a missing part,
+    other arguments and a resume of a part are handled as documented."""
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    assert main(_tiny_cli(whole)) == 0
+    # every 3rd trajectory in split order (train/0, train/1, valid/0, test/0): part 0 holds
+    # train/0 and test/0, part 1 train/1, part 2 valid/0
+    for i in (0, 2):
+        assert main(_tiny_cli(parts, "--shard", f"{i}/3")) == 0
+    assert not (parts / "meta.json").exists()
+    shard_path(parts, "test", 0, 1).unlink()  # a part killed before its last trajectory
+    capsys.readouterr()
+    assert main(_tiny_cli(parts, "--finalize")) == 2
+    assert capsys.readouterr().err == (
+        f"error: {parts}: 2 of 4 trajectories missing (train/1, test/0); rerun --shard 0/3, "
+        f"1/3, then --finalize\n")
+    assert not (parts / "meta.json").exists()
+    for extra, seed, differs in ((["--shard", "1/3"], 6, "seed 5 there, 6 now"),
+                                 (["--shard", "1/4"], 5, "shards 3 there, 4 now"),
+                                 (["--finalize"], 6, "seed 5 there, 6 now")):
+        assert main(_tiny_cli(parts, *extra, seed=seed)) == 2
+        assert capsys.readouterr().err == (f"error: {parts} holds a dataset made with other "
+                                           f"parameters ({differs}); use another --out\n")
+    assert main(_tiny_cli(whole, "--finalize")) == 2
+    assert "not made with --shard" in capsys.readouterr().err
+    kept = os.stat(shard_path(parts, "train", 0, 2)).st_mtime_ns
+    assert main(_tiny_cli(parts, "--shard", "0/3")) == 0  # resumes: solves test/0 only
+    assert os.stat(shard_path(parts, "train", 0, 2)).st_mtime_ns == kept
+    assert main(_tiny_cli(parts, "--shard", "1/3")) == 0
+    assert main(_tiny_cli(parts, "--finalize")) == 0
+
+    npz = sorted(p.name for p in whole.glob("*.npz"))
+    assert npz == sorted(p.name for p in parts.glob("*.npz")) and len(npz) == 4
+    for name in npz:
+        a, b = _npz_arrays(whole / name), _npz_arrays(parts / name)
+        assert sorted(a) == sorted(b)
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=f"{name} {key}")
+    # meta.json holds no timing: the whole file is equal
+    assert (whole / "meta.json").read_text() == (parts / "meta.json").read_text()
+
+    def untimed(path):
+        run = json.loads(path.read_text())
+        run["infos"] = {k: {f: v for f, v in info.items() if "seconds" not in f}
+                        for k, info in run["infos"].items()}
+        return dict(run, shards=None)
+
+    assert untimed(whole / "generate.json") == untimed(parts / "generate.json")
+    Dataset(parts).close()
+
+
+def test_parts_started_at_once_share_one_record_and_finalize_merges_failures(
+        tmp_path, make_trajectory, monkeypatch):
+    """Three parts racing to create generate.json (threads, fake solver): one record wins whole,
+    each part writes its own, and finalize gives the meta.json (failures included) of an
+    unsharded run."""
+    import threading
+
+    import data_tools.generate as gen
+    from maven_jax.data import DatasetError, write_shard
+
+    def fake_tasks(tasks, workers):
+        for _family, _preset, _seed, split, i, total, out, _steps, _pos in tasks:
+            write_shard(out, split, i, total, [make_trajectory(seed=i)])
+            failed = [{"split": split, "index": i, "attempt": 0, "frame": 1}] if i == 0 else []
+            yield split, i, {"iterations": [i + 1, 2], "params": {"i": i}, "attempt": 0}, failed
+
+    monkeypatch.setattr(gen, "_run_tasks", fake_tasks)
+    barrier, open_run = threading.Barrier(3), gen._open_run
+    monkeypatch.setattr(gen, "_open_run", lambda *a: (barrier.wait(), open_run(*a))[1])
+    out, errors = tmp_path / "parts", []
+
+    def part(i):
+        try:
+            generate("mbd", out, 2, 1, 1, seed=5, preset="tiny", shard=(i, 3))
+        except Exception as e:  # noqa: BLE001 - reported by the assert below
+            errors.append(e)
+
+    with pytest.raises(DatasetError, match=f"^{out / 'generate.json'}: missing; run the"):
+        gen.finalize("mbd", out, 2, 1, 1, seed=5, preset="tiny")
+    threads = [threading.Thread(target=part, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert sorted(p.name for p in out.glob("generate*.json")) == [
+        "generate-shard-00000-of-00003.json", "generate-shard-00001-of-00003.json",
+        "generate-shard-00002-of-00003.json", "generate.json"]
+    assert not list(out.glob(".*"))  # no temp file left
+    gen.finalize("mbd", out, 2, 1, 1, seed=5, preset="tiny")
+    monkeypatch.setattr(gen, "_open_run", open_run)
+    whole = generate("mbd", tmp_path / "whole", 2, 1, 1, seed=5, preset="tiny")
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta == json.loads((whole / "meta.json").read_text())
+    assert [(f["split"], f["index"]) for f in meta["source"]["params"]["failures"]] == [
+        ("train", 0), ("valid", 0), ("test", 0)]
+    assert list(json.loads((out / "generate.json").read_text())["infos"]) == [
+        "train/0", "train/1", "valid/0", "test/0"]
+
+
+@pytest.mark.parametrize("value", ["3/3", "-1/3", "a/b", "0/0", "1", ""])
+def test_cli_refuses_bad_shard_values(tmp_path, capsys, value):
+    with pytest.raises(SystemExit) as err:
+        main(["mbd", "--out", str(tmp_path / "x"), "--preset", "tiny", "--shard", value])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert err.value.code == 2 and lines[-1] == (
+        f"python -m data_tools.generate: error: --shard must be i/n with 0 <= i < n (e.g. "
+        f"0/3), got {value!r}")
+    with pytest.raises(SystemExit):
+        main(["mbd", "--out", str(tmp_path / "x"), "--shard", "0/3", "--finalize"])
+    assert "exclude each other" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
