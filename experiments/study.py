@@ -123,8 +123,9 @@ def constant_velocity(records: Sequence[dict]) -> dict:
 
 
 def _pm(values: Sequence[float], spec: str = ",.1f") -> str:
+    """'mean ± std' over seeds; the bare value for one seed (a spread of one is not 0)."""
     m, s = mean_std(values)
-    return f"{m:{spec}} ± {s:{spec}}"
+    return f"{m:{spec}} ± {s:{spec}}" if len(values) > 1 else f"{m:{spec}}"
 
 
 def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
@@ -143,6 +144,8 @@ def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
         f"{first['device']} (validation rollouts excluded).",
         f"- Test split: {first['num_trajectories']} trajectories; errors x10³ per SPEC §4, "
         "mean ± std over seeds (sample std). Checkpoints chosen by validation rollout error.",
+        "- Timings come from whatever else the machine was running at the time: compare "
+        "ms/step with docs/benchmarks.md, not across rows.",
         "",
         "| model | seeds | latent x layers | params | ms/step | train min | " +
         " | ".join(f"{f} 50 | {f} ALL" for f in fields) + " |",
@@ -158,6 +161,10 @@ def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
                      f"{rs[0]['num_params']:,} | {ms} | {minutes} | " + " | ".join(cells) + " |")
     lines.append("| constant velocity | - | - | 0 | - | - | " + " | ".join(
         f"{cv['rmse_50'][f]:,.1f} | {cv['rmse_all'][f]:,.1f}" for f in fields) + " |")
+    few = [m for m, rs in groups.items() if len(rs) < 3]
+    if few:
+        lines += ["", f"**Incomplete**: {', '.join(few)} have fewer than 3 seeds so far; a row "
+                  "with one seed is an anecdote, not a result. `make study` continues."]
     lines += ["", "Position error relative to constant velocity (mean over seeds; < 1 is better):",
               ""]
     for model, rs in groups.items():

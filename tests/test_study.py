@@ -34,8 +34,9 @@ def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
     page = (tmp_path / "study.md").read_text()
     assert "| maven | 2 | 32 x 3 | 1,000 | 5.0 ± 0.0 | 1.5 ± 0.7 | 50.0 ± 14.1 | 200.0 ± 141.4 |" \
         in page
-    assert "| mgn | 1 |" in page and "| constant velocity | - | - | 0 | - | - | 100.0 | 400.0 |" \
-        in page
+    assert "| mgn | 1 | 32 x 3 | 1,000 | 5.0 | 1.0 | 80.0 | 500.0 |" in page  # no spread of one
+    assert "| constant velocity | - | - | 0 | - | - | 100.0 | 400.0 |" in page
+    assert "**Incomplete**: maven, mgn have fewer than 3 seeds" in page
     assert "- maven: 50 steps 0.50, whole rollout 0.50" in page
     saved = json.loads((tmp_path / "study.json").read_text())
     assert set(saved) == {"runs", "constant_velocity", "command"}
