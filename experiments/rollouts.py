@@ -1,7 +1,7 @@
 """Rollouts of whole trajectories and their errors, shared by evaluation and checkpoint selection.
 
 A rollout starts from the first two true frames; kinematic vertices follow their scripted
-positions. `rollout_errors` runs the trajectories of one size bucket together (`jax.vmap` over
+positions. `run_rollouts` runs the trajectories of one size bucket together (`jax.vmap` over
 `Simulator.rollout`, all at the group's longest horizon, extra steps cut off), so validating a
 checkpoint on many trajectories costs one compiled call per bucket. `constant_velocity` is the
 reference every learned error is reported against.
@@ -112,14 +112,24 @@ def run_rollouts(sim: Simulator, variables, episodes: Sequence[ip.Episode],
     return out
 
 
+def model_errors(episodes: Sequence[ip.Episode], outs: Sequence[Rollout], field_names) -> list:
+    """Frame errors of the rollouts; None for one that went non-finite."""
+    return [frame_errors(ep, o.pos, o.fields, field_names) if o.finite.all() else None
+            for ep, o in zip(episodes, outs)]
+
+
+def baseline_errors(episodes: Sequence[ip.Episode], field_names) -> list:
+    """Frame errors of constant velocity on the same frames (fixed for a set of episodes:
+    compute it once, not per checkpoint)."""
+    return [frame_errors(ep, *constant_velocity(ep, ep.num_frames - 2), field_names)
+            for ep in episodes]
+
+
 def rollout_errors(episodes: Sequence[ip.Episode], outs: Sequence[Rollout],
                    field_names) -> Errors:
-    """Frame errors of the rollouts (None for a non-finite one) and of constant velocity."""
-    model = [frame_errors(ep, o.pos, o.fields, field_names) if o.finite.all() else None
-             for ep, o in zip(episodes, outs)]
-    baseline = [frame_errors(ep, *constant_velocity(ep, ep.num_frames - 2), field_names)
-                for ep in episodes]
-    return Errors(model, baseline)
+    """`model_errors` and `baseline_errors` together."""
+    return Errors(model_errors(episodes, outs, field_names),
+                  baseline_errors(episodes, field_names))
 
 
 def spread(per_traj: Sequence[dict[str, np.ndarray]]) -> dict:

@@ -381,6 +381,8 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
     valid_fn = make_valid_loss(valid_sim)
     valid_batches = [trainer.place(b) for b in trainer.valid]
     valid_rollout = rollouts.batched_rollout(valid_sim)
+    valid_baseline = rollouts.selection_score(
+        rollouts.baseline_errors(trainer.valid_episodes, trainer.spec.fields))
     lr = lr_schedule(config)
 
     def validate(state: TrainState, done: int, train_s: float) -> None:
@@ -389,13 +391,11 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
         valid_loss = float(np.mean([valid_fn(state, b) for b in valid_batches]))
         variables = {"params": state.params, "norm": state.norm}
         eps = trainer.valid_episodes
-        errors = rollouts.rollout_errors(
+        score = rollouts.selection_score(rollouts.model_errors(
             eps, rollouts.run_rollouts(valid_sim, variables, eps, valid_rollout),
-            trainer.spec.fields)
-        score = rollouts.selection_score(errors.model)
+            trainer.spec.fields))
         log.write(step=done, valid_loss=valid_loss, valid_rollout=score,
-                  valid_rollout_baseline=rollouts.selection_score(errors.baseline),
-                  train_s=train_s)
+                  valid_rollout_baseline=valid_baseline, train_s=train_s)
         ckpt.save(done, state, score)
 
     budget_s = 60.0 * t.minutes if t.minutes else float("inf")
