@@ -25,6 +25,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from experiments.configs import RESUMABLE_KEYS, flatten
+from experiments.processes import any_process, sync_processes
 
 VALID_KEY = "valid_loss"
 
@@ -229,23 +230,29 @@ class Checkpointer:
     def restore_latest(self, target, say: Callable[[str], None] = print):
         """(step, state) of the newest intact checkpoint. Each damaged newer one is moved aside
         to `damaged-<step>` (kept, never listed again) with one line through `say`.
-        CheckpointError when none is intact, ConfigMismatch as in `restore`."""
+        CheckpointError when none is intact, ConfigMismatch as in `restore`. With several
+        processes a checkpoint that any of them cannot read is skipped by all, and process 0
+        alone moves it."""
         skipped = []
         for step in reversed(self.all_steps()):
             try:
-                state = self.restore(step, target)
+                state, error = self.restore(step, target), None
             except CheckpointError as e:
+                state, error = None, e
+            if not any_process(error is not None):
+                return step, state
+            if jax.process_index() == 0:
                 aside = self.directory / f"damaged-{step}"
                 k = 0
                 while aside.exists():
                     k += 1
                     aside = self.directory / f"damaged-{step}-{k}"
                 (self.directory / str(step)).rename(aside)
-                self.manager.reload()
-                say(f"warning: {e}; moved to {aside.name}, trying the previous checkpoint")
-                skipped.append(step)
-                continue
-            return step, state
+                why = error or f"{self.directory / str(step)}: damaged on another process"
+                say(f"warning: {why}; moved to {aside.name}, trying the previous checkpoint")
+            sync_processes(f"checkpoint {step} moved aside")
+            self.manager.reload()
+            skipped.append(step)
         raise CheckpointError(f"{self.directory}: no intact checkpoint (damaged steps {skipped},"
                               f" moved aside); remove the folder or choose another --run")
 

@@ -67,6 +67,7 @@ def data_spec(config, dataset_fields: Sequence[str] | None = None) -> DataSpec:
         r_world=float(config.data.r_world),
         noise_std=float(config.data.noise_std),
         noise_history=float(config.data.noise_history),
+        noise_random_scale=bool(config.data.noise_random_scale),
     )
 
 

@@ -35,7 +35,6 @@ import ml_collections
 import numpy as np
 import optax
 import tqdm
-from jax.experimental import multihost_utils
 
 from data_tools.generate import UNITS, check_out_folder, generate
 from experiments import evaluate, rollouts
@@ -69,6 +68,7 @@ from experiments.layout import (
     lock_run,
     read_log,
 )
+from experiments.processes import process0, sync_processes
 from maven_jax.cache import enable_compilation_cache
 from maven_jax.data import META_NAME, Dataset, DatasetError, atomic_write
 from maven_jax.simulator import DataSpec, Simulator
@@ -355,19 +355,6 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
     if lock is not None:
         lock.close()
     return state
-
-
-def process0(flag: bool) -> bool:
-    """Process 0's `flag` on every process: a decision (stop now) they must all take alike."""
-    if jax.process_count() == 1:
-        return flag
-    return bool(multihost_utils.broadcast_one_to_all(np.bool_(flag)))
-
-
-def sync_processes(name: str) -> None:
-    """Wait until every process of a multi-process run gets here (nothing in a single one)."""
-    if jax.process_count() > 1:
-        multihost_utils.sync_global_devices(name)
 
 
 def init_distributed(args: argparse.Namespace) -> bool:

@@ -62,6 +62,9 @@ class DataSpec:
     noise_std: float = 0.0  # training noise on positions
     noise_history: float = 0.0  # share of that noise also on frame t-1: 0 = MGN (the velocity
     #                             input carries all of it), 1 = a clean velocity input
+    noise_random_scale: bool = False  # each sample's std is noise_std x u, u ~ U(0, 1): the
+    #                                   model also sees nearly clean inputs and can learn, from
+    #                                   how rough the geometry is, how far to trust the velocity
 
     def __post_init__(self):
         if tuple(f for f in PHYSICAL_FIELDS if f in self.fields) != tuple(self.fields):
@@ -211,6 +214,8 @@ class Simulator:
     def _training_step_inputs(self, scene: Scene, sample: Sample, rng):
         normal = _normal(scene)
         noise = position_noise(rng, sample.world_pos[1], normal, self.spec.noise_std)
+        if self.spec.noise_random_scale:
+            noise = noise * jax.random.uniform(jax.random.fold_in(rng, 1), (), noise.dtype)
         frames, target_dx = noisy_inputs(sample.world_pos, noise)
         frames = frames.at[0].add(self.spec.noise_history * noise)
         if self.config.target == "acceleration":

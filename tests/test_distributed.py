@@ -115,6 +115,30 @@ def test_one_process_resumes_a_two_process_run(reference, two_process_run, tmp_p
     _assert_params(run, reference["run"])
 
 
+@pytest.mark.slow
+def test_two_processes_resume_past_a_damaged_checkpoint(reference, two_process_run, tmp_path):
+    """The newest checkpoint (30) has lost its checksums: both processes skip it, process 0 alone
+    moves it aside (one folder, one warning, no traceback) and both resume from 20; steps 21-30
+    then follow the uninterrupted single-process run."""
+    run = tmp_path / "run"
+    shutil.copytree(two_process_run, run)
+    ckpts = run / "checkpoints"
+    shutil.rmtree(ckpts / "30" / "checksums")
+    procs = run_processes(["--run", str(run), "--data", str(reference["data"]), "--no-eval",
+                           "--resume"], reference["cache"])
+    for p in procs:
+        assert p.returncode == 0, p.stderr[-3000:]
+        assert "Traceback" not in p.stderr, p.stderr[-3000:]
+    warnings = [[ln for ln in p.stderr.splitlines() if ln.startswith("warning:")] for p in procs]
+    assert len(warnings[0]) == 1 and str(ckpts / "30") in warnings[0][0], procs[0].stderr
+    assert warnings[1] == [], procs[1].stderr
+    assert f"resumed {run} from step 20" in procs[0].stdout
+    assert sorted(p.name for p in ckpts.iterdir() if p.name.startswith("damaged")) == [
+        "damaged-30"]
+    assert (ckpts / "30" / "checksums").exists()  # step 30 trained again and saved whole
+    _assert_curve(run, reference["run"], range(21, 31))
+
+
 def test_distributed_flags(capsys):
     args, _ = train.parse_args(["--coordinator", "h:1234", "--num-processes", "4",
                                 "--process-id", "3"])

@@ -158,6 +158,35 @@ def test_no_stress_head_without_stress():
         assert heads[("stress",)] == {"pos_head", "field_head"} and heads[()] == {"pos_head"}
 
 
+def test_random_noise_scale_scales_the_fixed_noise():
+    """With `noise_random_scale` a sample's noise is the fixed-std noise of the same key times one
+    u in [0, 1) (the same for every vertex and component), its MGN target is corrected by the
+    same noise, and different keys draw different scales; without it the noise is unchanged."""
+    scene, sample = make_case(tiny_trajectory())
+    clean = np.asarray(sample.world_pos)
+    fixed = Simulator(model_config("maven", **SMALL), SPEC)
+    scaled = Simulator(fixed.config, DataSpec(**{**SPEC.__dict__, "noise_random_scale": True}))
+    scales = []
+    for key in range(4):
+        rng = jax.random.PRNGKey(key)
+        f_frames, f_target, normal = fixed._training_step_inputs(scene, sample, rng)
+        s_frames, s_target, _ = scaled._training_step_inputs(scene, sample, rng)
+        normal = np.asarray(normal)
+        assert normal.sum() == np.sum((np.asarray(scene.node_type) == int(NodeType.NORMAL))
+                                      & np.asarray(scene.vertex_mask))
+        f_noise = np.asarray(f_frames[1]) - clean[1]
+        s_noise = np.asarray(s_frames[1]) - clean[1]
+        assert np.abs(f_noise[normal]).min() > 0 and np.all(f_noise[~normal] == 0)
+        u = np.sum(s_noise * f_noise) / np.sum(f_noise * f_noise)
+        np.testing.assert_allclose(s_noise, u * f_noise, atol=5e-7)  # float32 rounding at |x| ~ 1
+        assert 0.0 <= u < 1.0
+        scales.append(u)
+        np.testing.assert_allclose(np.asarray(s_target[:, :3]), clean[2] - np.asarray(s_frames[1]),
+                                   atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(s_frames[0]), clean[0])
+    assert len(set(np.round(scales, 6))) == 4
+
+
 def _batch(seeds=(0, 1), hierarchy: str | None = None):
     cases = [make_case(tiny_trajectory(seed=s), hierarchy=hierarchy) for s in seeds]
     assert len({c[0].bucket for c in cases}) == 1

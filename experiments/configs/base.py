@@ -97,7 +97,8 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "target": "velocity",
             "contact": DEFAULT_SEARCH._asdict(),
         },
-        "data": dict(spec, noise_history=0.0, contact_factor=2.0, contact_capacity=0),
+        "data": dict(spec, noise_history=0.0, noise_random_scale=False, contact_factor=2.0,
+                     contact_capacity=0),
         "train": {
             "steps": p["steps"],
             "batch_size": 8,
