@@ -19,13 +19,34 @@ from maven_jax.simulator import DataSpec, ModelConfig, Simulator
 
 @flax.struct.dataclass
 class TrainState:
-    """Everything a resumed run needs: step, parameters, normalisers, optimiser state, RNG key."""
+    """Everything a resumed run needs: step, parameters, normalisers, optimiser state, RNG key,
+    and the moving average of the parameters when the run keeps one (`train.ema_decay` > 0)."""
 
     step: jnp.ndarray  # int32 []
     params: Any
     norm: Any
     opt_state: Any
     rng: jnp.ndarray  # uint32 [2] raw PRNG key
+    ema_params: Any = None  # like params; None without train.ema_decay
+
+
+def ema_update(state: TrainState, decay: float) -> TrainState:
+    """The parameters' exponential moving average after this step's update, with the usual
+    warm-up (decay min(decay, (1 + n) / (10 + n)) at step n) so early steps are not held back
+    by the initial parameters; unchanged when the run keeps none."""
+    if state.ema_params is None:
+        return state
+    n = state.step.astype(jnp.float32)
+    d = jnp.minimum(decay, (1.0 + n) / (10.0 + n))
+    ema = jax.tree_util.tree_map(lambda e, p: d * e + (1.0 - d) * p, state.ema_params,
+                                 state.params)
+    return state.replace(ema_params=ema)
+
+
+def eval_params(state: TrainState):
+    """The parameters that validation, checkpoint choice and evaluation use: the moving average
+    when the run keeps one, else the trained parameters."""
+    return state.params if state.ema_params is None else state.ema_params
 
 
 def lr_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
@@ -57,14 +78,18 @@ def run_keys(seed: int) -> tuple[jax.Array, jax.Array, jax.Array]:
     return init_rng, warm_rng, train_rng
 
 
-def train_state(tx: optax.GradientTransformation, variables: dict, seed: int) -> TrainState:
-    """Step 0 of a run with the given variables: optimiser state and the run's training key."""
-    return TrainState(step=jnp.int32(0), params=variables["params"], norm=variables["norm"],
-                      opt_state=tx.init(variables["params"]), rng=run_keys(seed)[2])
+def train_state(tx: optax.GradientTransformation, variables: dict, seed: int,
+                ema: bool = False) -> TrainState:
+    """Step 0 of a run with the given variables: optimiser state, the run's training key and,
+    with `ema`, a moving average that starts at the parameters."""
+    params = variables["params"]
+    return TrainState(step=jnp.int32(0), params=params, norm=variables["norm"],
+                      opt_state=tx.init(params), rng=run_keys(seed)[2],
+                      ema_params=jax.tree_util.tree_map(jnp.copy, params) if ema else None)
 
 
 def init_state(sim: Simulator, tx: optax.GradientTransformation, batch: ip.Batch,
-               seed: int) -> TrainState:
+               seed: int, ema: bool = False) -> TrainState:
     """Fresh parameters, normalisers and optimiser state from the run seed."""
     variables = jax.jit(sim.init)(run_keys(seed)[0], *first_example(batch))
-    return train_state(tx, variables, seed)
+    return train_state(tx, variables, seed, ema)

@@ -50,6 +50,8 @@ from experiments.configs import (
 )
 from experiments.factory import (
     TrainState,
+    ema_update,
+    eval_params,
     init_state,
     lr_schedule,
     make_optimizer,
@@ -86,8 +88,9 @@ def _batch_loss(sim: Simulator, params, norm, batch: ip.Batch, rng):
     return jnp.mean(losses), jax.tree_util.tree_map(jnp.mean, aux)
 
 
-def make_train_step(sim: Simulator, tx: optax.GradientTransformation):
-    """Jitted (state, batch) -> (state, metrics); the input state's buffers are donated."""
+def make_train_step(sim: Simulator, tx: optax.GradientTransformation, ema_decay: float = 0.0):
+    """Jitted (state, batch) -> (state, metrics); the input state's buffers are donated. The
+    parameters' moving average (`ema_decay`) follows each update when the state keeps one."""
 
     def step(state: TrainState, batch: ip.Batch):
         rng = jax.random.fold_in(state.rng, state.step)
@@ -96,7 +99,8 @@ def make_train_step(sim: Simulator, tx: optax.GradientTransformation):
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), "aux": aux}
-        return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+        state = ema_update(state.replace(params=params, opt_state=opt_state), ema_decay)
+        return state.replace(step=state.step + 1), metrics
 
     return jax.jit(step, donate_argnums=0)
 
@@ -114,7 +118,7 @@ def make_warmup_step(sim: Simulator):
 
 def make_valid_loss(sim: Simulator):
     """Jitted (state, batch) -> mean one-step loss; `sim` should have noise_std = 0."""
-    return jax.jit(lambda state, batch: _batch_loss(sim, state.params, state.norm, batch,
+    return jax.jit(lambda state, batch: _batch_loss(sim, eval_params(state), state.norm, batch,
                                                     jax.random.PRNGKey(0))[0])
 
 
@@ -236,7 +240,8 @@ class Trainer:
 
     def start_state(self) -> TrainState:
         """Step 0 of the run (fresh parameters), replicated over the data-parallel mesh."""
-        state = init_state(self.sim, self.tx, self.sampler.batch(0), self.config.train.seed)
+        t = self.config.train
+        state = init_state(self.sim, self.tx, self.sampler.batch(0), t.seed, t.ema_decay > 0)
         return ip.place(state, ip.replicated(self.sharding))
 
     def warm_up(self, state: TrainState, progress: bool = True) -> TrainState:
@@ -293,7 +298,7 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
     start = int(state.step)
     log = JsonlLog(run_dir / LOG_NAME, keep_until=start if latest is not None else None,
                    writer=primary)
-    step_fn = make_train_step(trainer.sim, trainer.tx)
+    step_fn = make_train_step(trainer.sim, trainer.tx, t.ema_decay)
     valid_sim = make_simulator(config, dataclasses.replace(trainer.spec, noise_std=0.0))
     valid_fn = make_valid_loss(valid_sim)
     mesh = ip.local_sharding(trainer.sharding)  # validation: each process alone, same result
@@ -309,7 +314,7 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
         computes it on its own replica of the state; all of them save the checkpoint."""
         mine = ip.local_replica(state, mesh)
         valid_loss = float(np.mean([valid_fn(mine, b) for b in valid_batches]))
-        variables = {"params": mine.params, "norm": mine.norm}
+        variables = {"params": eval_params(mine), "norm": mine.norm}
         eps = trainer.valid_episodes
         score = rollouts.selection_score(rollouts.model_errors(
             eps, rollouts.run_rollouts(valid_sim, variables, eps, valid_rollout),
@@ -440,6 +445,8 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict
     for key in POSITIVE_TRAIN_KEYS:
         if not config.train[key] >= 1:
             p.error(f"train.{key} must be at least 1, got {config.train[key]}")
+    if not 0.0 <= config.train.ema_decay < 1.0:
+        p.error(f"train.ema_decay must be in [0, 1), got {config.train.ema_decay}")
     args.run = Path(args.run or default_run_dir(args.dataset, args.model))
     args.data = Path(args.data or default_data_dir(args.dataset))
     return args, config

@@ -192,3 +192,40 @@ def test_dp_and_cg_train_end_to_end_like_mbd(tmp_path, dataset):
     assert ("stress" in m["rmse_all"]) == (dataset == "dp")  # cg has no field head
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["data"]["contact_capacity"] > 0  # fitted from the generated training data
+
+
+def test_ema_update_closed_form():
+    """Constant parameters c from an average that starts at 0: after n steps the average is
+    c (1 - prod_k d_k) with d_k = min(decay, (1 + k) / (10 + k)); no average: unchanged."""
+    c = {"w": np.full((2, 3), 2.5, np.float32), "b": np.float32(-1.0)}
+    zero = jax.tree_util.tree_map(np.zeros_like, c)
+    state = factory.TrainState(step=np.int32(0), params=c, norm={}, opt_state=(), rng=np.zeros(2),
+                               ema_params=zero)
+    decay, n = 0.95, 40
+    for k in range(n):
+        state = factory.ema_update(state, decay).replace(step=np.int32(k + 1))
+    left = np.prod([min(decay, (1 + k) / (10 + k)) for k in range(n)])
+    for got, want in zip(jax.tree_util.tree_leaves(state.ema_params), jax.tree_util.tree_leaves(c)):
+        np.testing.assert_allclose(got, want * (1 - left), rtol=1e-5)
+    plain = state.replace(ema_params=None)
+    assert factory.ema_update(plain, decay) is plain and factory.eval_params(plain) is c
+
+
+@pytest.mark.slow
+def test_ema_run_trains_alike_and_evaluates_the_average(reference, tmp_path):
+    """`train.ema_decay` changes nothing in training (the reference loss curve), checkpoints the
+    average beside the parameters, and `load_run` (evaluation) returns the average."""
+    run = tmp_path / "ema"
+    proc = run_train(["--run", str(run), "--data", str(reference["data"]), "--no-eval",
+                      "--config.train.ema_decay=0.9"], reference["cache"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert _train_losses(run) == pytest.approx(_train_losses(reference["run"]), rel=1e-6)
+    step, raw = _final_state(run)
+    _, *_, variables, best = layout.load_run(run, step=step, data_dir=reference["data"])
+    assert best == step
+    for got, ema in zip(*(jax.tree_util.tree_leaves(t) for t in
+                          (variables["params"], raw["ema_params"]))):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(ema))
+    gap = max(float(np.max(np.abs(np.asarray(e) - np.asarray(p)))) for e, p in zip(
+        jax.tree_util.tree_leaves(raw["ema_params"]), jax.tree_util.tree_leaves(raw["params"])))
+    assert gap > 1e-6  # the average is not the last parameters (lr 1e-4: they differ by ~5e-5)

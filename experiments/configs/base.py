@@ -113,6 +113,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "valid_rollouts": 0,  # validation trajectories rolled out per checkpoint (0 = all)
             "minutes": 0.0,  # wall-clock training budget (0 = none): stops early, checkpointed
             "pushforward": 0,  # model-rolled frames before each trained step (0 = plain one-step)
+            "ema_decay": 0.0,  # > 0: validate, choose and evaluate a moving average of the params
             "prefetch": 2,
         },
         "eval": {
