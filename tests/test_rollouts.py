@@ -46,7 +46,15 @@ def test_constant_velocity_is_exact_on_uniform_motion(setup):
 
 
 def test_batched_rollouts_equal_single_rollouts(setup):
+    """vmapped rollouts over two horizons equal one-by-one rollouts. The untrained network's
+    position head is scaled down so each step moves vertices by ~1 % of what it would: at full
+    size a random network's rollout amplifies round-off ~10x per step (the two compiled paths
+    order their sums differently), which a comparison of whole trajectories would measure
+    instead of the batching."""
     sim, eps, variables = setup
+    variables = jax.tree_util.tree_map(np.asarray, variables)
+    head = variables["params"]["decoder"]["pos_head"]
+    variables["params"]["decoder"]["pos_head"] = jax.tree_util.tree_map(lambda w: 0.01 * w, head)
     outs = rollouts.run_rollouts(sim, variables, eps)
     single = jax.jit(sim.rollout)
     for ep, out in zip(eps, outs):
