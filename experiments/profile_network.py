@@ -2,10 +2,14 @@
 a benchmark scene, summed per fused XLA op.
 
     python -m experiments.profile_network [--model maven] [--scene mbd] [--calls 5] [--top 20]
+                                          [--train B]
 
 Prints the ms per call of the `--top` fused ops (with the HLO op they belong to, from the
 compiled module's metadata) and the share of the dot fusions (`ynn_fusion`, `dot`) in the sum.
 Times are thread time: ops of the two cores overlap, so shares are the meaningful figure.
+With `--train B` it profiles the network's gradient over a batch of B windows instead of one
+forward call, after the median ms of the training step's parts (features and contact search,
+the network's forward and gradient, the loss's value and gradient, the whole jitted step).
 """
 
 from __future__ import annotations
@@ -19,7 +23,11 @@ import tempfile
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
 
+from experiments import factory, train
 from experiments import input_pipeline as ip
 from experiments.benchmark import records, scenes, timing
 
@@ -55,19 +63,58 @@ def op_sources(hlo_text: str) -> dict[str, str]:
     return out
 
 
+def train_parts(sim, variables: dict, ep: ip.Episode, batch_size: int, repeats: int):
+    """({part: median ms}, the network's jitted gradient, its args) of the training step on
+    `batch_size` windows of `ep`: where a step's time goes, each part jitted alone."""
+    windows = np.array([[0, 1 + t % (ep.num_frames - 2)] for t in range(batch_size)])
+    batch = jax.device_put(ip.make_batch([ep], windows))
+    rng = jax.random.PRNGKey(0)
+    inputs = jax.jit(jax.vmap(lambda scene, s: sim.network_inputs(
+        variables, scene, s.world_pos[0], s.world_pos[1], s.world_pos[2], s.fields[0])[0]))
+    x = inputs(batch.scene, batch.sample)
+    forward = lambda p, x: jax.vmap(lambda xi: sim.network.apply({"params": p}, *xi))(x)
+    net = jax.jit(forward)
+    net_grad = jax.jit(jax.grad(lambda p, x: sum(jnp.sum(o) for o in forward(p, x))))
+    loss = lambda p: train._batch_loss(sim, p, variables["norm"], batch, rng)[0]
+    tx = optax.adam(1e-4)
+    step = train.make_train_step(sim, tx)
+    state = [factory.train_state(tx, jax.tree_util.tree_map(jnp.copy, variables), seed=0)]
+
+    def whole_step():  # the step donates its state: carry the new one
+        state[0], metrics = step(state[0], batch)
+        return metrics
+
+    params = variables["params"]
+    parts = {"features + contact search": (inputs, batch.scene, batch.sample),
+             "network forward": (net, params, x), "network gradient": (net_grad, params, x),
+             "loss": (jax.jit(loss), params),
+             "loss value and gradient": (jax.jit(jax.value_and_grad(loss)), params),
+             "whole training step": (whole_step,)}
+    ms = {k: 1e3 * timing.median_time(fn, *a, repeats=repeats) for k, (fn, *a) in parts.items()}
+    return ms, net_grad, (params, x)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", default="maven", help="NAME or NAME@LATENTxLAYERS")
     p.add_argument("--scene", default="mbd", choices=tuple(scenes.SCENES))
     p.add_argument("--calls", type=int, default=5)
     p.add_argument("--top", type=int, default=20)
+    p.add_argument("--train", type=int, default=0, metavar="B",
+                   help="profile the training step's network gradient over B windows")
     a = p.parse_args(argv)
     sim = records.simulator(a.model, a.scene)
     ep = scenes.episode(scenes.SCENES[a.scene](), sim.spec, sim.model.hierarchy)
     ep = ip.with_capacity([ep], ip.fit_capacity([ep], sim, progress=False))[0]
     variables = scenes.init_variables(sim, ep)
-    args = (variables["params"], timing.network_inputs(sim, variables, ep))
-    net = jax.jit(lambda params, x: sim.network.apply({"params": params}, *x))
+    if a.train:
+        ms, net, args = train_parts(sim, variables, ep, a.train, a.calls)
+        print(f"{a.model} on {a.scene}, training step at batch {a.train} (median of {a.calls}):")
+        for part, t in ms.items():
+            print(f"{t:8.1f} ms  {part}")
+    else:
+        args = (variables["params"], timing.network_inputs(sim, variables, ep))
+        net = jax.jit(lambda params, x: sim.network.apply({"params": params}, *x))
     total = op_times(net, args, a.calls)
     sources = op_sources(net.lower(*args).compile().as_text())
     dots = sum(us for op, us in total.items() if _DOT.match(op))
