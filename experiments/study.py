@@ -1,11 +1,13 @@
 """The seeded study (paper Tables 1-2 at CPU scale): every model x seeds at one budget.
 
     python -m experiments.study [--dataset mbd] [--models maven,mgn,...] [--seeds 0,1,2]
-                                [--steps N] [--data data/mbd] [--runs runs/study]
+                                [--steps N] [--scripted-fit on|off] [--data data/mbd]
+                                [--runs runs/study]
 
 Each (model, seed) trains with `experiments.train` at the `small` preset (same data, steps,
-batch, schedule; only the architecture and the seed differ) and is evaluated on the test split.
-Its result goes to `docs/study/<dataset>-<model>-<preset>-<steps>-s<seed>.json` when it finishes,
+batch, schedule, inputs; only the architecture and the seed differ) and is evaluated on the
+test split. Its result goes to `docs/study/<dataset>-<model>[+fit]-<preset>-<steps>-s<seed>.json`
+when it finishes (`+fit`: vertex inputs with the scripted fit, `model.scripted_fit`),
 so the study grows across sessions even when run folders are lost: a run whose result file
 exists is skipped, an interrupted one resumes from its checkpoints. `docs/study.json` (SPEC §5)
 and `docs/study.md` (mean ± std over seeds, the constant-velocity row, a learning-curve plot)
@@ -38,18 +40,25 @@ from experiments.layout import (  # noqa: E402
     read_log,
 )
 
-CURVE_MODELS = ("maven", "mgn")  # drawn in the learning-curve plot
+CURVE_MODELS = ("maven", "maven+fit", "mgn", "mgn+fit")  # rows drawn in the learning-curve plot
 
 
-def run_name(dataset: str, model: str, preset: str, steps: int, seed: int) -> str:
-    return f"{dataset}-{model}-{preset}-{steps}-s{seed}"
+def label(model: str, scripted_fit: bool) -> str:
+    """A study row's name: the model, `+fit` when its vertex inputs carry the scripted fit."""
+    return model + ("+fit" if scripted_fit else "")
+
+
+def run_name(dataset: str, model: str, preset: str, steps: int, seed: int,
+             scripted_fit: bool) -> str:
+    return f"{dataset}-{label(model, scripted_fit)}-{preset}-{steps}-s{seed}"
 
 
 def train_command(dataset: str, model: str, preset: str, steps: int, seed: int, data: Path,
-                  run: Path, resume: bool) -> list[str]:
+                  run: Path, resume: bool, scripted_fit: bool) -> list[str]:
     """The `experiments.train` command line of one study run."""
     return ["-m", "experiments.train", "--dataset", dataset, "--model", model, "--preset", preset,
-            "--steps", str(steps), "--config.train.seed=" + str(seed), "--run", str(run),
+            "--steps", str(steps), "--config.train.seed=" + str(seed),
+            f"--config.model.scripted_fit={scripted_fit}", "--run", str(run),
             "--data", str(data), "--quiet", *(["--resume"] if resume else [])]
 
 
@@ -68,6 +77,7 @@ def result_record(run: Path, seed: int, preset: str, command: str) -> dict:
             "baseline_rmse_all")
     return {
         "model": m["model"], "dataset": m["dataset"], "seed": seed, "preset": preset,
+        "scripted_fit": config["model"].get("scripted_fit", False),
         "latent": config["model"]["latent"], "layers": config["model"]["layers"],
         "num_params": m["num_params"], "train_steps": train[-1]["step"],
         "train_minutes": train[-1]["train_s"] / 60.0, "ms_per_step": m["ms_per_step"],
@@ -79,15 +89,15 @@ def result_record(run: Path, seed: int, preset: str, command: str) -> dict:
 
 
 def run_one(dataset: str, model: str, preset: str, steps: int, seed: int, data: Path,
-            runs: Path, results: Path) -> Path:
+            runs: Path, results: Path, scripted_fit: bool) -> Path:
     """Train + evaluate one (model, seed) unless its result file exists; return that file."""
-    name = run_name(dataset, model, preset, steps, seed)
+    name = run_name(dataset, model, preset, steps, seed, scripted_fit)
     out = results / f"{name}.json"
     if out.exists():
         return out
     run = runs / name
     resume = (run / "checkpoints").is_dir() and any((run / "checkpoints").iterdir())
-    cmd = train_command(dataset, model, preset, steps, seed, data, run, resume)
+    cmd = train_command(dataset, model, preset, steps, seed, data, run, resume, scripted_fit)
     print(f"$ python {shlex.join(cmd)}", flush=True)
     subprocess.run([sys.executable, *cmd], check=True)
     record = result_record(run, seed, preset,
@@ -112,10 +122,13 @@ def mean_std(values: Sequence[float]) -> tuple[float, float]:
 
 
 def by_model(records: Sequence[dict]) -> dict[str, list[dict]]:
+    """Records by row (`label`: model, and whether its inputs carry the scripted fit; result
+    files from before that option have none), in registry order, without the fit first."""
     out: dict[str, list[dict]] = {}
     for r in records:
-        out.setdefault(r["model"], []).append(r)
-    return {m: out[m] for m in known("model") if m in out}
+        out.setdefault(label(r["model"], r.get("scripted_fit", False)), []).append(r)
+    order = [label(m, f) for m in known("model") for f in (False, True)]
+    return {k: out[k] for k in order if k in out}
 
 
 def constant_velocity(records: Sequence[dict]) -> dict:
@@ -234,7 +247,8 @@ def write_report(records: Sequence[dict], docs: Path, command: str) -> None:
     """docs/study.json (SPEC §5 schema) and docs/study.md (+ docs/study_curve.png)."""
     keys = ("model", "dataset", "seed", "latent", "layers", "num_params", "train_steps",
             "train_minutes", "ms_per_step", "rmse_50", "rmse_all")
-    study = {"runs": [{k: r[k] for k in keys} for r in records],
+    study = {"runs": [{**{k: r[k] for k in keys}, "scripted_fit": r.get("scripted_fit", False)}
+                      for r in records],
              "constant_velocity": constant_velocity(records), "command": command}
     (docs / "study.json").write_text(json.dumps(study, indent=1) + "\n")
     plot = plot_curves(records, docs / "study_curve.png")
@@ -255,6 +269,9 @@ def main(argv=None) -> None:
     p.add_argument("--data", type=Path, default=None, help="dataset folder (default data/DATASET)")
     p.add_argument("--runs", type=Path, default=Path("runs/study"), help="run folders")
     p.add_argument("--docs", type=Path, default=Path("docs"), help="where study.{json,md} go")
+    p.add_argument("--scripted-fit", choices=("on", "off"), default=None,
+                   help="vertex inputs with each body's fit of the scripted motion "
+                        "(model.scripted_fit; default: the dataset's, on for mbd)")
     p.add_argument("--report-only", action="store_true", help="rebuild the pages, train nothing")
     a = p.parse_args(argv)
     try:
@@ -265,18 +282,20 @@ def main(argv=None) -> None:
     except ValueError as e:
         p.error(str(e))
     data = a.data or default_data_dir(a.dataset)
-    steps = a.steps or get_config(a.dataset, DEFAULTS["model"], a.preset).train.steps
+    config = get_config(a.dataset, DEFAULTS["model"], a.preset)
+    steps = a.steps or config.train.steps
+    fit = config.model.scripted_fit if a.scripted_fit is None else a.scripted_fit == "on"
     results = a.docs / "study"
     if not a.report_only:
         for seed in seeds:  # all models of seed 0 first: a partial study compares models
             for model in models:
-                run_one(a.dataset, model, a.preset, steps, seed, data, a.runs, results)
+                run_one(a.dataset, model, a.preset, steps, seed, data, a.runs, results, fit)
     records = load_results(results, a.dataset, a.preset, steps)
     if not records:
         raise SystemExit(f"error: no study results in {results} for {a.dataset} at {steps} steps")
     command = (f"python -m experiments.study --dataset {a.dataset} --models {','.join(models)} "
                f"--seeds {','.join(map(str, seeds))} --preset {a.preset} --steps {steps} "
-               f"--data {data}")
+               f"--scripted-fit {'on' if fit else 'off'} --data {data}")
     write_report(records, a.docs, command)
     print(f"study: {a.docs / 'study.md'} ({len(records)} runs)")
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from maven_jax import geometry
 from maven_jax.contact import ContactPairs
-from maven_jax.nn import node_type_one_hot, segment_mean
+from maven_jax.nn import node_type_one_hot, segment_mean, segment_sum
 from maven_jax.scene import Scene
 from maven_jax.types import NodeType
 
@@ -79,10 +79,54 @@ def step_geometry(scene: Scene, pos: jnp.ndarray) -> StepGeometry:
                            facet_vec, facet_c, normal, cell_facet, slot)
 
 
-def vertex_features(scene: Scene, prev_pos, pos, input_fields) -> jnp.ndarray:
-    """[V, 3+3+n_in]: node-type one-hot, x^t - x^{t-1}, input fields (paper Table 4)."""
+FIT_RCOND = 1e-6  # spread (eigenvalue) below this share of a body's largest counts as none
+
+
+def vertex_features(scene: Scene, prev_pos, pos, input_fields,
+                    scripted_fit: jnp.ndarray | None = None) -> jnp.ndarray:
+    """[V, 3+3+n_in(+3)]: node-type one-hot, x^t - x^{t-1}, input fields (paper Table 4), and
+    the body's affine fit of the scripted motion at the vertex when given (`scripted_fit`)."""
     chex.assert_equal_shape((prev_pos, pos))
-    return jnp.concatenate([node_type_one_hot(scene.node_type), pos - prev_pos, input_fields], -1)
+    parts = [node_type_one_hot(scene.node_type), pos - prev_pos, input_fields]
+    return jnp.concatenate(parts + ([] if scripted_fit is None else [scripted_fit]), -1)
+
+
+def body_affine_fit(scene: Scene, values: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """[V,D]: each body's (connected component's) least-squares affine field of `values` [V,D]
+    over its vertices where `mask`, u(X) = u_b + A_b (X - X_b) in rest coordinates X
+    (`mesh_pos`), evaluated at every real vertex of the body; 0 on padding and on a body without
+    masked vertices. A body whose masked vertices span fewer than 3 dimensions (a planar clamp
+    face, one vertex) gets the least-norm fit: no slope along the missing directions."""
+    chex.assert_equal_shape_prefix((values, mask), 1)
+    num, body, rest = scene.bodies, scene.vertex_body, scene.mesh_pos
+    m = mask & scene.vertex_mask
+    w = m.astype(values.dtype)[:, None]
+    count = jnp.maximum(segment_sum(w, body, num), 1.0)
+    centre = segment_sum(rest * w, body, num) / count
+    mean = segment_sum(values * w, body, num) / count
+    dx = rest - centre[body]
+    sxx = segment_sum((dx * w)[:, :, None] * dx[:, None, :], body, num)  # [B,3,3]
+    sux = segment_sum(((values - mean[body]) * w)[:, :, None] * dx[:, None, :], body, num)
+    lam, vec = jnp.linalg.eigh(sxx)  # pseudo-inverse: no slope along a missing direction
+    keep = lam > FIT_RCOND * jnp.maximum(lam[:, -1:], 1e-30)
+    inv = jnp.einsum("bij,bj,bkj->bik", vec, jnp.where(keep, 1.0 / jnp.where(keep, lam, 1.0), 0.0),
+                     vec)
+    slope = jnp.einsum("bdj,bjk->bdk", sux, inv)  # [B,D,3]
+    fit = mean[body] + jnp.einsum("vij,vj->vi", slope[body], dx)
+    return jnp.where(scene.vertex_mask[:, None], fit, 0.0)
+
+
+def scripted_fit(scene: Scene, pos, next_pos) -> jnp.ndarray:
+    """[V,3]: each body's affine fit of the scripted motion x^{t+1} - x^t of its kinematic
+    vertices (`body_affine_fit`), at every vertex of the body; 0 on bodies without any.
+
+    The script is exact input at every step (never predicted, never noised), so this carries
+    the clamps' motion across a whole body at once: a bar held at one end and pulled at the
+    other gets its uniform-stretch velocity field exactly, which a few message-passing layers
+    cannot propagate along a 40-cell bar.
+    """
+    chex.assert_equal_shape((pos, next_pos))
+    return body_affine_fit(scene, next_pos - pos, is_scripted(scene))
 
 
 def is_scripted(scene: Scene) -> jnp.ndarray:

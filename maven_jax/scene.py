@@ -161,6 +161,8 @@ class Scene:
     world_sender_mask: np.ndarray  # [Sw] bool
     contact_capacity: int = flax.struct.field(pytree_node=False, default=0)
     world_capacity: int = flax.struct.field(pytree_node=False, default=0)
+    bodies: int = flax.struct.field(pytree_node=False, default=1)  # > every vertex_body id: the
+    #   segment count of per-body reductions (`bucket_size` of the bodies, like other sizes)
     hierarchy: hier.Hierarchy | None = None  # coarse levels, only for models that need them
 
     @property
@@ -269,6 +271,7 @@ def make_scene(
         **tables,
         contact_capacity=bucket.contacts,
         world_capacity=bucket.world_edges,
+        bodies=bucket_size(int(topo.vertex_body.max(initial=0)) + 1, minimum=4),
         hierarchy=None if levels is None else hier.pad(levels, V, num_v, bucket.coarse_edges,
                                                        hierarchy),
     )
@@ -298,8 +301,10 @@ def pad_vertices(a: np.ndarray, num_vertices: int, axis: int = 0) -> np.ndarray:
 
 
 def stack_scenes(scenes) -> Scene:
-    """Batch scenes of one bucket along a new leading axis."""
+    """Batch scenes of one bucket along a new leading axis (body segments: the largest)."""
     buckets = {s.bucket for s in scenes}
     if len(buckets) != 1:
         raise ValueError(f"stack_scenes needs one bucket, got {sorted(buckets)}")
-    return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *scenes)
+    bodies = max(s.bodies for s in scenes)
+    return jax.tree_util.tree_map(lambda *xs: np.stack(xs),
+                                  *(s.replace(bodies=bodies) for s in scenes))

@@ -172,8 +172,9 @@ class Simulator:
         """(the step handed to the model, with its contact search done; the model's raw feature
         groups; the structure it needs besides them)."""
         scene = jax.tree_util.tree_map(jnp.asarray, scene)  # a closed-over scene holds numpy
+        fit = feat.scripted_fit(scene, pos, next_pos) if self.config.scripted_fit else None
         step = Step(scene, prev_pos, pos, next_pos, self._input_fields(fields),
-                    self.contacts(scene, pos))
+                    self.contacts(scene, pos), fit)
         return (step, *self.model.features(step))
 
     def _network_args(self, norm: dict[str, NormStats], step: Step, raw: Raw,

@@ -1,5 +1,6 @@
 """The model contract, for every registered model (`maven_jax.models.REGISTRY`): a new entry gets
-these tests without editing this file. Network outputs (jitted = not jitted), vertex relabelling
+these tests without editing this file (with the scripted fit among the vertex inputs). Network
+outputs (jitted = not jitted), vertex relabelling
 permutes the prediction, translation and padding invariance, the contact search the model names
 is traced only when the scene can touch, finite gradients, and overfitting one scene."""
 
@@ -31,7 +32,9 @@ NAMES = sorted(REGISTRY)
 
 
 def _sim(name: str, spec: DataSpec = SPEC) -> Simulator:
-    return Simulator(model_config(name, **SMALL), spec)
+    """The model with the scripted fit in its vertex inputs (mbd's default), so the contract
+    covers that feature too; tests/test_simulator.py covers the inputs without it."""
+    return Simulator(model_config(name, **SMALL, scripted_fit=True), spec)
 
 
 def _case(name: str, traj: dict, **kwargs):

@@ -152,3 +152,17 @@ def test_graphs_tuple_export_is_the_real_mesh_graph():
         graphs.append(g)
     both = jraph.batch(graphs)
     assert both.n_node.tolist() == [len(pts)] * 2 and both.senders.max() == 2 * len(pts) - 1
+
+
+def test_body_segments_bound_every_body_id_and_stack_to_the_largest():
+    """`Scene.bodies` (the static segment count of per-body fits) exceeds every body id; a batch
+    of scenes with 1 and 6 bodies (unit hexes 3 apart) takes the larger."""
+    pts, hexes = meshgen.hex_box((1, 1, 1))
+    cubes = lambda n: (np.concatenate([pts + 3.0 * k for k in range(n)]),
+                       np.concatenate([hexes + 8 * k for k in range(n)]))
+    bucket = scene.make_scene(cubes(6)[0], np.zeros(48), None, cubes(6)[1]).bucket
+    scenes = [scene.make_scene(p, np.zeros(len(p)), None, c, bucket=bucket)
+              for p, c in (cubes(1), cubes(6))]
+    assert [int(s.vertex_body[s.vertex_mask].max()) + 1 for s in scenes] == [1, 6]
+    assert [s.bodies for s in scenes] == [scene.bucket_size(1, 4), scene.bucket_size(6, 4)]
+    assert scene.stack_scenes(scenes).bodies == scene.bucket_size(6, 4)

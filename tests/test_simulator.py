@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from maven_jax import features
 from maven_jax.data import NodeType
 from maven_jax.meshgen import hex_box, tet_box
 from maven_jax.models import REGISTRY
@@ -156,6 +157,28 @@ def test_no_stress_head_without_stress():
                                          sample.world_pos[1:])
             assert traj_out.fields.shape == (2, scene.node_type.shape[0], len(spec.fields))
         assert heads[("stress",)] == {"pos_head", "field_head"} and heads[()] == {"pos_head"}
+
+
+def test_scripted_fit_is_three_more_vertex_inputs():
+    """model.scripted_fit appends `features.scripted_fit` of the step (frames t, t+1) to the raw
+    vertex group of every model that reads vertex features; off, the group is as before."""
+    traj = tiny_trajectory()
+    for name in ("maven", "mgn"):
+        raw = {}
+        for fit in (False, True):
+            sim = Simulator(model_config(name, **SMALL, scripted_fit=fit), SPEC)
+            scene, sample = make_case(traj, hierarchy=sim.model.hierarchy)
+            wp = sample.world_pos
+            raw[fit] = np.asarray(
+                sim._raw(scene, wp[0], wp[1], wp[2], sample.fields[0])[1]["vertex"][0])
+        expected = features.scripted_fit(scene, wp[1], wp[2])
+        k = features.vertex_features(scene, wp[0], wp[1],
+                                     sim._input_fields(sample.fields[0])).shape[-1]
+        block = np.arange(k, k + 3)  # right after the paper's vertex features
+        assert raw[True].shape[-1] == raw[False].shape[-1] + 3
+        np.testing.assert_array_equal(np.delete(raw[True], block, axis=1), raw[False])
+        np.testing.assert_allclose(raw[True][:, block], expected, atol=1e-7)
+        assert float(jnp.abs(expected).max()) > 0  # the HANDLE vertex moves: a real signal
 
 
 def test_random_noise_scale_scales_the_fixed_noise():

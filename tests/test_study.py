@@ -28,15 +28,19 @@ def _record(model: str, seed: int, pos50: float, pos_all: float) -> dict:
 
 
 def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
-    records = [_record("maven", 0, 40.0, 100.0), _record("maven", 1, 60.0, 300.0),
-               _record("mgn", 0, 80.0, 500.0)]
+    fit = dict(_record("maven", 0, 20.0, 60.0), scripted_fit=True)  # a row of its own
+    records = [fit, _record("mgn", 0, 80.0, 500.0), _record("maven", 0, 40.0, 100.0),
+               _record("maven", 1, 60.0, 300.0)]
     study.write_report(records, tmp_path, "python -m experiments.study ...")
     page = (tmp_path / "study.md").read_text()
+    rows = [line.split(" | ")[0] for line in page.splitlines() if line.startswith("| m")][1:]
+    assert rows == ["| maven", "| maven+fit", "| mgn"]  # registry order, without the fit first
     assert "| maven | 2 | 32 x 3 | 1,000 | 5.0 ± 0.0 | 1.5 ± 0.7 | 50.0 ± 14.1 | 200.0 ± 141.4 |" \
         in page
+    assert "| maven+fit | 1 | 32 x 3 | 1,000 | 5.0 | 1.0 | 20.0 | 60.0 |" in page
     assert "| mgn | 1 | 32 x 3 | 1,000 | 5.0 | 1.0 | 80.0 | 500.0 |" in page  # no spread of one
     assert "| constant velocity | - | - | 0 | - | - | 100.0 | 400.0 |" in page
-    assert "**Incomplete**: maven, mgn have fewer than 3 seeds" in page
+    assert "**Incomplete**: maven, maven+fit, mgn have fewer than 3 seeds" in page
     assert "- maven: 50 steps 0.50, whole rollout 0.50" in page
     saved = json.loads((tmp_path / "study.json").read_text())
     assert set(saved) == {"runs", "constant_velocity", "command"}
@@ -44,7 +48,8 @@ def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
                                                   "rmse_all": {"pos": 400.0}}}
     assert {k for r in saved["runs"] for k in r} == {
         "model", "dataset", "seed", "latent", "layers", "num_params", "train_steps",
-        "train_minutes", "ms_per_step", "rmse_50", "rmse_all"}
+        "train_minutes", "ms_per_step", "rmse_50", "rmse_all", "scripted_fit"}
+    assert [r["scripted_fit"] for r in saved["runs"]] == [True, False, False, False]
     assert (tmp_path / "study_curve.png").stat().st_size > 0
 
 
@@ -130,10 +135,12 @@ def test_study_trains_each_run_once_and_writes_the_pages(reference, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.count("$ python -m experiments.train") == 2
     results = sorted(p.name for p in (docs / "study").iterdir())
-    assert results == ["mbd-maven-tiny-3-s0.json", "mbd-maven-tiny-3-s1.json"]
+    # mbd's default inputs carry the scripted fit (configs.SCRIPTED_FIT): the rows say so
+    assert results == ["mbd-maven+fit-tiny-3-s0.json", "mbd-maven+fit-tiny-3-s1.json"]
+    assert proc.stdout.count("--config.model.scripted_fit=True") == 2
     saved = json.loads((docs / "study.json").read_text())
-    assert [(r["model"], r["seed"], r["train_steps"]) for r in saved["runs"]] == [
-        ("maven", 0, 3), ("maven", 1, 3)]
-    assert "| maven | 2 | 16 x 2 |" in (docs / "study.md").read_text()
+    assert [(r["model"], r["seed"], r["train_steps"], r["scripted_fit"])
+            for r in saved["runs"]] == [("maven", 0, 3, True), ("maven", 1, 3, True)]
+    assert "| maven+fit | 2 | 16 x 2 |" in (docs / "study.md").read_text()
     again = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "$ python" not in again.stdout  # finished runs are skipped

@@ -32,6 +32,14 @@ DATASETS = {
                noise_std=0.01, node_types=("NORMAL", "OBSTACLE", "HANDLE")),  # base on the table
 }
 
+# Whether the vertex inputs carry each body's affine fit of its scripted motion
+# (`model.scripted_fit`, `maven_jax.features.scripted_fit`; not in the paper): on where a
+# deformable body is driven by moving kinematic vertices of its own (the mbd bar's clamp;
+# measured in docs/training.md), off where a deformable body's own kinematic vertices stay fixed
+# (dp's clamped face, cg's base on the table) and the motion comes from separate rigid bodies
+# (actuator, jaws), so the fit is 0 on the deformable body.
+SCRIPTED_FIT = {"mbd": True, "dp": False, "cg": False}
+
 # Paper Table 3 (SPEC §3: MAVEN hidden 96 x 15 layers, MGN 128 x 15), from the model registry.
 MODELS = {name: dict(latent=m.latent, layers=m.layers) for name, m in REGISTRY.items()}
 
@@ -95,6 +103,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "aggregator": "paper",
             "scan_layers": True,
             "target": "velocity",
+            "scripted_fit": SCRIPTED_FIT[dataset],
             "contact": DEFAULT_SEARCH._asdict(),
         },
         "data": dict(spec, noise_history=0.0, noise_random_scale=False, contact_factor=2.0,

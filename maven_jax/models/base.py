@@ -52,6 +52,8 @@ class ModelConfig(NamedTuple):
     #   "velocity": x^{t+1} - x^t (paper Table 4, first-order update);
     #   "acceleration": x^{t+1} - 2x^t + x^{t-1}, the correction to constant velocity (MGN's
     #   second-order update; an all-zero output is constant-velocity extrapolation)
+    scripted_fit: bool = False  # add each body's affine fit of the scripted motion to the
+    #   vertex inputs (`maven_jax.features.scripted_fit`: the clamps' motion, body-wide)
 
 
 class Step(NamedTuple):
@@ -63,6 +65,7 @@ class Step(NamedTuple):
     next_pos: jnp.ndarray  # [V,3] frame t+1 (only kinematic rows are meaningful)
     input_fields: jnp.ndarray  # [V,n_in] the dataset's input fields at t (paper Table 4)
     pairs: ContactPairs | None  # result of the model's `search`; None when nothing can touch
+    scripted_fit: jnp.ndarray | None = None  # [V,3] when ModelConfig.scripted_fit
 
 
 @dataclasses.dataclass(frozen=True)

@@ -222,7 +222,8 @@ class MavenModel(Model):
         scene, pairs = step.scene, step.pairs
         geom = self.geometry(scene, step.pos)
         raw = {
-            "vertex": (feat.vertex_features(scene, step.prev_pos, step.pos, step.input_fields),
+            "vertex": (feat.vertex_features(scene, step.prev_pos, step.pos, step.input_fields,
+                                       step.scripted_fit),
                        scene.vertex_mask),
             "scripted": (feat.scripted_features(scene, step.pos, step.next_pos),
                          feat.is_scripted(scene)),

@@ -110,7 +110,8 @@ class MeshGraphNetModel(Model):
     def features(self, step: Step) -> tuple[Raw, MeshGeometry]:
         scene, pairs = step.scene, step.pairs
         geom = self.geometry(scene, step.pos)
-        parts = [feat.vertex_features(scene, step.prev_pos, step.pos, step.input_fields),
+        parts = [feat.vertex_features(scene, step.prev_pos, step.pos, step.input_fields,
+                                      step.scripted_fit),
                  feat.scripted_features(scene, step.pos, step.next_pos)]
         if geom.vertex_geometry is not None:
             parts.append(geom.vertex_geometry)
