@@ -38,6 +38,7 @@ def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
     assert "| maven | 2 | 32 x 3 | 1,000 | 5.0 ± 0.0 | 1.5 ± 0.7 | 50.0 ± 14.1 | 200.0 ± 141.4 |" \
         in page
     assert "| maven+fit | 1 | 32 x 3 | 1,000 | 5.0 | 1.0 | 20.0 | 60.0 |" in page
+    assert "Rows marked `+fit` come from `--scripted-fit on`" in page
     assert "| mgn | 1 | 32 x 3 | 1,000 | 5.0 | 1.0 | 80.0 | 500.0 |" in page  # no spread of one
     assert "| constant velocity | - | - | 0 | - | - | 100.0 | 400.0 |" in page
     assert "**Incomplete**: maven, maven+fit, mgn have fewer than 3 seeds" in page
