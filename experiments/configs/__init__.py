@@ -6,6 +6,7 @@ from experiments.configs.base import (
     MODELS,
     PRESETS,
     RESUMABLE_KEYS,
+    SCRIPTED_FIT,
     apply_overrides,
     check_name,
     config_from_dict,
@@ -16,6 +17,7 @@ from experiments.configs.base import (
 )
 
 __all__ = [
-    "DATASETS", "DEFAULTS", "MODELS", "PRESETS", "RESUMABLE_KEYS", "apply_overrides", "check_name",
-    "config_from_dict", "dataset_family", "flatten", "get_config", "known",
+    "DATASETS", "DEFAULTS", "MODELS", "PRESETS", "RESUMABLE_KEYS", "SCRIPTED_FIT",
+    "apply_overrides", "check_name", "config_from_dict", "dataset_family", "flatten", "get_config",
+    "known",
 ]
