@@ -205,14 +205,16 @@ def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
         r50 = np.mean([r["rmse_50"]["pos"] for r in rs]) / cv["rmse_50"]["pos"]
         rall = np.mean([r["rmse_all"]["pos"] for r in rs]) / cv["rmse_all"]["pos"]
         lines.append(f"- {model}: 50 steps {r50:.2f}, whole rollout {rall:.2f}")
-    reference = CURVE_MODELS[0]
-    compared = [(m, paired(groups[reference], rs)) for m, rs in groups.items()
-                if reference in groups and m != reference]
-    if any(c for _, c in compared):
-        lines += ["", f"{reference} against each model over the whole rollout, paired by seed and "
-                  "test trajectory (the same scene, the same seed): how often "
-                  f"{reference}'s position error is lower, and the geometric mean of the ratio "
-                  f"{reference} / model (< 1: {reference} better):", ""]
+    for reference in CURVE_MODELS[:2]:  # maven against every row; maven+fit against fit rows
+        fit = reference.endswith("+fit")
+        compared = [(m, paired(groups[reference], rs)) for m, rs in groups.items()
+                    if reference in groups and m != reference and (m.endswith("+fit") or not fit)]
+        if not any(c for _, c in compared):
+            continue
+        lines += ["", f"{reference} against each {'model with the fit' if fit else 'model'} over "
+                  "the whole rollout, paired by seed and test trajectory (the same scene, the same "
+                  f"seed): how often {reference}'s position error is lower, and the geometric mean "
+                  f"of the ratio {reference} / model (< 1: {reference} better):", ""]
         lines += [f"- {m}: lower in {k} of {n} pairs, ratio {g:.2f}" for m, c in compared if c
                   for k, n, g in [c]]
     if plot:

@@ -71,6 +71,13 @@ def test_paired_comparison_over_seeds_and_trajectories(tmp_path):
     study.write_report(maven + mgn, tmp_path, "python -m experiments.study ...")
     page = (tmp_path / "study.md").read_text()
     assert f"- mgn: lower in 2 of 3 pairs, ratio {ratio:.2f}" in page
+    assert "maven+fit against" not in page  # no fit rows, no second comparison
+    fits = [dict(r, model=r["model"], scripted_fit=True) for r in maven[:1] + mgn[:1]]
+    study.write_report(maven + mgn + fits, tmp_path, "python -m experiments.study ...")
+    page = (tmp_path / "study.md").read_text()
+    with_fit = page[page.index("maven+fit against each model with the fit"):]
+    assert "- mgn+fit: lower in 1 of 2 pairs, ratio 1.41" in with_fit  # (100, 200), (400, 100)
+    assert "- mgn: lower" not in with_fit
 
 
 @pytest.mark.slow
