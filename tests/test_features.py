@@ -61,7 +61,7 @@ def test_averages_independent_noise_as_least_squares_predicts():
         errs.append(np.mean(fit[: 2 * n] ** 2))
     expected = 0.1 * np.sqrt(4 / n)
     assert np.sqrt(np.mean(errs)) == pytest.approx(expected, rel=0.15)
-    assert expected < 0.1 / 3  # 63 vertices a body: well below the per-vertex noise
+    assert np.sqrt(np.mean(errs)) < 0.1 / 3  # 63 vertices a body: well below the noise
 
 
 def test_flat_body_gets_a_finite_fit():
