@@ -46,14 +46,21 @@ class MLP(nn.Module):
 
 
 def layer_stack(layer: type[nn.Module], length: int, scan: bool, carry, context,
-                name: str = "processor", **kwargs):
+                name: str = "processor", unroll: int = 0, **kwargs):
     """`length` processor layers carry -> layer(**kwargs)(carry, context)[0], called inside a
-    parent's compact method: one `nn.scan` over stacked parameters named `name` (compile time
-    flat in depth), or unrolled layers "<name>_0".. (the same map, for checks and profiling).
-    A network with several stacks gives each its own name."""
+    parent's compact method: one `nn.scan` over stacked parameters named `name`, or unrolled
+    layers "<name>_0".. (the same map, for checks and profiling). A network with several stacks
+    gives each its own name.
+
+    `unroll` is the number of layers per iteration of the scan's loop (0 = all of them, so no
+    loop is left). Without a loop the gradient keeps each layer's residuals in buffers of their
+    own instead of slicing them in and out of stacked ones, which makes a training step faster
+    (docs/training.md); 1 keeps compile time flat in depth. The parameters and the map are the
+    same for every value."""
     if scan:
         stack = nn.scan(layer, variable_axes={"params": 0}, split_rngs={"params": True},
-                        in_axes=nn.broadcast, length=length)
+                        in_axes=nn.broadcast, length=length,
+                        unroll=length if unroll <= 0 else min(unroll, length))
         return stack(name=name, **kwargs)(carry, context)[0]
     for i in range(length):
         carry, _ = layer(name=f"{name}_{i}", **kwargs)(carry, context)

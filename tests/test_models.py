@@ -159,6 +159,33 @@ def test_gradients_finite_on_a_batch(name):
     assert float(optax.global_norm(grads["params"])) > 0
 
 
+def _one_per_network_class() -> list[str]:
+    """The first registered model of each network class (its variants stack layers alike)."""
+    first = {}
+    for name, m in REGISTRY.items():
+        first.setdefault(type(m.network(model_config(name), 1)), name)
+    return sorted(first.values())
+
+
+@pytest.mark.parametrize("name", _one_per_network_class())
+def test_unrolling_the_layer_scan_keeps_parameters_and_outputs(name):
+    """`scan_unroll` 1 (a loop over the layers) and 0 (no loop, the default) are one model: the
+    same parameter tree and, on the same parameters, the same network outputs (so the same
+    gradient; tests/test_nn.py checks values and gradients of `layer_stack` itself)."""
+    scene, sample = _case(name, tiny_trajectory())
+    wp = sample.world_pos
+    default = _sim(name)
+    looped = Simulator(default.config._replace(scan_unroll=1), SPEC)
+    variables = trained_variables(default)
+    shapes = lambda sim: jax.eval_shape(sim.init, jax.random.PRNGKey(0), scene, sample)
+    chex.assert_trees_all_equal_shapes_and_dtypes(shapes(looped), shapes(default))
+    forward = lambda sim: jax.jit(lambda v, scene, wp, f: sim._forward(v, scene, *wp, f)[0])(
+        variables, scene, wp, sample.fields[0])
+    y1, y0 = forward(looped), forward(default)
+    chex.assert_trees_all_close(y1, y0, rtol=1e-5, atol=1e-6)
+    assert float(jnp.max(jnp.abs(y0))) > 0
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", NAMES)
 def test_overfit_one_scene(name):

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import chex
+import flax.linen as flax_nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from maven_jax import nn
 from maven_jax.data import NodeType
@@ -148,3 +150,50 @@ def test_noise_and_target_correction():
     np.testing.assert_allclose(noisy[1], frames[1] + noise, atol=1e-6)
     # integrating the corrected target from the noisy state lands on the clean next frame
     np.testing.assert_allclose(noisy[1] + target, frames[2], atol=1e-5)
+
+
+class _Residual(flax_nn.Module):
+    """A processor layer for `layer_stack`: carry + tanh(Dense(carry) * context)."""
+
+    @flax_nn.compact
+    def __call__(self, carry, context):
+        return carry + jnp.tanh(flax_nn.Dense(carry.shape[-1])(carry) * context), None
+
+
+def test_layer_stack_unroll_changes_neither_parameters_nor_loss_nor_gradient():
+    """The scan's `unroll` (0 = every layer in one iteration, 1 = a loop, 2 = a loop with a
+    remainder) keeps the stacked parameters and the map; the unrolled layers "processor_i" carry
+    the same parameters and give the same values."""
+
+    class Net(flax_nn.Module):
+        scan: bool
+        unroll: int
+
+        @flax_nn.compact
+        def __call__(self, x, c):
+            return nn.layer_stack(_Residual, 5, self.scan, x, c, unroll=self.unroll)
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (7, 4))
+    c = jax.random.normal(jax.random.PRNGKey(1), (7, 4))
+    results = {}
+    for scan, unroll in ((True, 0), (True, 1), (True, 2), (False, 0)):
+        net = Net(scan, unroll)
+        params = net.init(jax.random.PRNGKey(2), x, c)["params"]
+        if not scan:  # the scanned stack's parameters, one layer each
+            stacked = results[(True, 1)][0]["processor"]
+            params = {f"processor_{i}": jax.tree_util.tree_map(lambda a, i=i: a[i], stacked)
+                      for i in range(5)}
+        loss = lambda p, net=net: jnp.sum(jnp.square(net.apply({"params": p}, x, c)))
+        results[(scan, unroll)] = (params, *jax.jit(jax.value_and_grad(loss))(params))
+    ref_params, ref_loss, ref_grad = results[(True, 1)]
+    assert jax.tree_util.tree_leaves(ref_params)[0].shape[0] == 5
+    for (scan, _), (params, loss, grad) in results.items():
+        np.testing.assert_allclose(float(loss), float(ref_loss), rtol=1e-6)
+        if scan:
+            chex.assert_trees_all_equal(params, ref_params)
+            chex.assert_trees_all_close(grad, ref_grad, rtol=1e-5, atol=1e-7)
+        else:
+            unstacked = {k: jax.tree_util.tree_map(lambda a, i=i: a[i], ref_grad["processor"])
+                         for i, k in enumerate(sorted(grad, key=lambda k: int(k.split("_")[1])))}
+            chex.assert_trees_all_close(grad, unstacked, rtol=1e-5, atol=1e-7)
+    assert float(optax.global_norm(ref_grad)) > 0

@@ -102,6 +102,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "mlp_layers": 2,
             "aggregator": "paper",
             "scan_layers": True,
+            "scan_unroll": 0,
             "target": "velocity",
             "scripted_fit": SCRIPTED_FIT[dataset],
             "contact": DEFAULT_SEARCH._asdict(),
@@ -138,7 +139,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
 
 # Keys that may change between a checkpoint and a resumed run: they do not affect the result.
 RESUMABLE_KEYS = ("train.checkpoint_every", "train.keep", "train.log_every", "train.prefetch",
-                  "train.minutes", "eval", "generate")
+                  "train.minutes", "model.scan_unroll", "eval", "generate")
 
 
 def _parse_value(text: str):

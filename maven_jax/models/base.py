@@ -46,7 +46,9 @@ class ModelConfig(NamedTuple):
     mlp_layers: int = 2  # hidden layers per MLP, LayerNorm on outputs (MGN convention)
     processor_mlp_layers: int = 1  # hidden layers of the MAVEN/FIGNet processor MLPs (~3.1M)
     aggregator: str = "paper"  # | "equivariant"
-    scan_layers: bool = True  # nn.scan over processor layers (compile time flat in depth)
+    scan_layers: bool = True  # nn.scan over processor layers (stacked parameters)
+    scan_unroll: int = 0  # layers per iteration of that scan's loop (`nn.layer_stack`): 0 = all
+    #   (no loop: a faster training step), 1 = compile time flat in depth
     contact: SearchConfig = DEFAULT_SEARCH  # broad phase of the contact search
     target: str = "velocity"  # what the network predicts for NORMAL vertices (see TARGETS):
     #   "velocity": x^{t+1} - x^t (paper Table 4, first-order update);

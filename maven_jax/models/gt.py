@@ -121,6 +121,7 @@ class GraphTransformer(nn.Module):
     mlp_layers: int = 2
     num_fields: int = 0
     scan_layers: bool = True
+    scan_unroll: int = 0
     heads: int = HEADS
 
     @nn.compact
@@ -130,7 +131,7 @@ class GraphTransformer(nn.Module):
         h, e, w = encode(x, self.latent, self.mlp_layers)
         e, edges = joined_edges(x, e, w)
         h, _ = layer_stack(GtLayer, self.layers, self.scan_layers, (h, e), edges,
-                           latent=self.latent, heads=self.heads)
+                           unroll=self.scan_unroll, latent=self.latent, heads=self.heads)
         return Decoder(self.latent, self.num_fields, self.mlp_layers, name="decoder")(h)
 
 
@@ -140,7 +141,8 @@ class GraphTransformerModel(MeshGraphNetModel):
 
     def network(self, config: ModelConfig, num_fields: int) -> GraphTransformer:
         c = config
-        return GraphTransformer(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers)
+        return GraphTransformer(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers,
+                                c.scan_unroll)
 
 
 GT = GraphTransformerModel("gt", "Graph Transformer: attention over mesh and world edges",

@@ -115,8 +115,8 @@ class Hcmt(GraphTransformer):
             for k in range(num_levels - 1)]
         n_cmt, stages = schedule(self.layers, num_levels)
         stack = lambda length, level, name: layer_stack(
-            HcmtBlock, length, self.scan_layers, h, level, name=name, latent=self.latent,
-            heads=self.heads)
+            HcmtBlock, length, self.scan_layers, h, level, name=name, unroll=self.scan_unroll,
+            latent=self.latent, heads=self.heads)
         h = stack(n_cmt, _Level((mesh, *contact), x.level_mask[0]), "cmt")
         for i, (lv, length) in enumerate(stages):
             h = stack(length, levels[lv], f"hmt_{i}_level{lv}")
@@ -172,7 +172,7 @@ class HcmtModel(MeshGraphNetModel):
 
     def network(self, config: ModelConfig, num_fields: int) -> Hcmt:
         c = config
-        return Hcmt(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers)
+        return Hcmt(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers, c.scan_unroll)
 
 
 HCMT = HcmtModel("hcmt", "HCMT: contact mesh transformer + hierarchical mesh transformer",

@@ -101,11 +101,13 @@ class HoodStage(nn.Module):
     latent: int
     mlp_layers: int
     scan_layers: bool
+    scan_unroll: int
 
     @nn.compact
     def __call__(self, carry, x):
         return layer_stack(HoodBlock, self.blocks, self.scan_layers, carry, x,
-                           latent=self.latent, mlp_layers=self.mlp_layers)
+                           unroll=self.scan_unroll, latent=self.latent,
+                           mlp_layers=self.mlp_layers)
 
 
 class HoodNet(nn.Module):
@@ -116,6 +118,7 @@ class HoodNet(nn.Module):
     mlp_layers: int = 2
     num_fields: int = 0
     scan_layers: bool = True
+    scan_unroll: int = 0
     fine_fraction: float = 0.4
 
     @nn.compact
@@ -137,7 +140,7 @@ class HoodNet(nn.Module):
                 ctx = (x.coarse_senders[lvl - 1], x.coarse_receivers[lvl - 1],
                        x.coarse_mask[lvl - 1], None)
             stage = HoodStage(n, self.latent, self.mlp_layers, self.scan_layers,
-                              name=f"stage{i}_level{lvl}")
+                              self.scan_unroll, name=f"stage{i}_level{lvl}")
             h, edges[lvl], w_out = stage((h, edges[lvl], w if lvl == 0 else None), ctx)
             w = w_out if lvl == 0 else w
         return Decoder(self.latent, self.num_fields, self.mlp_layers, name="decoder")(h)
@@ -194,7 +197,7 @@ class HoodModel(MeshGraphNetModel):
     def network(self, config: ModelConfig, num_fields: int) -> HoodNet:
         c = config
         return HoodNet(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers,
-                       self.fine_fraction)
+                       c.scan_unroll, self.fine_fraction)
 
 
 HOOD = HoodModel("hood", "HOOD: MGN blocks in a U over a 3-level mesh hierarchy, world edges",

@@ -152,6 +152,7 @@ class Maven(nn.Module):
     num_fields: int = 0
     aggregator: str = "paper"
     scan_layers: bool = True
+    scan_unroll: int = 0
     use_cells: bool = True
     geometric_weights: bool = True
     geometric_features: bool = True
@@ -195,7 +196,8 @@ class Maven(nn.Module):
             geom=g, facet_cells=scene.facet_cells, cell_facets=scene.cell_facets, pairs=x.pairs,
         )
         h = mlp("vertex_encoder")(x.vertex)
-        h = layer_stack(MavenLayer, self.layers, self.scan_layers, h, ctx, latent=self.latent,
+        h = layer_stack(MavenLayer, self.layers, self.scan_layers, h, ctx,
+                        unroll=self.scan_unroll, latent=self.latent,
                         mlp_layers=self.processor_mlp_layers, use_cells=self.use_cells)
         return Decoder(self.latent, self.num_fields, self.mlp_layers, name="decoder")(h)
 
@@ -249,7 +251,7 @@ class MavenModel(Model):
     def network(self, config: ModelConfig, num_fields: int) -> Maven:
         c = config
         return Maven(c.latent, c.layers, c.mlp_layers, c.processor_mlp_layers, num_fields,
-                     c.aggregator, c.scan_layers, use_cells=self.use_cells,
+                     c.aggregator, c.scan_layers, c.scan_unroll, use_cells=self.use_cells,
                      geometric_weights=self.geometric_weights,
                      geometric_features=self.geometric_features)
 

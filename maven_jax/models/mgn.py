@@ -72,6 +72,7 @@ class MeshGraphNet(nn.Module):
     mlp_layers: int = 2
     num_fields: int = 0
     scan_layers: bool = True
+    scan_unroll: int = 0
 
     @nn.compact
     def __call__(self, scene: Scene, x: MgnInputs):
@@ -79,7 +80,8 @@ class MeshGraphNet(nn.Module):
         chex.assert_equal_shape([x.senders, x.receivers, x.edge_mask])
         carry = encode(x, self.latent, self.mlp_layers)
         carry = layer_stack(MgnLayer, self.layers, self.scan_layers, carry, x,
-                            latent=self.latent, mlp_layers=self.mlp_layers)
+                            unroll=self.scan_unroll, latent=self.latent,
+                            mlp_layers=self.mlp_layers)
         return Decoder(self.latent, self.num_fields, self.mlp_layers, name="decoder")(carry[0])
 
 
@@ -129,7 +131,8 @@ class MeshGraphNetModel(Model):
 
     def network(self, config: ModelConfig, num_fields: int) -> MeshGraphNet:
         c = config
-        return MeshGraphNet(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers)
+        return MeshGraphNet(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers,
+                            c.scan_unroll)
 
 
 MGN = MeshGraphNetModel("mgn", "MeshGraphNets: vertices as nodes, mesh and world edges",

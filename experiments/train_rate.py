@@ -1,0 +1,109 @@
+"""Paired training rates: the same `experiments.train` command under two sets of config
+overrides, run alternately on one machine, steps/s read from each run's log.
+
+    python -m experiments.train_rate --before model.scan_unroll=1 [--after ...] [--pairs 3]
+        [--steps 60] [--dataset mbd] [--model maven] [--data data/mbd] [--runs runs/train_rate]
+        [--out docs/train_rate.json]
+
+Runs before, after, before, after, ... (`--pairs` of each) so that a drift in the machine's
+speed falls on both sides, each a fresh process training `--steps` steps without evaluation.
+A run's rate is the median steps/s of its logged intervals after the first (which holds the
+compilation; validation is not training time either, `experiments.train`). Writes the JSON
+with every run's rate, both medians and their ratio, the commands and the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from experiments.configs import DEFAULTS, check_name, known
+from experiments.layout import LOG_NAME, default_data_dir, read_log
+
+
+def train_command(dataset: str, model: str, steps: int, data: Path, run: Path,
+                  overrides: list[str]) -> list[str]:
+    """One timed run: the small preset for `steps` steps, logged every 10, no evaluation."""
+    return ["-m", "experiments.train", "--dataset", dataset, "--model", model,
+            "--steps", str(steps), "--data", str(data), "--run", str(run), "--no-eval",
+            "--quiet", "--config.train.log_every=10", f"--config.train.checkpoint_every={steps}",
+            *[f"--config.{o}" for o in overrides]]
+
+
+def run_rate(run: Path) -> float:
+    """Median steps/s of a finished run's logged intervals, the first one (compile) left out."""
+    rates = [e["steps_per_s"] for e in read_log(run / LOG_NAME) if "steps_per_s" in e][1:]
+    if not rates:
+        raise SystemExit(f"{run / LOG_NAME}: fewer than two logged training intervals; "
+                         "pass more --steps")
+    return statistics.median(rates)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--before", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="config overrides of the 'before' runs (without --config.)")
+    p.add_argument("--after", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="config overrides of the 'after' runs (default: none, the defaults)")
+    p.add_argument("--pairs", type=int, default=3)
+    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--dataset", default=DEFAULTS["dataset"], help=f"one of {known('dataset')}")
+    p.add_argument("--model", default=DEFAULTS["model"])
+    p.add_argument("--data", type=Path, help="dataset folder (default data/DATASET)")
+    p.add_argument("--runs", type=Path, default=Path("runs/train_rate"))
+    p.add_argument("--out", type=Path, default=Path("docs/train_rate.json"))
+    a = p.parse_args(argv)
+    try:
+        check_name("dataset", a.dataset)
+        check_name("model", a.model)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    if a.steps < 20 or a.pairs < 1:
+        raise SystemExit("--steps must be at least 20 (two logged intervals) and --pairs >= 1")
+    data = a.data or default_data_dir(a.dataset)
+    sides = {"before": a.before, "after": a.after}
+    rates = {side: [] for side in sides}
+    commands = {side: shlex.join([Path(sys.executable).name, *train_command(
+        a.dataset, a.model, a.steps, data, a.runs / side, o)]) for side, o in sides.items()}
+    for i in range(a.pairs):
+        for side, overrides in sides.items():
+            run = a.runs / f"{side}{i}"
+            shutil.rmtree(run, ignore_errors=True)
+            t0 = time.perf_counter()
+            cmd = train_command(a.dataset, a.model, a.steps, data, run, overrides)
+            done = subprocess.run([sys.executable, *cmd])
+            if done.returncode:
+                raise SystemExit(f"{run}: training exited with {done.returncode}")
+            rates[side].append(run_rate(run))
+            print(f"pair {i} {side}: {rates[side][-1]:.3f} steps/s "
+                  f"({time.perf_counter() - t0:.0f} s wall)", flush=True)
+    median = {side: statistics.median(r) for side, r in rates.items()}
+    result = {
+        "dataset": a.dataset, "model": a.model, "steps": a.steps, "pairs": a.pairs,
+        "before": {"overrides": a.before, "command": commands["before"],
+                   "steps_per_s": rates["before"], "median": median["before"]},
+        "after": {"overrides": a.after, "command": commands["after"],
+                  "steps_per_s": rates["after"], "median": median["after"]},
+        "speedup": median["after"] / median["before"],
+        "pairs_faster": sum(b > f for f, b in zip(rates["before"], rates["after"])),
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+    }
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"before {median['before']:.3f}, after {median['after']:.3f} steps/s: "
+          f"{result['speedup']:.2f}x ({result['pairs_faster']} of {a.pairs} pairs faster); "
+          f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
