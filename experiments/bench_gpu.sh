@@ -1,8 +1,15 @@
 #!/usr/bin/env bash
-# Speed benchmark on a GPU machine in one short call (a few minutes): MAVEN and MGN (override
-# with MODELS=...) at paper sizes on the MBD-, DP- and CG-size scenes, quick settings, no
-# ground-truth solver (it runs on the CPU and is measured by `make bench`). Writes
-# docs/benchmarks_gpu.json and docs/benchmarks_gpu.md with the GPU named in every record.
+# The GPU check in one prepared script, in three parts (each under its own time limit):
+#   1. speed benchmark: MAVEN and MGN (override with MODELS=...) at paper sizes on the MBD-, DP-
+#      and CG-size scenes, quick settings, no ground-truth solver (it runs on the CPU and is
+#      measured by `make bench`) -> docs/benchmarks_gpu.json, docs/benchmarks_gpu.md;
+#   2. training rate of the `paper` preset (MAVEN 96 x 15, batch 8) with float32 and with
+#      bfloat16 matrix products (model.matmul_dtype), paired, TRAIN_STEPS steps each, on a
+#      small generated mbd dataset (made here with every core when data/mbd is absent)
+#      -> docs/train_rate_gpu.json (steps/s of both, their ratio, the GPU named);
+#   3. a bfloat16 `paper` training of LONG_STEPS steps (a few thousand) evaluated on the test
+#      split -> docs/benchmarks_gpu_train.json (its metrics.json: rollout ms/step, errors).
+# Set PARTS=1,2 (etc.) to run some of them only.
 #
 # Needs a CUDA build of jaxlib matching jax 0.10.2 in the environment, e.g.
 #   .venv/bin/pip install "jax[cuda12]==0.10.2"
@@ -10,15 +17,36 @@
 # one-line message when jax does not see a GPU.
 #
 # Usage: experiments/bench_gpu.sh [extra benchmark flags], env PY=python MODELS=... SCENES=...
+#        PARTS=1,2,3 TRAIN_STEPS=200 LONG_STEPS=3000 LONG_MINUTES=6
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 [ -x "$PY" ] || PY=python3
+PARTS=${PARTS:-1,2,3}
 "$PY" -c 'import jax, sys
 backend = jax.default_backend()
 if backend != "gpu":
     sys.exit(f"bench_gpu.sh: jax backend is {backend!r}, not gpu (install a CUDA jaxlib)")
 print("GPU:", jax.devices()[0].device_kind)'
-exec timeout "${BENCH_TIMEOUT:-540}" "$PY" -m experiments.benchmark --quick --fem-steps 0 \
-  --models "${MODELS:-maven,mgn}" --scenes "${SCENES:-mbd,dp,cg}" \
-  --out-json docs/benchmarks_gpu.json --out-md docs/benchmarks_gpu.md "$@"
+part() { [[ ",$PARTS," == *",$1,"* ]]; }
+
+if part 1; then
+  timeout "${BENCH_TIMEOUT:-300}" "$PY" -m experiments.benchmark --quick --fem-steps 0 \
+    --models "${MODELS:-maven,mgn}" --scenes "${SCENES:-mbd,dp,cg}" \
+    --out-json docs/benchmarks_gpu.json --out-md docs/benchmarks_gpu.md "$@"
+fi
+if part 2 || part 3; then
+  [ -f data/mbd/meta.json ] || "$PY" -m data_tools.generate mbd --out data/mbd \
+    --workers "$(nproc)"
+fi
+if part 2; then
+  timeout "${RATE_TIMEOUT:-300}" "$PY" -m experiments.train_rate --preset paper --pairs 1 \
+    --steps "${TRAIN_STEPS:-200}" --before model.matmul_dtype=float32 \
+    --after model.matmul_dtype=bfloat16 --runs runs/gpu_rate --out docs/train_rate_gpu.json
+fi
+if part 3; then
+  timeout "${LONG_TIMEOUT:-540}" "$PY" -m experiments.train --preset paper \
+    --steps "${LONG_STEPS:-3000}" --minutes "${LONG_MINUTES:-6}" --run runs/gpu_paper_bf16 \
+    --config.model.matmul_dtype=bfloat16 --config.train.checkpoint_every=500 --quiet
+  cp runs/gpu_paper_bf16/metrics.json docs/benchmarks_gpu_train.json
+fi

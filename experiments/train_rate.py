@@ -2,7 +2,8 @@
 overrides, run alternately on one machine, steps/s read from each run's log.
 
     python -m experiments.train_rate --before model.scan_unroll=1 [--after ...] [--pairs 3]
-        [--steps 60] [--dataset mbd] [--model maven] [--data data/mbd] [--runs runs/train_rate]
+        [--steps 60] [--dataset mbd] [--model maven] [--preset small] [--data data/mbd]
+        [--runs runs/train_rate]
         [--out docs/train_rate.json]
 
 Runs before, after, before, after, ... (`--pairs` of each) so that a drift in the machine's
@@ -30,11 +31,12 @@ from experiments.configs import DEFAULTS, check_name, known
 from experiments.layout import LOG_NAME, default_data_dir, read_log
 
 
-def train_command(dataset: str, model: str, steps: int, data: Path, run: Path,
+def train_command(dataset: str, model: str, preset: str, steps: int, data: Path, run: Path,
                   overrides: list[str]) -> list[str]:
-    """One timed run: the small preset for `steps` steps, logged every 10, no evaluation."""
+    """One timed run: `steps` steps of the preset, logged every 10, no evaluation."""
     return ["-m", "experiments.train", "--dataset", dataset, "--model", model,
-            "--steps", str(steps), "--data", str(data), "--run", str(run), "--no-eval",
+            "--preset", preset, "--steps", str(steps), "--data", str(data), "--run", str(run),
+            "--no-eval",
             "--quiet", "--config.train.log_every=10", f"--config.train.checkpoint_every={steps}",
             *[f"--config.{o}" for o in overrides]]
 
@@ -48,6 +50,14 @@ def run_rate(run: Path) -> float:
     return statistics.median(rates)
 
 
+def device() -> str:
+    """The device the runs trained on, asked of a child process: this one leaves the
+    accelerator to the runs (a GPU backend here would take their memory)."""
+    code = "from experiments.benchmark.timing import device_name; print(device_name())"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True).stdout.strip()
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--before", nargs="*", default=[], metavar="KEY=VALUE",
@@ -58,6 +68,7 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--dataset", default=DEFAULTS["dataset"], help=f"one of {known('dataset')}")
     p.add_argument("--model", default=DEFAULTS["model"])
+    p.add_argument("--preset", default=DEFAULTS["preset"], help=f"one of {known('preset')}")
     p.add_argument("--data", type=Path, help="dataset folder (default data/DATASET)")
     p.add_argument("--runs", type=Path, default=Path("runs/train_rate"))
     p.add_argument("--out", type=Path, default=Path("docs/train_rate.json"))
@@ -65,6 +76,7 @@ def main(argv=None) -> None:
     try:
         check_name("dataset", a.dataset)
         check_name("model", a.model)
+        check_name("preset", a.preset)
     except ValueError as e:
         raise SystemExit(str(e)) from None
     if a.steps < 20 or a.pairs < 1:
@@ -73,13 +85,14 @@ def main(argv=None) -> None:
     sides = {"before": a.before, "after": a.after}
     rates = {side: [] for side in sides}
     commands = {side: shlex.join([Path(sys.executable).name, *train_command(
-        a.dataset, a.model, a.steps, data, a.runs / side, o)]) for side, o in sides.items()}
+        a.dataset, a.model, a.preset, a.steps, data, a.runs / side, o)])
+        for side, o in sides.items()}
     for i in range(a.pairs):
         for side, overrides in sides.items():
             run = a.runs / f"{side}{i}"
             shutil.rmtree(run, ignore_errors=True)
             t0 = time.perf_counter()
-            cmd = train_command(a.dataset, a.model, a.steps, data, run, overrides)
+            cmd = train_command(a.dataset, a.model, a.preset, a.steps, data, run, overrides)
             done = subprocess.run([sys.executable, *cmd])
             if done.returncode:
                 raise SystemExit(f"{run}: training exited with {done.returncode}")
@@ -88,7 +101,8 @@ def main(argv=None) -> None:
                   f"({time.perf_counter() - t0:.0f} s wall)", flush=True)
     median = {side: statistics.median(r) for side, r in rates.items()}
     result = {
-        "dataset": a.dataset, "model": a.model, "steps": a.steps, "pairs": a.pairs,
+        "dataset": a.dataset, "model": a.model, "preset": a.preset, "steps": a.steps,
+        "pairs": a.pairs,
         "before": {"overrides": a.before, "command": commands["before"],
                    "steps_per_s": rates["before"], "median": median["before"]},
         "after": {"overrides": a.after, "command": commands["after"],
@@ -96,6 +110,7 @@ def main(argv=None) -> None:
         "speedup": median["after"] / median["before"],
         "pairs_faster": sum(b > f for f, b in zip(rates["before"], rates["after"])),
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "device": device(),
         "date": time.strftime("%Y-%m-%d %H:%M"),
     }
     a.out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,11 +1,15 @@
 """Shared network pieces: MLPs with LayerNorm, masked segment aggregators, online Gaussian
-normalisers (MeshGraphNets convention), training noise with the MGN target correction, one-hot.
+normalisers (MeshGraphNets convention), training noise with the MGN target correction, one-hot,
+and the precision of the networks' matrix products (`matmul_dtype`, `Dense`).
 
 Everything here is a pure function of pytrees (or a small flax module) and works under jit/vmap.
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import functools
 from typing import NamedTuple
 
 import chex
@@ -18,6 +22,49 @@ from maven_jax.types import NodeType
 STD_EPSILON = 1e-8
 REL_EPSILON = 1e-2
 MAX_COUNT = 1e8  # rows after which a normaliser stops accumulating (MGN: 1e6 calls)
+
+# What the Dense layers multiply in: "float32", or "bfloat16" (operands rounded to bfloat16,
+# products accumulated and returned in float32: tensor-core speed on a GPU). Parameters,
+# biases, LayerNorm, aggregations and normalisers stay float32 either way.
+MATMUL_DTYPES = ("float32", "bfloat16")
+_MATMUL_DTYPE = contextvars.ContextVar("maven_jax_matmul_dtype", default="float32")
+
+
+@contextlib.contextmanager
+def matmul_dtype(name: str):
+    """Trace the `Dense` layers called inside in `name` (one of MATMUL_DTYPES)."""
+    if name not in MATMUL_DTYPES:
+        raise ValueError(f"unknown matmul dtype {name!r}; known: {', '.join(MATMUL_DTYPES)}")
+    token = _MATMUL_DTYPE.set(name)
+    try:
+        yield
+    finally:
+        _MATMUL_DTYPE.reset(token)
+
+
+def uses_matmul_dtype(call):
+    """Decorate a network's `__call__` (under `nn.compact`) to trace its layers in the
+    module's `matmul_dtype` attribute."""
+
+    @functools.wraps(call)
+    def wrapped(self, *args, **kwargs):
+        with matmul_dtype(self.matmul_dtype):
+            return call(self, *args, **kwargs)
+
+    return wrapped
+
+
+def _dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+    """`lax.dot_general` in the traced matmul dtype (float32 results)."""
+    if _MATMUL_DTYPE.get() == "bfloat16":
+        return jax.lax.dot_general(lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16),
+                                   dimension_numbers, precision,
+                                   preferred_element_type=jnp.float32)
+    return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision,
+                               preferred_element_type=preferred_element_type)
+
+
+Dense = functools.partial(nn.Dense, dot_general=_dot_general)  # every network's dense layer
 
 
 class MLP(nn.Module):
@@ -36,12 +83,12 @@ class MLP(nn.Module):
     def __call__(self, *inputs: jnp.ndarray) -> jnp.ndarray:
         width = self.hidden if self.num_hidden else self.features
         x = sum(
-            nn.Dense(width, use_bias=False, name=f"in_{i}")(a) for i, a in enumerate(inputs)
+            Dense(width, use_bias=False, name=f"in_{i}")(a) for i, a in enumerate(inputs)
         ) + self.param("in_bias", nn.initializers.zeros, (width,))
         for i in range(self.num_hidden):
             x = nn.relu(x)
             last = i == self.num_hidden - 1
-            x = nn.Dense(self.features if last else self.hidden, name=f"dense_{i}")(x)
+            x = Dense(self.features if last else self.hidden, name=f"dense_{i}")(x)
         return nn.LayerNorm(name="norm")(x) if self.layer_norm else x
 
 
@@ -75,7 +122,7 @@ class FFN(nn.Module):
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
-        return nn.Dense(self.features)(nn.relu(nn.Dense(self.hidden)(x)))
+        return Dense(self.features)(nn.relu(Dense(self.hidden)(x)))
 
 
 class Decoder(nn.Module):

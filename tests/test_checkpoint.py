@@ -20,7 +20,7 @@ from experiments.checkpoint import (
     ConfigMismatch,
     config_differences,
 )
-from experiments.configs import get_config
+from experiments.configs import ADDED_KEYS, config_from_dict, get_config
 
 
 def _state(seed: int):
@@ -78,6 +78,22 @@ def test_config_mismatch_is_refused_by_name(tmp_path):
     assert config_differences(config.to_dict(), cadence.to_dict()) == []
     with Checkpointer(tmp_path, cadence.to_dict()) as ck:
         _assert_trees_equal(ck.restore(1, _state(0)), _state(1))
+
+
+def test_a_config_written_before_a_key_existed_reads_it_as_it_was_trained():
+    """A run or checkpoint config from before `ADDED_KEYS` existed: no scripted fit (although
+    mbd's default now has it), the looped scan, float32 products."""
+    old = get_config("mbd", "maven", "tiny").to_dict()
+    for key in ADDED_KEYS:
+        group, leaf = key.split(".")
+        del old[group][leaf]
+    config = config_from_dict(old)
+    assert (config.model.scripted_fit, config.model.scan_unroll, config.model.matmul_dtype) == \
+        (False, 1, "float32")
+    assert get_config("mbd", "maven", "tiny").model.scripted_fit  # what a new run gets
+    assert config_differences(old, config.to_dict()) == []
+    now = get_config("mbd", "maven", "tiny").to_dict()
+    assert config_differences(old, now) == ["model.scripted_fit: checkpoint False, now True"]
 
 
 SAVER = textwrap.dedent("""

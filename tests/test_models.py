@@ -51,6 +51,8 @@ def test_registry_entries_and_defaults():
     assert (model_config("mgn").latent, model_config("maven").latent) == (128, 96)
     with pytest.raises(ValueError, match="unknown model 'nope'; known: maven, mgn"):
         get_model("nope")
+    with pytest.raises(ValueError, match="unknown matmul_dtype 'fp8'; known: float32, bfloat16"):
+        Simulator(model_config("maven", matmul_dtype="fp8"), SPEC)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -184,6 +186,24 @@ def test_unrolling_the_layer_scan_keeps_parameters_and_outputs(name):
     y1, y0 = forward(looped), forward(default)
     chex.assert_trees_all_close(y1, y0, rtol=1e-5, atol=1e-6)
     assert float(jnp.max(jnp.abs(y0))) > 0
+
+
+@pytest.mark.parametrize("name", _one_per_network_class())
+def test_bfloat16_products_reach_every_network_and_stay_close(name):
+    """`matmul_dtype="bfloat16"` changes the outputs of every network class (its layers are
+    traced in it) by about bfloat16's rounding, on the same float32 parameters."""
+    scene, sample = _case(name, tiny_trajectory())
+    wp = sample.world_pos
+    default = _sim(name)
+    variables = trained_variables(default)
+    forward = lambda sim: np.asarray(jax.jit(
+        lambda v, scene, wp, f: sim._forward(v, scene, *wp, f)[0])(
+        variables, scene, wp, sample.fields[0]))
+    y32 = forward(default)
+    y16 = forward(Simulator(default.config._replace(matmul_dtype="bfloat16"), SPEC))
+    assert np.all(np.isfinite(y16)) and not np.array_equal(y16, y32)
+    scale = np.max(np.abs(y32))
+    assert np.max(np.abs(y16 - y32)) < 0.1 * scale, (np.max(np.abs(y16 - y32)), scale)
 
 
 @pytest.mark.slow

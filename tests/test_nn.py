@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
 from maven_jax import nn
 from maven_jax.data import NodeType
@@ -197,3 +198,34 @@ def test_layer_stack_unroll_changes_neither_parameters_nor_loss_nor_gradient():
                          for i, k in enumerate(sorted(grad, key=lambda k: int(k.split("_")[1])))}
             chex.assert_trees_all_close(grad, unstacked, rtol=1e-5, atol=1e-7)
     assert float(optax.global_norm(ref_grad)) > 0
+
+
+class MatmulDtypeTest(chex.TestCase):
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_dense_multiplies_in_the_traced_matmul_dtype(self):
+        """Under matmul_dtype("bfloat16") a Dense layer is the product of bfloat16-rounded operands
+        accumulated in float32 (against numpy in float64 on the rounded operands), with float32
+        parameters and output; outside it the float32 product."""
+        x = np.random.default_rng(0).standard_normal((64, 48)).astype(np.float32)
+        layer = nn.Dense(32)
+        params = layer.init(jax.random.PRNGKey(0), x)
+        kernel, bias = (np.asarray(params["params"][k]) for k in ("kernel", "bias"))
+        rounded = lambda a: a.astype(jnp.bfloat16).astype(np.float64)
+        exact, in_bf16 = x.astype(np.float64) @ kernel + bias, rounded(x) @ rounded(kernel) + bias
+
+        def apply(name):
+            @self.variant
+            def f(p, x):
+                with nn.matmul_dtype(name):
+                    return layer.apply(p, x)
+            return f(params, x)
+
+        y32, y16 = apply("float32"), apply("bfloat16")
+        chex.assert_type([y32, y16], [jnp.float32, jnp.float32])
+        assert params["params"]["kernel"].dtype == jnp.float32
+        np.testing.assert_allclose(y32, exact, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(y16, in_bf16, rtol=1e-5, atol=1e-5)
+        assert np.max(np.abs(np.asarray(y16) - exact)) > 1e-3  # the rounding is there
+        with pytest.raises(ValueError, match="unknown matmul dtype 'float16'; known: float32, "
+                                             "bfloat16"), nn.matmul_dtype("float16"):
+            pass

@@ -23,6 +23,7 @@ from experiments import factory, layout, train
 from experiments.checkpoint import Checkpointer
 from experiments.configs import get_config
 from maven_jax.data import Dataset
+from maven_jax.simulator import DataSpec
 
 # 2 devices vs 1: the batch mean is reduced in another order. Measured over 30 steps: loss
 # curves within 3e-7 relative. Parameters: within 2e-5 absolute, the largest gap in a bias that
@@ -52,6 +53,12 @@ def test_cli_rejects_unknown_names(capsys):
     args, config = train.parse_args(["--steps", "7", "--config.model.latent=24"])
     assert (config.train.steps, config.model.latent) == (7, 24)
     assert args.run == Path("runs/mbd-maven") and args.data == Path("data/mbd")
+
+
+def test_the_gpu_preset_multiplies_in_bfloat16_and_the_cpu_presets_in_float32():
+    dtype = lambda preset: factory.make_simulator(get_config("mbd", "maven", preset),
+                                                  DataSpec()).config.matmul_dtype
+    assert (dtype("paper"), dtype("small"), dtype("tiny")) == ("bfloat16", "float32", "float32")
 
 
 def test_learning_rate_decays_from_1e_4_to_1e_5():

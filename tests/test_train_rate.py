@@ -31,8 +31,8 @@ def test_a_run_with_one_interval_is_refused_by_name(tmp_path):
 
 
 def test_the_command_trains_without_evaluation_and_applies_the_overrides(tmp_path):
-    cmd = train_rate.train_command("mbd", "maven", 40, tmp_path / "d", tmp_path / "r",
+    cmd = train_rate.train_command("mbd", "maven", "small", 40, tmp_path / "d", tmp_path / "r",
                                    ["model.scan_unroll=1"])
     assert cmd[:2] == ["-m", "experiments.train"] and "--no-eval" in cmd
-    assert cmd[cmd.index("--steps") + 1] == "40"
+    assert cmd[cmd.index("--steps") + 1] == "40" and cmd[cmd.index("--preset") + 1] == "small"
     assert "--config.model.scan_unroll=1" in cmd and "--config.train.checkpoint_every=40" in cmd

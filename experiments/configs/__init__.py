@@ -1,6 +1,7 @@
 """Experiment configurations (ml_collections); everything lives in `base.py`."""
 
 from experiments.configs.base import (
+    ADDED_KEYS,
     DATASETS,
     DEFAULTS,
     MODELS,
@@ -17,7 +18,7 @@ from experiments.configs.base import (
 )
 
 __all__ = [
-    "DATASETS", "DEFAULTS", "MODELS", "PRESETS", "RESUMABLE_KEYS", "SCRIPTED_FIT",
+    "ADDED_KEYS", "DATASETS", "DEFAULTS", "MODELS", "PRESETS", "RESUMABLE_KEYS", "SCRIPTED_FIT",
     "apply_overrides", "check_name", "config_from_dict", "dataset_family", "flatten", "get_config",
     "known",
 ]

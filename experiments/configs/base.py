@@ -4,7 +4,9 @@
 applies command-line `--config.a.b=value` strings to it (type-checked by ConfigDict).
 
 Presets:
-- `paper`: the paper's budget (1M steps, batch 8, hidden/layers of Table 3); a GPU-scale run.
+- `paper`: the paper's budget (1M steps, batch 8, hidden/layers of Table 3); a GPU-scale run,
+  with bfloat16 matrix products (`model.matmul_dtype`; measured in docs/training.md; on a CPU,
+  where XLA emulates them, pass `--config.model.matmul_dtype=float32`).
 - `small`: what trains to a meaningful result on two CPU cores in about 10-20 minutes on the
   `small` generated dataset (sizes chosen by measuring, see docs/results.md).
 - `tiny`: seconds; used by the tests (latent 16, 2 layers, a generated `tiny` dataset).
@@ -50,11 +52,14 @@ MODELS = {name: dict(latent=m.latent, layers=m.layers) for name, m in REGISTRY.i
 # docs/training.md chose for two CPU cores: the checkpoint is picked by validation rollout error.
 PRESETS = {
     "paper": dict(latent_div=1, layers=15, steps=1_000_000, lr=(1e-4, 1e-5), norm_warmup=1000,
-                  checkpoint_every=10_000, log_every=100, valid_batches=16, gen="paper"),
+                  checkpoint_every=10_000, log_every=100, valid_batches=16, gen="paper",
+                  matmul_dtype="bfloat16"),
     "small": dict(latent_div=3, layers=3, steps=1000, lr=(1e-3, 1e-4), norm_warmup=20,
-                  checkpoint_every=100, log_every=10, valid_batches=4, gen="small"),
+                  checkpoint_every=100, log_every=10, valid_batches=4, gen="small",
+                  matmul_dtype="float32"),
     "tiny": dict(latent_div=6, layers=2, steps=30, lr=(1e-4, 1e-5), norm_warmup=2,
-                 checkpoint_every=10, log_every=1, valid_batches=1, gen="tiny"),
+                 checkpoint_every=10, log_every=1, valid_batches=1, gen="tiny",
+                 matmul_dtype="float32"),
 }
 
 
@@ -103,6 +108,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "aggregator": "paper",
             "scan_layers": True,
             "scan_unroll": 0,
+            "matmul_dtype": p["matmul_dtype"],
             "target": "velocity",
             "scripted_fit": SCRIPTED_FIT[dataset],
             "contact": DEFAULT_SEARCH._asdict(),
@@ -136,6 +142,11 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
                          preset=p["gen"], seed=0, workers=2),
     })
 
+
+# Keys added after runs were first written, each with the value that a run written before it
+# existed was trained with: `config_from_dict` and the checkpoint check read an absent key so.
+ADDED_KEYS = {"model.scripted_fit": False, "model.scan_unroll": 1,
+              "model.matmul_dtype": "float32"}
 
 # Keys that may change between a checkpoint and a resumed run: they do not affect the result.
 RESUMABLE_KEYS = ("train.checkpoint_every", "train.keep", "train.log_every", "train.prefetch",
@@ -189,5 +200,5 @@ def flatten(config: ml_collections.ConfigDict | dict, prefix: str = "") -> dict:
 def config_from_dict(d: dict) -> ml_collections.ConfigDict:
     """Rebuild a config saved as JSON (lists back to tuples where the defaults have tuples)."""
     base = get_config(d["dataset"], d["model"]["name"], d["preset"])
-    items = [f"{k}={v!r}" for k, v in flatten(d).items()]
+    items = [f"{k}={v!r}" for k, v in {**ADDED_KEYS, **flatten(d)}.items()]
     return apply_overrides(base, items)

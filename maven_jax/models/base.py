@@ -31,6 +31,7 @@ import jax.numpy as jnp
 
 from maven_jax.contact import DEFAULT_SEARCH, ContactPairs, SearchConfig
 from maven_jax.hierarchy import RULES
+from maven_jax.nn import MATMUL_DTYPES
 from maven_jax.scene import Scene
 
 SEARCHES = ("facets", "world_edges", "none")  # what `Model.search` may name
@@ -49,6 +50,8 @@ class ModelConfig(NamedTuple):
     scan_layers: bool = True  # nn.scan over processor layers (stacked parameters)
     scan_unroll: int = 0  # layers per iteration of that scan's loop (`nn.layer_stack`): 0 = all
     #   (no loop: a faster training step), 1 = compile time flat in depth
+    matmul_dtype: str = "float32"  # | "bfloat16": the networks' matrix products in bfloat16 with
+    #   float32 accumulation (`maven_jax.nn.matmul_dtype`; everything else stays float32)
     contact: SearchConfig = DEFAULT_SEARCH  # broad phase of the contact search
     target: str = "velocity"  # what the network predicts for NORMAL vertices (see TARGETS):
     #   "velocity": x^{t+1} - x^t (paper Table 4, first-order update);
@@ -92,6 +95,9 @@ class Model(abc.ABC):
         own extends this."""
         if config.name != self.name:
             raise ValueError(f"config for model {config.name!r} given to {self.name!r}")
+        if config.matmul_dtype not in MATMUL_DTYPES:
+            raise ValueError(f"unknown matmul_dtype {config.matmul_dtype!r}; known: "
+                             f"{', '.join(MATMUL_DTYPES)}")
 
     @abc.abstractmethod
     def geometry(self, scene: Scene, pos: jnp.ndarray) -> Any:

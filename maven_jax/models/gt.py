@@ -26,7 +26,15 @@ import jax.numpy as jnp
 
 from maven_jax.models.base import ModelConfig
 from maven_jax.models.mgn import MeshGraphNetModel, MgnInputs, encode
-from maven_jax.nn import FFN, Decoder, layer_stack, segment_softmax, segment_sum
+from maven_jax.nn import (
+    FFN,
+    Decoder,
+    Dense,
+    layer_stack,
+    segment_softmax,
+    segment_sum,
+    uses_matmul_dtype,
+)
 from maven_jax.scene import Scene
 
 HEADS = 4  # attention heads of GT and HCMT (HCMT's code: num_heads = 4)
@@ -76,7 +84,7 @@ class EdgeAttention(nn.Module):
     @nn.compact
     def __call__(self, h: jnp.ndarray, edge_sets: Sequence[tuple[jnp.ndarray, EdgeSet]]):
         dim = max(1, self.latent // self.heads)
-        proj = lambda name: nn.Dense(self.heads * dim, use_bias=False, name=name)
+        proj = lambda name: Dense(self.heads * dim, use_bias=False, name=name)
         split = lambda a: a.reshape(a.shape[0], self.heads, dim)
         q, k, v = (split(proj(n)(h)) for n in ("query", "key", "value"))
         to_edge, to_gate = proj("edge"), proj("gate") if self.gate else None
@@ -96,8 +104,8 @@ class GtLayer(nn.Module):
     def __call__(self, carry, edges: EdgeSet):
         h, e = carry
         att, = EdgeAttention(self.latent, self.heads, name="attention")(h, [(e, edges)])
-        h = nn.LayerNorm(name="norm_h1")(h + nn.Dense(self.latent, name="out_h")(att.message))
-        e = nn.LayerNorm(name="norm_e1")(e + nn.Dense(self.latent, name="out_e")(att.score))
+        h = nn.LayerNorm(name="norm_h1")(h + Dense(self.latent, name="out_h")(att.message))
+        e = nn.LayerNorm(name="norm_e1")(e + Dense(self.latent, name="out_e")(att.score))
         h = nn.LayerNorm(name="norm_h2")(h + FFN(self.latent, 2 * self.latent, name="ffn_h")(h))
         e = nn.LayerNorm(name="norm_e2")(e + FFN(self.latent, 2 * self.latent, name="ffn_e")(e))
         return (h, e), None
@@ -122,9 +130,11 @@ class GraphTransformer(nn.Module):
     num_fields: int = 0
     scan_layers: bool = True
     scan_unroll: int = 0
+    matmul_dtype: str = "float32"
     heads: int = HEADS
 
     @nn.compact
+    @uses_matmul_dtype
     def __call__(self, scene: Scene, x: MgnInputs):
         chex.assert_shape(x.vertex, (scene.node_type.shape[0], None))
         chex.assert_equal_shape([x.senders, x.receivers, x.edge_mask])
@@ -142,7 +152,7 @@ class GraphTransformerModel(MeshGraphNetModel):
     def network(self, config: ModelConfig, num_fields: int) -> GraphTransformer:
         c = config
         return GraphTransformer(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers,
-                                c.scan_unroll)
+                                c.scan_unroll, c.matmul_dtype)
 
 
 GT = GraphTransformerModel("gt", "Graph Transformer: attention over mesh and world edges",

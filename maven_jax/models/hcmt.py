@@ -29,7 +29,7 @@ from maven_jax import features as feat
 from maven_jax.models.base import ModelConfig, Raw, Step
 from maven_jax.models.gt import HEADS, EdgeAttention, EdgeSet, GraphTransformer
 from maven_jax.models.mgn import MeshGeometry, MeshGraphNetModel, MgnInputs, encode
-from maven_jax.nn import MLP, Decoder, layer_stack
+from maven_jax.nn import MLP, Decoder, Dense, layer_stack, uses_matmul_dtype
 from maven_jax.scene import Scene
 
 
@@ -83,7 +83,7 @@ class HcmtBlock(nn.Module):
                 for k, (e, es) in enumerate(level.edge_sets)]
         att = EdgeAttention(self.latent, self.heads, gate=True, name="attention")(
             nn.LayerNorm(name="norm_1")(h), sets)
-        u = h + sum(nn.Dense(self.latent, use_bias=False, name=f"out_{k}")(a.message)
+        u = h + sum(Dense(self.latent, use_bias=False, name=f"out_{k}")(a.message)
                     for k, a in enumerate(att))
         ffn = MLP(self.latent, self.latent, 2, layer_norm=False, name="ffn")
         u = u + ffn(nn.LayerNorm(name="norm_2")(u))
@@ -96,6 +96,7 @@ class Hcmt(GraphTransformer):
     its own processor."""
 
     @nn.compact
+    @uses_matmul_dtype
     def __call__(self, scene: Scene, x: HcmtInputs):
         m = x.mesh
         num_v = scene.node_type.shape[0]
@@ -172,7 +173,8 @@ class HcmtModel(MeshGraphNetModel):
 
     def network(self, config: ModelConfig, num_fields: int) -> Hcmt:
         c = config
-        return Hcmt(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers, c.scan_unroll)
+        return Hcmt(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers, c.scan_unroll,
+                    c.matmul_dtype)
 
 
 HCMT = HcmtModel("hcmt", "HCMT: contact mesh transformer + hierarchical mesh transformer",

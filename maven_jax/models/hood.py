@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from maven_jax import features as feat
 from maven_jax.models.base import ModelConfig, Raw, Step
 from maven_jax.models.mgn import MeshGeometry, MeshGraphNetModel, MgnInputs, encode
-from maven_jax.nn import MLP, Decoder, layer_stack, segment_sum
+from maven_jax.nn import MLP, Decoder, layer_stack, segment_sum, uses_matmul_dtype
 from maven_jax.scene import Scene
 
 
@@ -119,9 +119,11 @@ class HoodNet(nn.Module):
     num_fields: int = 0
     scan_layers: bool = True
     scan_unroll: int = 0
+    matmul_dtype: str = "float32"
     fine_fraction: float = 0.4
 
     @nn.compact
+    @uses_matmul_dtype
     def __call__(self, scene: Scene, x: HoodInputs):
         levels = scene.hierarchy.level_mask.shape[0]  # `HoodModel.features` checked it is there
         g = x.mgn
@@ -197,7 +199,7 @@ class HoodModel(MeshGraphNetModel):
     def network(self, config: ModelConfig, num_fields: int) -> HoodNet:
         c = config
         return HoodNet(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers,
-                       c.scan_unroll, self.fine_fraction)
+                       c.scan_unroll, c.matmul_dtype, self.fine_fraction)
 
 
 HOOD = HoodModel("hood", "HOOD: MGN blocks in a U over a 3-level mesh hierarchy, world edges",

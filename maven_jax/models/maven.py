@@ -28,7 +28,15 @@ from maven_jax.contact import ContactPairs
 from maven_jax.features import StepGeometry
 from maven_jax.models.base import Model, ModelConfig, Raw, Step
 from maven_jax.models.mgn import MeshGraphNetModel
-from maven_jax.nn import FFN, MLP, Decoder, layer_stack, masked_softmax, segment_sum
+from maven_jax.nn import (
+    FFN,
+    MLP,
+    Decoder,
+    layer_stack,
+    masked_softmax,
+    segment_sum,
+    uses_matmul_dtype,
+)
 from maven_jax.scene import Scene
 
 AGGREGATORS = ("paper", "equivariant")
@@ -153,11 +161,13 @@ class Maven(nn.Module):
     aggregator: str = "paper"
     scan_layers: bool = True
     scan_unroll: int = 0
+    matmul_dtype: str = "float32"
     use_cells: bool = True
     geometric_weights: bool = True
     geometric_features: bool = True
 
     @nn.compact
+    @uses_matmul_dtype
     def __call__(self, scene: Scene, x: MavenInputs):
         g = x.geom
         num_v = x.vertex.shape[0]
@@ -251,7 +261,8 @@ class MavenModel(Model):
     def network(self, config: ModelConfig, num_fields: int) -> Maven:
         c = config
         return Maven(c.latent, c.layers, c.mlp_layers, c.processor_mlp_layers, num_fields,
-                     c.aggregator, c.scan_layers, c.scan_unroll, use_cells=self.use_cells,
+                     c.aggregator, c.scan_layers, c.scan_unroll, c.matmul_dtype,
+                     use_cells=self.use_cells,
                      geometric_weights=self.geometric_weights,
                      geometric_features=self.geometric_features)
 

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from maven_jax import features as feat
 from maven_jax.contact import ContactPairs
 from maven_jax.models.base import Model, ModelConfig, Raw, Step
-from maven_jax.nn import MLP, Decoder, layer_stack, segment_sum
+from maven_jax.nn import MLP, Decoder, layer_stack, segment_sum, uses_matmul_dtype
 from maven_jax.scene import Scene
 
 
@@ -73,8 +73,10 @@ class MeshGraphNet(nn.Module):
     num_fields: int = 0
     scan_layers: bool = True
     scan_unroll: int = 0
+    matmul_dtype: str = "float32"
 
     @nn.compact
+    @uses_matmul_dtype
     def __call__(self, scene: Scene, x: MgnInputs):
         chex.assert_shape(x.vertex, (scene.node_type.shape[0], None))
         chex.assert_equal_shape([x.senders, x.receivers, x.edge_mask])
@@ -132,7 +134,7 @@ class MeshGraphNetModel(Model):
     def network(self, config: ModelConfig, num_fields: int) -> MeshGraphNet:
         c = config
         return MeshGraphNet(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers,
-                            c.scan_unroll)
+                            c.scan_unroll, c.matmul_dtype)
 
 
 MGN = MeshGraphNetModel("mgn", "MeshGraphNets: vertices as nodes, mesh and world edges",
