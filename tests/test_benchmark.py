@@ -59,20 +59,25 @@ def test_smoke_run_writes_every_record_field(tmp_path):
 
 
 @pytest.mark.slow
-def test_step_flops_of_a_uniform_stack_are_linear_in_depth_and_exceed_the_scanned_count():
-    """A second method for MGN's identical layers: F(3) = F(1) + 2 (F(2) - F(1)); XLA counts a
-    scanned layer once, so the scanned step's count is smaller."""
+def test_step_flops_of_a_uniform_stack_are_linear_in_depth_and_exceed_the_looped_count():
+    """A second method for MGN's identical layers: F(3) = F(1) + 2 (F(2) - F(1)); XLA counts the
+    body of a scan's loop once, so a step whose scan loops over its layers (`scan_unroll=1`)
+    counts less, and one without a loop (the default) counts them all."""
     spec = scenes.data_spec("mbd")
     ep = scenes.episode(scenes.mbd_scene(4, **TINY), spec)
     flops = {n: timing.step_flops(Simulator(model_config("mgn", latent=8, layers=n), spec), ep)
              for n in (1, 2, 3)}
     assert flops[3] == pytest.approx(flops[1] + 2 * (flops[2] - flops[1]), rel=1e-6)
     assert flops[2] > flops[1] > 0
-    sim = Simulator(model_config("mgn", latent=8, layers=3), spec)
-    variables = scenes.init_variables(sim, ep)
-    state = rollouts.initial_state(ep)
-    scanned = timing.compile_fn(sim.step, variables, ep.scene, state, ep.world_pos[2]).flops
-    assert scanned < flops[3]  # the reason for unrolling
+    counted = {}
+    for unroll in (1, 0):
+        sim = Simulator(model_config("mgn", latent=8, layers=3, scan_unroll=unroll), spec)
+        variables = scenes.init_variables(sim, ep)
+        state = rollouts.initial_state(ep)
+        counted[unroll] = timing.compile_fn(sim.step, variables, ep.scene, state,
+                                            ep.world_pos[2]).flops
+    assert counted[1] < flops[3]  # the reason step_flops unrolls
+    assert counted[0] == pytest.approx(flops[3], rel=1e-6)
 
 
 def test_cost_and_memory_analysis_of_a_matmul_match_the_analytic_values():

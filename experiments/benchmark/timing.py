@@ -124,8 +124,8 @@ def paired_times(fn: Callable, args, probe: Callable[[], float],
 
 def step_flops(sim: Simulator, ep: ip.Episode) -> float:
     """FLOPs of one step, from XLA's cost analysis of the step compiled with its layers unrolled
-    (it counts a while-loop body, a scanned layer stack, once), on abstract parameters: exact
-    for any arrangement of layers (one stack, HCMT's stages, HOOD's levels)."""
+    (it counts a while-loop body, a layer scan with `scan_unroll=1`, once), on abstract
+    parameters: exact for any arrangement of layers (one stack, HCMT's stages, HOOD's levels)."""
     unrolled = Simulator(sim.config._replace(scan_layers=False), sim.spec)
     variables = jax.eval_shape(unrolled.init, jax.random.PRNGKey(0), ep.scene, ip.sample_at(ep, 1))
     return compile_fn(unrolled.step, variables, ep.scene, rollouts.initial_state(ep),
