@@ -93,7 +93,7 @@ def _quiet_orbax():
 
 def config_differences(saved: dict, current: dict, ignore=RESUMABLE_KEYS) -> list[str]:
     """'key: checkpoint X, now Y' for every flattened key that differs (ignoring `ignore`)."""
-    a, b = {**ADDED_KEYS, **flatten(saved)}, flatten(current)
+    a, b = ({**ADDED_KEYS, **flatten(c)} for c in (saved, current))
     skip = lambda k: any(k == p or k.startswith(p + ".") for p in ignore)
     return [f"{k}: checkpoint {a.get(k, '<absent>')!r}, now {b.get(k, '<absent>')!r}"
             for k in sorted(set(a) | set(b)) if not skip(k) and a.get(k) != b.get(k)]
