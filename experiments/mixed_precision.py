@@ -1,5 +1,6 @@
-"""The error that bfloat16 matrix products cost a trained model: its test rollouts with the
-network's products in float32 and in bfloat16 (`model.matmul_dtype`), both against the truth.
+"""The error that bfloat16 matrix products cost a trained model, on its test rollouts.
+
+The network's products in float32 and in bfloat16 (`model.matmul_dtype`), both against the truth.
 
     python -m experiments.mixed_precision --runs RUN[,RUN...] [--out docs/mixed_precision.json]
 

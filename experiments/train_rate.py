@@ -1,5 +1,6 @@
-"""Paired training rates: the same `experiments.train` command under two sets of config
-overrides, run alternately on one machine, steps/s read from each run's log.
+"""Paired training rates of one `experiments.train` command under two sets of overrides.
+
+Both run alternately on one machine; steps/s are read from each run's log.
 
     python -m experiments.train_rate --before model.scan_unroll=1 [--after ...] [--pairs 3]
         [--steps 60] [--dataset mbd] [--model maven] [--preset small] [--data data/mbd]
