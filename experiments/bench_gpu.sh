@@ -18,35 +18,44 @@
 #
 # Usage: experiments/bench_gpu.sh [extra benchmark flags], env PY=python MODELS=... SCENES=...
 #        PARTS=1,2,3 TRAIN_STEPS=200 LONG_STEPS=3000 LONG_MINUTES=6
+#        PRESET=paper DATA=data/mbd DOCS=docs RUNS=runs
+# REQUIRE_GPU=0 runs it on whatever jax sees: tests/test_bench_gpu.py runs every part at the
+# tiny preset on the CPU that way, so the commands are known to work before a GPU is lent.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 [ -x "$PY" ] || PY=python3
 PARTS=${PARTS:-1,2,3}
+PRESET=${PRESET:-paper}
+DATA=${DATA:-data/mbd}
+DOCS=${DOCS:-docs}
+RUNS=${RUNS:-runs}
 "$PY" -c 'import jax, sys
 backend = jax.default_backend()
-if backend != "gpu":
+if backend != "gpu" and sys.argv[1] != "0":
     sys.exit(f"bench_gpu.sh: jax backend is {backend!r}, not gpu (install a CUDA jaxlib)")
-print("GPU:", jax.devices()[0].device_kind)'
+print("device:", jax.devices()[0].device_kind)' "${REQUIRE_GPU:-1}"
 part() { [[ ",$PARTS," == *",$1,"* ]]; }
 
 if part 1; then
   timeout "${BENCH_TIMEOUT:-300}" "$PY" -m experiments.benchmark --quick --fem-steps 0 \
     --models "${MODELS:-maven,mgn}" --scenes "${SCENES:-mbd,dp,cg}" \
-    --out-json docs/benchmarks_gpu.json --out-md docs/benchmarks_gpu.md "$@"
+    --out-json "$DOCS/benchmarks_gpu.json" --out-md "$DOCS/benchmarks_gpu.md" "$@"
 fi
 if part 2 || part 3; then
-  [ -f data/mbd/meta.json ] || "$PY" -m data_tools.generate mbd --out data/mbd \
+  [ -f "$DATA/meta.json" ] || "$PY" -m data_tools.generate mbd --out "$DATA" \
     --workers "$(nproc)"
 fi
 if part 2; then
-  timeout "${RATE_TIMEOUT:-300}" "$PY" -m experiments.train_rate --preset paper --pairs 1 \
+  timeout "${RATE_TIMEOUT:-300}" "$PY" -m experiments.train_rate --preset "$PRESET" --pairs 1 \
     --steps "${TRAIN_STEPS:-200}" --before model.matmul_dtype=float32 \
-    --after model.matmul_dtype=bfloat16 --runs runs/gpu_rate --out docs/train_rate_gpu.json
+    --after model.matmul_dtype=bfloat16 --data "$DATA" --runs "$RUNS/gpu_rate" \
+    --out "$DOCS/train_rate_gpu.json"
 fi
 if part 3; then
-  timeout "${LONG_TIMEOUT:-540}" "$PY" -m experiments.train --preset paper \
-    --steps "${LONG_STEPS:-3000}" --minutes "${LONG_MINUTES:-6}" --run runs/gpu_paper_bf16 \
-    --config.model.matmul_dtype=bfloat16 --config.train.checkpoint_every=500 --quiet
-  cp runs/gpu_paper_bf16/metrics.json docs/benchmarks_gpu_train.json
+  timeout "${LONG_TIMEOUT:-540}" "$PY" -m experiments.train --preset "$PRESET" \
+    --steps "${LONG_STEPS:-3000}" --minutes "${LONG_MINUTES:-6}" --data "$DATA" \
+    --run "$RUNS/gpu_paper_bf16" --config.model.matmul_dtype=bfloat16 \
+    --config.train.checkpoint_every=500 --quiet
+  cp "$RUNS/gpu_paper_bf16/metrics.json" "$DOCS/benchmarks_gpu_train.json"
 fi

@@ -2,14 +2,17 @@
 
     python -m experiments.study [--dataset mbd] [--models maven,mgn,...] [--seeds 0,1,2]
                                 [--steps N] [--scripted-fit on|off] [--data data/mbd]
-                                [--runs runs/study]
+                                [--runs runs/study] [--variant NAME --overrides KEY=VALUE ...]
 
 Each (model, seed) trains with `experiments.train` at the `small` preset (same data, steps,
 batch, schedule, inputs; only the architecture and the seed differ) and is evaluated on the
-test split. Its result goes to `docs/study/<dataset>-<model>[+fit]-<preset>-<steps>-s<seed>.json`
-when it finishes (`+fit`: vertex inputs with the scripted fit, `model.scripted_fit`),
-so the study grows across sessions even when run folders are lost: a run whose result file
-exists is skipped, an interrupted one resumes from its checkpoints. `docs/study.json` (SPEC §5)
+test split. Its result goes to
+`docs/study/<dataset>-<model>[+fit][+variant]-<preset>-<steps>-s<seed>.json` when it finishes
+(`+fit`: vertex inputs with the scripted fit, `model.scripted_fit`; `+variant`: a named set of
+config overrides, e.g. `--variant pmlp2 --overrides model.processor_mlp_layers=2`, which puts a
+hypothesis about a model to the same seeds and budget as its row), so the study grows across
+sessions even when run folders are lost: a run whose result file exists is skipped, an
+interrupted one resumes from its checkpoints. `docs/study.json` (SPEC §5)
 and `docs/study.md` (mean ± std over seeds, the constant-velocity row, a learning-curve plot)
 are rebuilt from all result files of the chosen budget every time.
 """
@@ -31,7 +34,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments import metrics  # noqa: E402
-from experiments.configs import DEFAULTS, check_name, get_config, known  # noqa: E402
+from experiments.configs import (  # noqa: E402
+    DEFAULTS,
+    apply_overrides,
+    check_name,
+    get_config,
+    known,
+)
 from experiments.layout import (  # noqa: E402
     CONFIG_NAME,
     LOG_NAME,
@@ -43,22 +52,25 @@ from experiments.layout import (  # noqa: E402
 CURVE_MODELS = ("maven", "maven+fit", "mgn", "mgn+fit")  # rows drawn in the learning-curve plot
 
 
-def label(model: str, scripted_fit: bool) -> str:
-    """A study row's name: the model, `+fit` when its vertex inputs carry the scripted fit."""
-    return model + ("+fit" if scripted_fit else "")
+def label(model: str, scripted_fit: bool, variant: str = "") -> str:
+    """A study row's name: the model, `+fit` when its vertex inputs carry the scripted fit,
+    `+variant` when the run has that variant's config overrides."""
+    return model + ("+fit" if scripted_fit else "") + (f"+{variant}" if variant else "")
 
 
 def run_name(dataset: str, model: str, preset: str, steps: int, seed: int,
-             scripted_fit: bool) -> str:
-    return f"{dataset}-{label(model, scripted_fit)}-{preset}-{steps}-s{seed}"
+             scripted_fit: bool, variant: str = "") -> str:
+    return f"{dataset}-{label(model, scripted_fit, variant)}-{preset}-{steps}-s{seed}"
 
 
 def train_command(dataset: str, model: str, preset: str, steps: int, seed: int, data: Path,
-                  run: Path, resume: bool, scripted_fit: bool) -> list[str]:
+                  run: Path, resume: bool, scripted_fit: bool,
+                  overrides: Sequence[str] = ()) -> list[str]:
     """The `experiments.train` command line of one study run."""
     return ["-m", "experiments.train", "--dataset", dataset, "--model", model, "--preset", preset,
             "--steps", str(steps), "--config.train.seed=" + str(seed),
-            f"--config.model.scripted_fit={scripted_fit}", "--run", str(run),
+            f"--config.model.scripted_fit={scripted_fit}",
+            *[f"--config.{o}" for o in overrides], "--run", str(run),
             "--data", str(data), "--quiet", *(["--resume"] if resume else [])]
 
 
@@ -67,7 +79,8 @@ def learning_curve(log: Sequence[dict]) -> list[list[float]]:
     return [[e["train_s"] / 60.0, e["valid_rollout"]] for e in log if "valid_rollout" in e]
 
 
-def result_record(run: Path, seed: int, preset: str, command: str) -> dict:
+def result_record(run: Path, seed: int, preset: str, command: str, variant: str = "",
+                  overrides: Sequence[str] = ()) -> dict:
     """The study record of a finished run (SPEC §5 `runs` entry, plus spread and curve)."""
     m = json.loads((run / METRICS_NAME).read_text())
     config = json.loads((run / CONFIG_NAME).read_text())
@@ -78,6 +91,7 @@ def result_record(run: Path, seed: int, preset: str, command: str) -> dict:
     return {
         "model": m["model"], "dataset": m["dataset"], "seed": seed, "preset": preset,
         "scripted_fit": config["model"].get("scripted_fit", False),
+        "variant": variant, "overrides": list(overrides),
         "latent": config["model"]["latent"], "layers": config["model"]["layers"],
         "num_params": m["num_params"], "train_steps": train[-1]["step"],
         "train_minutes": train[-1]["train_s"] / 60.0, "ms_per_step": m["ms_per_step"],
@@ -89,19 +103,21 @@ def result_record(run: Path, seed: int, preset: str, command: str) -> dict:
 
 
 def run_one(dataset: str, model: str, preset: str, steps: int, seed: int, data: Path,
-            runs: Path, results: Path, scripted_fit: bool) -> Path:
+            runs: Path, results: Path, scripted_fit: bool, variant: str = "",
+            overrides: Sequence[str] = ()) -> Path:
     """Train + evaluate one (model, seed) unless its result file exists; return that file."""
-    name = run_name(dataset, model, preset, steps, seed, scripted_fit)
+    name = run_name(dataset, model, preset, steps, seed, scripted_fit, variant)
     out = results / f"{name}.json"
     if out.exists():
         return out
     run = runs / name
     resume = (run / "checkpoints").is_dir() and any((run / "checkpoints").iterdir())
-    cmd = train_command(dataset, model, preset, steps, seed, data, run, resume, scripted_fit)
+    cmd = train_command(dataset, model, preset, steps, seed, data, run, resume, scripted_fit,
+                        overrides)
     print(f"$ python {shlex.join(cmd)}", flush=True)
     subprocess.run([sys.executable, *cmd], check=True)
-    record = result_record(run, seed, preset,
-                           "python " + shlex.join(cmd[:-1] if resume else cmd))
+    record = result_record(run, seed, preset, "python " + shlex.join(cmd[:-1] if resume else cmd),
+                           variant, overrides)
     results.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp")
     tmp.write_text(json.dumps(record, indent=1) + "\n")
@@ -122,12 +138,15 @@ def mean_std(values: Sequence[float]) -> tuple[float, float]:
 
 
 def by_model(records: Sequence[dict]) -> dict[str, list[dict]]:
-    """Records by row (`label`: model, and whether its inputs carry the scripted fit; result
-    files from before that option have none), in registry order, without the fit first."""
+    """Records by row (`label`: model, whether its inputs carry the scripted fit, variant;
+    result files from before those options have neither), in registry order, without the fit
+    first, each row before its variants (by name)."""
     out: dict[str, list[dict]] = {}
     for r in records:
-        out.setdefault(label(r["model"], r.get("scripted_fit", False)), []).append(r)
-    order = [label(m, f) for m in known("model") for f in (False, True)]
+        out.setdefault(label(r["model"], r.get("scripted_fit", False), r.get("variant", "")),
+                       []).append(r)
+    variants = sorted({r.get("variant", "") for r in records})
+    order = [label(m, f, v) for m in known("model") for f in (False, True) for v in variants]
     return {k: out[k] for k in order if k in out}
 
 
@@ -174,7 +193,8 @@ def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
         "",
         f"- Budget, identical for every run: {steps} steps, batch 8, the `{preset}` preset's "
         "schedule; runs differ only in the model, the seed and, in rows marked `+fit`, the "
-        "vertex inputs (the scripted fit, `model.scripted_fit`). Train minutes are wall-clock on "
+        "vertex inputs (the scripted fit, `model.scripted_fit`), in a variant's rows its config "
+        "overrides (listed under Commands). Train minutes are wall-clock on "
         f"{first['device']} (validation rollouts excluded).",
         f"- Test split: {first['num_trajectories']} trajectories; errors x10³ per SPEC §4, "
         "mean ± std over seeds (sample std). Checkpoints chosen by validation rollout error.",
@@ -208,7 +228,8 @@ def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
     for reference in CURVE_MODELS[:2]:  # maven against every row; maven+fit against fit rows
         fit = reference.endswith("+fit")
         compared = [(m, paired(groups[reference], rs)) for m, rs in groups.items()
-                    if reference in groups and m != reference and (m.endswith("+fit") or not fit)]
+                    if reference in groups and m != reference
+                    and (rs[0].get("scripted_fit", False) or not fit)]
         if not any(c for _, c in compared):
             continue
         lines += ["", f"{reference} against each {'model with the fit' if fit else 'model'} over "
@@ -224,6 +245,11 @@ def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
     if len({r.get("scripted_fit", False) for r in records}) > 1:
         lines[-1] += (" Rows marked `+fit` come from `--scripted-fit on`, the others from "
                       "`--scripted-fit off`.")
+    variants = {r["variant"]: r["overrides"] for r in records if r.get("variant")}
+    if variants:
+        lines += ["", "Variants (`--variant NAME --overrides ...`; everything else as in the row "
+                  "without the variant):", ""]
+        lines += [f"- `+{v}`: " + ", ".join(f"`{o}`" for o in o_) for v, o_ in variants.items()]
     return "\n".join(lines) + "\n"
 
 
@@ -253,8 +279,8 @@ def write_report(records: Sequence[dict], docs: Path, command: str) -> None:
     """docs/study.json (SPEC §5 schema) and docs/study.md (+ docs/study_curve.png)."""
     keys = ("model", "dataset", "seed", "latent", "layers", "num_params", "train_steps",
             "train_minutes", "ms_per_step", "rmse_50", "rmse_all")
-    study = {"runs": [{**{k: r[k] for k in keys}, "scripted_fit": r.get("scripted_fit", False)}
-                      for r in records],
+    study = {"runs": [{**{k: r[k] for k in keys}, "scripted_fit": r.get("scripted_fit", False),
+                       "variant": r.get("variant", "")} for r in records],
              "constant_velocity": constant_velocity(records), "command": command}
     (docs / "study.json").write_text(json.dumps(study, indent=1) + "\n")
     plot = plot_curves(records, docs / "study_curve.png")
@@ -278,8 +304,16 @@ def main(argv=None) -> None:
     p.add_argument("--scripted-fit", choices=("on", "off"), default=None,
                    help="vertex inputs with each body's fit of the scripted motion "
                         "(model.scripted_fit; default: the dataset's, on for mbd)")
+    p.add_argument("--variant", default="",
+                   help="name of the runs' config overrides (a row of its own: model+NAME)")
+    p.add_argument("--overrides", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="config overrides of the variant's runs (without --config.)")
     p.add_argument("--report-only", action="store_true", help="rebuild the pages, train nothing")
     a = p.parse_args(argv)
+    if bool(a.variant) != bool(a.overrides):
+        p.error("--variant NAME and --overrides KEY=VALUE ... go together")
+    if a.variant and (a.variant == "fit" or not a.variant.replace("_", "").isalnum()):
+        p.error(f"--variant {a.variant!r}: letters, digits and _ only, and not 'fit'")
     try:
         check_name("dataset", a.dataset)
         check_name("preset", a.preset)
@@ -289,19 +323,26 @@ def main(argv=None) -> None:
         p.error(str(e))
     data = a.data or default_data_dir(a.dataset)
     config = get_config(a.dataset, DEFAULTS["model"], a.preset)
+    try:
+        apply_overrides(get_config(a.dataset, DEFAULTS["model"], a.preset), a.overrides)
+    except (ValueError, TypeError) as e:
+        p.error(str(e))
     steps = a.steps or config.train.steps
     fit = config.model.scripted_fit if a.scripted_fit is None else a.scripted_fit == "on"
     results = a.docs / "study"
     if not a.report_only:
         for seed in seeds:  # all models of seed 0 first: a partial study compares models
             for model in models:
-                run_one(a.dataset, model, a.preset, steps, seed, data, a.runs, results, fit)
+                run_one(a.dataset, model, a.preset, steps, seed, data, a.runs, results, fit,
+                        a.variant, a.overrides)
     records = load_results(results, a.dataset, a.preset, steps)
     if not records:
         raise SystemExit(f"error: no study results in {results} for {a.dataset} at {steps} steps")
     command = (f"python -m experiments.study --dataset {a.dataset} --models {','.join(models)} "
                f"--seeds {','.join(map(str, seeds))} --preset {a.preset} --steps {steps} "
                f"--scripted-fit {'on' if fit else 'off'} --data {data}")
+    if a.variant:
+        command += f" --variant {a.variant} --overrides {shlex.join(a.overrides)}"
     write_report(records, a.docs, command)
     print(f"study: {a.docs / 'study.md'} ({len(records)} runs)")
 

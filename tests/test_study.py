@@ -8,6 +8,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -49,7 +50,7 @@ def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
                                                   "rmse_all": {"pos": 400.0}}}
     assert {k for r in saved["runs"] for k in r} == {
         "model", "dataset", "seed", "latent", "layers", "num_params", "train_steps",
-        "train_minutes", "ms_per_step", "rmse_50", "rmse_all", "scripted_fit"}
+        "train_minutes", "ms_per_step", "rmse_50", "rmse_all", "scripted_fit", "variant"}
     assert [r["scripted_fit"] for r in saved["runs"]] == [True, False, False, False]
     assert (tmp_path / "study_curve.png").stat().st_size > 0
 
@@ -78,6 +79,42 @@ def test_paired_comparison_over_seeds_and_trajectories(tmp_path):
     with_fit = page[page.index("maven+fit against each model with the fit"):]
     assert "- mgn+fit: lower in 1 of 2 pairs, ratio 1.41" in with_fit  # (100, 200), (400, 100)
     assert "- mgn: lower" not in with_fit
+
+
+def test_a_variant_is_a_row_of_its_own_after_its_base_row(tmp_path):
+    """`--variant NAME --overrides ...` runs: a row `model[+fit]+NAME` after the row without
+    the variant, compared with the fit rows when it has the fit, its overrides listed."""
+    def rec(model, seed, per, variant=""):
+        return dict(_record(model, seed, 50.0, float(np.mean(per))), scripted_fit=True,
+                    per_trajectory_pos_all=per, variant=variant,
+                    overrides=["model.processor_mlp_layers=2"] if variant else [])
+    records = [rec("mgn", 0, [100.0, 100.0]), rec("maven", 0, [50.0, 400.0], "pmlp2"),
+               rec("maven", 0, [200.0, 200.0])]
+    assert study.run_name("mbd", "maven", "small", 1000, 0, True, "pmlp2") == \
+        "mbd-maven+fit+pmlp2-small-1000-s0"
+    assert list(study.by_model(records)) == ["maven+fit", "maven+fit+pmlp2", "mgn+fit"]
+    study.write_report(records, tmp_path, "python -m experiments.study ...")
+    page = (tmp_path / "study.md").read_text()
+    with_fit = page[page.index("maven+fit against each model with the fit"):]
+    assert "- maven+fit+pmlp2: lower in 1 of 2 pairs, ratio 1.41" in with_fit  # √(200/50 · 200/400)
+    assert "- mgn+fit: lower in 0 of 2 pairs, ratio 2.00" in with_fit
+    assert "- `+pmlp2`: `model.processor_mlp_layers=2`" in page
+    saved = json.loads((tmp_path / "study.json").read_text())
+    assert [r["variant"] for r in saved["runs"]] == ["", "pmlp2", ""]  # as given
+    cmd = study.train_command("mbd", "maven", "small", 10, 0, tmp_path, tmp_path, False, True,
+                              ["model.processor_mlp_layers=2"])
+    assert "--config.model.processor_mlp_layers=2" in cmd
+
+
+def test_study_refuses_a_variant_without_overrides_and_an_unknown_override(capsys):
+    for argv, message in [(["--variant", "x"], "--variant NAME and --overrides"),
+                          (["--variant", "fit", "--overrides", "model.layers=2"], "not 'fit'"),
+                          (["--variant", "x", "--overrides", "model.nope=2"],
+                           "unknown key 'model.nope'")]:
+        with pytest.raises(SystemExit):
+            study.main(argv + ["--report-only"])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert message in err[-1] and "Traceback" not in err[-1]
 
 
 @pytest.mark.slow
@@ -152,3 +189,15 @@ def test_study_trains_each_run_once_and_writes_the_pages(reference, tmp_path):
     assert "| maven+fit | 2 | 16 x 2 |" in (docs / "study.md").read_text()
     again = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "$ python" not in again.stdout  # finished runs are skipped
+
+    variant = cmd[:6] + ["0", *cmd[7:], "--variant", "pmlp2", "--overrides",
+                         "model.processor_mlp_layers=2"]
+    proc = subprocess.run(variant, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count("--config.model.processor_mlp_layers=2") == 1
+    rows = {r["seed"] if not r.get("variant") else r["variant"]: r
+            for r in map(json.loads, map(Path.read_text, (docs / "study").iterdir()))}
+    # one more hidden layer (16 x 16 weights + 16 biases) in each processor MLP of each layer
+    extra = rows["pmlp2"]["num_params"] - rows[0]["num_params"]
+    assert extra > 0 and extra % (16 * 16 + 16) == 0
+    assert "| maven+fit+pmlp2 | 1 | 16 x 2 |" in (docs / "study.md").read_text()

@@ -105,6 +105,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "latent": latent,
             "layers": p["layers"],
             "mlp_layers": 2,
+            "processor_mlp_layers": 1,
             "aggregator": "paper",
             "scan_layers": True,
             "scan_unroll": 0,
@@ -146,7 +147,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
 # Keys added after runs were first written, each with the value that a run written before it
 # existed was trained with: `config_from_dict` and the checkpoint check read an absent key so.
 ADDED_KEYS = {"model.scripted_fit": False, "model.scan_unroll": 1,
-              "model.matmul_dtype": "float32"}
+              "model.matmul_dtype": "float32", "model.processor_mlp_layers": 1}
 
 # Keys that may change between a checkpoint and a resumed run: they do not affect the result.
 RESUMABLE_KEYS = ("train.checkpoint_every", "train.keep", "train.log_every", "train.prefetch",
