@@ -225,10 +225,11 @@ def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
         r50 = np.mean([r["rmse_50"]["pos"] for r in rs]) / cv["rmse_50"]["pos"]
         rall = np.mean([r["rmse_all"]["pos"] for r in rs]) / cv["rmse_all"]["pos"]
         lines.append(f"- {model}: 50 steps {r50:.2f}, whole rollout {rall:.2f}")
-    variants = [m for m, rs in groups.items() if rs[0].get("variant")]
-    # maven (and each variant without the fit) against every row; maven+fit (and each variant
-    # with the fit) against the rows with the fit
-    for reference in [m for m in (*CURVE_MODELS[:2], *variants) if m in groups]:
+    # maven and each variant without the fit against every row; each row with the fit (a few)
+    # against the other rows with the fit
+    references = [m for m, rs in groups.items() if m == CURVE_MODELS[0]
+                  or rs[0].get("variant") or rs[0].get("scripted_fit", False)]
+    for reference in references:
         fit = groups[reference][0].get("scripted_fit", False)
         compared = [(m, paired(groups[reference], rs)) for m, rs in groups.items()
                     if m != reference and (rs[0].get("scripted_fit", False) or not fit)]

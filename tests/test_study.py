@@ -101,6 +101,8 @@ def test_a_variant_is_a_row_of_its_own_after_its_base_row(tmp_path):
     variant = page[page.index("maven+fit+pmlp2 against each model with the fit"):]
     assert "- maven+fit: lower in 1 of 2 pairs, ratio 0.71" in variant  # the same pairs, inverted
     assert "- mgn+fit: lower in 1 of 2 pairs, ratio 1.41" in variant  # √(50/100 · 400/100)
+    mgn = page[page.index("mgn+fit against each model with the fit"):]  # every fit row compares
+    assert "- maven+fit+pmlp2: lower in 1 of 2 pairs, ratio 0.71" in mgn
     assert "- `+pmlp2`: `model.processor_mlp_layers=2`" in page
     saved = json.loads((tmp_path / "study.json").read_text())
     assert [r["variant"] for r in saved["runs"]] == ["", "pmlp2", ""]  # as given
