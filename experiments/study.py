@@ -109,6 +109,11 @@ def run_one(dataset: str, model: str, preset: str, steps: int, seed: int, data: 
     name = run_name(dataset, model, preset, steps, seed, scripted_fit, variant)
     out = results / f"{name}.json"
     if out.exists():
+        done = json.loads(out.read_text()).get("overrides", [])
+        if done != list(overrides):
+            raise SystemExit(f"error: {out}: variant {variant!r} was trained with overrides "
+                             f"{' '.join(done) or 'none'}, not {' '.join(overrides)}; "
+                             "give the new overrides a new --variant name")
         return out
     run = runs / name
     resume = (run / "checkpoints").is_dir() and any((run / "checkpoints").iterdir())
@@ -325,9 +330,8 @@ def main(argv=None) -> None:
     except ValueError as e:
         p.error(str(e))
     data = a.data or default_data_dir(a.dataset)
-    config = get_config(a.dataset, DEFAULTS["model"], a.preset)
-    try:
-        apply_overrides(get_config(a.dataset, DEFAULTS["model"], a.preset), a.overrides)
+    try:  # the steps and the fit of the study's runs are those of the overridden config
+        config = apply_overrides(get_config(a.dataset, DEFAULTS["model"], a.preset), a.overrides)
     except (ValueError, TypeError) as e:
         p.error(str(e))
     steps = a.steps or config.train.steps

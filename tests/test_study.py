@@ -111,6 +111,19 @@ def test_a_variant_is_a_row_of_its_own_after_its_base_row(tmp_path):
     assert "--config.model.processor_mlp_layers=2" in cmd
 
 
+def test_a_variant_name_keeps_its_overrides(tmp_path):
+    """A finished variant's result is reused only for the overrides it was trained with: the
+    same name with other overrides is refused instead of skipped."""
+    name = study.run_name("mbd", "maven", "small", 10, 0, True, "wide")
+    (tmp_path / f"{name}.json").write_text(json.dumps({"overrides": ["model.latent=35"]}))
+    args = ("mbd", "maven", "small", 10, 0, tmp_path, tmp_path / "runs", tmp_path, True, "wide")
+    assert study.run_one(*args, ["model.latent=35"]) == tmp_path / f"{name}.json"
+    with pytest.raises(SystemExit, match="was trained with overrides model.latent=35, not "
+                                         "model.latent=40; give the new overrides a new"):
+        study.run_one(*args, ["model.latent=40"])
+    assert not (tmp_path / "runs").exists()  # nothing was trained
+
+
 def test_study_refuses_a_variant_without_overrides_and_an_unknown_override(capsys):
     for argv, message in [(["--variant", "x"], "--variant NAME and --overrides"),
                           (["--variant", "fit", "--overrides", "model.layers=2"], "not 'fit'"),
