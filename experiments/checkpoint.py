@@ -2,10 +2,13 @@
 
 Each checkpoint `RUN/checkpoints/<step>/` holds `state` (parameters, optimiser state,
 normalisers, step, RNG key: any pytree of arrays), `config` (the flattened run config as
-JSON) and `checksums` (SHA-256 of every saved array and of the config). orbax writes into a
-temporary folder and renames it when complete, so a process killed mid-save leaves the previous
-checkpoints intact and the partial one is never listed. Every restore recomputes the checksums
-and raises `CheckpointError` (one line) on a damaged or incomplete checkpoint;
+JSON) and `checksums` (SHA-256 of every saved array and of the config), and beside them
+`files.json` (SHA-256 of every file orbax wrote). orbax writes into a temporary folder and
+renames it when complete, so a process killed mid-save leaves the previous checkpoints intact and
+the partial one is never listed. Every restore first compares the files with `files.json`, so
+damaged bytes never reach orbax's decoders (a flipped bit in compressed data can crash them),
+then recomputes the array checksums, and raises `CheckpointError` (one line) on a damaged or
+incomplete checkpoint;
 `restore_latest` then falls back to the newest intact one. Retention: the last `keep`
 checkpoints plus the one with the lowest validation loss.
 """
@@ -28,6 +31,7 @@ from experiments.configs import ADDED_KEYS, RESUMABLE_KEYS, flatten
 from experiments.processes import any_process, sync_processes
 
 VALID_KEY = "valid_loss"
+FILES_NAME = "files.json"
 
 
 class ConfigMismatch(ValueError):
@@ -66,8 +70,22 @@ def nonfinite_leaves(tree) -> list[str]:
             if a.dtype.kind == "f" and not np.all(np.isfinite(a))]
 
 
-def _config_checksum(config: dict) -> str:
-    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+def _file_checksum(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _json_checksum(value) -> str:
+    return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()
+
+
+def _file_list(sums: dict[str, str]) -> dict:
+    """The content of files.json: the files' SHA-256 and one of the list itself, so a damaged
+    list is told apart from a damaged file."""
+    return {"sha256": sums, "list_sha256": _json_checksum(sums)}
 
 
 def _first_line(e: BaseException) -> str:
@@ -133,7 +151,7 @@ class Checkpointer:
             raise CheckpointError(f"{self.directory / str(step)}: not saved: {len(bad)} arrays "
                                   f"hold NaN/inf (first: {bad[0]})")
         metrics = None if valid_loss is None else {VALID_KEY: float(valid_loss)}
-        sums = {"arrays": array_checksums(state), "config": _config_checksum(self.config)}
+        sums = {"arrays": array_checksums(state), "config": _json_checksum(self.config)}
         try:
             with _quiet_orbax():
                 self.manager.save(step, args=ocp.args.Composite(
@@ -144,6 +162,25 @@ class Checkpointer:
             raise CheckpointError(f"{self.directory / str(step)}: cannot save checkpoint "
                                   f"({_first_line(e)}); the earlier checkpoints are intact"
                                   ) from None
+        if jax.process_index() == 0:
+            self._write_file_list(step)
+        sync_processes(f"checkpoint {step} file list written")
+
+    def _write_file_list(self, step: int) -> None:
+        """files.json: {path relative to the step folder: SHA-256} of every file orbax wrote,
+        written to a temporary name and renamed (a checkpoint without it is one saved before
+        it existed, or one whose save was killed in between: verified by its arrays only)."""
+        folder = self.directory / str(step)
+        sums = {p.relative_to(folder).as_posix(): _file_checksum(p)
+                for p in sorted(folder.rglob("*")) if p.is_file()}
+        tmp = folder / f".{FILES_NAME}.tmp"
+        try:
+            tmp.write_text(json.dumps(_file_list(sums), indent=0))
+            tmp.replace(folder / FILES_NAME)
+        except OSError as e:
+            tmp.unlink(missing_ok=True)
+            raise CheckpointError(f"{folder / FILES_NAME}: cannot write ({e.strerror}); the "
+                                  f"checkpoint is kept, verified by its arrays only") from None
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
@@ -172,10 +209,35 @@ class Checkpointer:
                                   f"{self.all_steps()}")
         return self.directory / str(step)
 
+    def _verify_files(self, step: int) -> Path:
+        """The folder of `step` once every file listed in its files.json has its saved SHA-256
+        (nothing to compare for a checkpoint without files.json); CheckpointError naming the
+        first missing or differing file."""
+        folder = self._folder(step)
+        listing = folder / FILES_NAME
+        if not listing.exists():
+            return folder
+        try:
+            stored = json.loads(listing.read_text())
+            sums = stored["sha256"]
+            intact = isinstance(sums, dict) and _file_list(sums) == stored
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            intact = False
+        if not intact:
+            raise CheckpointError(f"{listing}: damaged (not the list of files written)")
+        for name, want in sorted(sums.items()):
+            path = folder / name
+            if not path.is_file():
+                raise CheckpointError(f"{folder}: {name} missing")
+            if _file_checksum(path) != want:
+                raise CheckpointError(f"{folder}: {name} damaged (its SHA-256 differs from the "
+                                      f"one saved)")
+        return folder
+
     def _checksums(self, step: int) -> dict | None:
         """The stored checksums of `step` (None for a checkpoint saved before they existed,
-        i.e. one whose _CHECKPOINT_METADATA lists no checksums item)."""
-        folder = self._folder(step)
+        i.e. one whose _CHECKPOINT_METADATA lists no checksums item), its files verified."""
+        folder = self._verify_files(step)
         if not (folder / "checksums").exists():
             try:
                 items = json.loads((folder / "_CHECKPOINT_METADATA").read_text())["item_handlers"]
@@ -195,7 +257,7 @@ class Checkpointer:
         sums = self._checksums(step)
         config = self._item(step, "config", ocp.args.JsonRestore())
         if not isinstance(config, dict) or (sums and sums.get("config") !=
-                                            _config_checksum(config)):
+                                            _json_checksum(config)):
             raise CheckpointError(f"{self.directory / str(step)}: config damaged (checksum "
                                   f"differs)")
         return config
@@ -261,6 +323,7 @@ class Checkpointer:
         device, whatever mesh saved it (no model or target needed: inspection, comparisons),
         verified against its checksums."""
         device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        self._verify_files(step)
         try:
             meta = self.manager.item_metadata(step)["state"]
         except Exception as e:  # noqa: BLE001

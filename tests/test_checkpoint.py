@@ -15,6 +15,7 @@ import optax
 import pytest
 
 from experiments.checkpoint import (
+    FILES_NAME,
     Checkpointer,
     CheckpointError,
     ConfigMismatch,
@@ -171,30 +172,49 @@ def test_damaged_latest_checkpoint_falls_back_to_the_newest_intact(tmp_path, dam
         ck.restore_latest(_state(0), say=said.append)
 
 
-def test_a_byte_flip_in_the_data_never_restores_other_values(tmp_path):
-    """16 offsets per data file: a flip in the array bytes is always refused; elsewhere it is
-    refused or (a byte no array depends on) restores exactly the saved values."""
+def test_a_byte_flip_in_any_file_is_refused_before_orbax_reads_it(tmp_path, monkeypatch):
+    """4 offsets in every file of the checkpoint: each flip is refused by files.json, naming the
+    file, and orbax is never asked to decode the damaged bytes."""
     big = lambda seed: dict(_state(seed), w=jax.random.normal(jax.random.PRNGKey(seed), (256, 64)))
     with Checkpointer(tmp_path, {"x": 1}) as ck:
         ck.save(1, big(1))
-    files = sorted((tmp_path / "1" / "state").rglob("d/*"), key=lambda p: p.stat().st_size)
-    assert files[-1].stat().st_size > 40_000  # the file holding the bytes of w (compressed)
-    refused = {}
+    folder = tmp_path / "1"
+    files = sorted(p for p in folder.rglob("*") if p.is_file())
+    assert folder / FILES_NAME in files and any(p.stat().st_size > 40_000 for p in files)
     for path in files:
         original = path.read_bytes()
-        for offset in np.linspace(0, len(original) - 1, 16).astype(int):
+        for offset in np.linspace(0, len(original) - 1, 4).astype(int):
             _flip_byte(path, int(offset))
-            with Checkpointer(tmp_path, {"x": 1}) as ck:
-                try:
-                    _assert_trees_equal(ck.restore(1, big(0)), big(1))
-                except CheckpointError:
-                    refused[path] = refused.get(path, 0) + 1
+            with Checkpointer(tmp_path, {"x": 1}) as ck, monkeypatch.context() as m:
+                for method in ("restore", "item_metadata"):  # Failed is not an Exception
+                    m.setattr(ck.manager, method, lambda *a, **k: pytest.fail("orbax read"))
+                for load in (lambda: ck.restore(1, big(0)), lambda: ck.restore_raw(1)):
+                    with pytest.raises(CheckpointError) as err:
+                        load()
+                    name = path.relative_to(folder).as_posix()
+                    assert str(err.value) in (f"{folder}: {name} damaged (its SHA-256 differs "
+                                              f"from the one saved)",
+                                              f"{folder / FILES_NAME}: damaged (not the list of "
+                                              f"files written)"), (name, str(err.value))
             path.write_bytes(original)
-    assert refused.get(files[-1], 0) >= 12  # the rest hit bytes no value depends on
     with Checkpointer(tmp_path, {"x": 1}) as ck:
         raw = ck.restore_raw(1)
     for key in ("w", "rng", "step"):
         np.testing.assert_array_equal(np.asarray(raw[key]), np.asarray(big(1)[key]))
+
+
+def test_a_checkpoint_without_its_file_list_is_verified_by_its_arrays(tmp_path):
+    """Saved before files.json existed (or killed between orbax's rename and the list)."""
+    with Checkpointer(tmp_path, {"x": 1}) as ck:
+        ck.save(1, _state(1))
+    (tmp_path / "1" / FILES_NAME).unlink()
+    with Checkpointer(tmp_path, {"x": 1}) as ck:
+        _assert_trees_equal(ck.restore(1, _state(0)), _state(1))
+        ck.save(2, _state(2))
+    with Checkpointer(tmp_path, {"x": 1}) as ck:
+        (tmp_path / "2" / "checksums" / "metadata").unlink()
+        with pytest.raises(CheckpointError, match=r"/2: checksums/metadata missing$"):
+            ck.restore(2, _state(0))
 
 
 FULL_DISK = textwrap.dedent("""
