@@ -252,9 +252,8 @@ class Checkpointer:
             raise CheckpointError(f"{self.directory / str(step)}: checksums damaged")
         return sums
 
-    def saved_config(self, step: int) -> dict:
-        """The config stored with `step`, checked against its checksum."""
-        sums = self._checksums(step)
+    def _saved_config(self, step: int, sums: dict | None) -> dict:
+        """The config stored with `step`, checked against its checksum in `sums`."""
         config = self._item(step, "config", ocp.args.JsonRestore())
         if not isinstance(config, dict) or (sums and sums.get("config") !=
                                             _json_checksum(config)):
@@ -262,16 +261,8 @@ class Checkpointer:
                                   f"differs)")
         return config
 
-    def check_config(self, step: int) -> None:
-        """Raise ConfigMismatch naming every differing key between checkpoint and this run."""
-        diffs = config_differences(self.saved_config(step), self.config)
-        if diffs:
-            raise ConfigMismatch(f"checkpoint {self.directory / str(step)} does not match this "
-                                 f"run's config: " + "; ".join(diffs))
-
-    def _verified(self, step: int, abstract):
+    def _verified(self, step: int, abstract, sums: dict | None):
         """Restore the state of `step` into `abstract` and compare every array's checksum."""
-        sums = self._checksums(step)
         state = self._item(step, "state", ocp.args.StandardRestore(abstract))
         if sums is not None:
             have = array_checksums(state)
@@ -284,10 +275,15 @@ class Checkpointer:
 
     def restore(self, step: int, target):
         """Restore the state at `step` into the structure, dtypes and shardings of `target`;
-        ConfigMismatch for another config, CheckpointError for a missing or damaged one."""
-        self.check_config(step)
+        ConfigMismatch (naming every differing key) for another config, CheckpointError for a
+        missing or damaged one. The files are verified and the checksums read once."""
+        sums = self._checksums(step)
+        diffs = config_differences(self._saved_config(step, sums), self.config)
+        if diffs:
+            raise ConfigMismatch(f"checkpoint {self.directory / str(step)} does not match this "
+                                 f"run's config: " + "; ".join(diffs))
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, target)
-        return self._verified(step, abstract)
+        return self._verified(step, abstract, sums)
 
     def restore_latest(self, target, say: Callable[[str], None] = print):
         """(step, state) of the newest intact checkpoint. Each damaged newer one is moved aside
@@ -323,7 +319,7 @@ class Checkpointer:
         device, whatever mesh saved it (no model or target needed: inspection, comparisons),
         verified against its checksums."""
         device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-        self._verify_files(step)
+        sums = self._checksums(step)  # the files verified before orbax reads its metadata
         try:
             meta = self.manager.item_metadata(step)["state"]
         except Exception as e:  # noqa: BLE001
@@ -331,7 +327,7 @@ class Checkpointer:
                                   f"damaged ({_first_line(e)})") from None
         abstract = jax.tree_util.tree_map(
             lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device), meta)
-        return self._verified(step, abstract)
+        return self._verified(step, abstract, sums)
 
     def close(self) -> None:
         self.manager.close()

@@ -1,6 +1,7 @@
 """Checkpoints: exact round trip of a training-state pytree, last K + best retention, config
 mismatches refused by name, and a process killed while saving leaves only complete checkpoints."""
 
+import json
 import os
 import signal
 import subprocess
@@ -204,17 +205,30 @@ def test_a_byte_flip_in_any_file_is_refused_before_orbax_reads_it(tmp_path, monk
 
 
 def test_a_checkpoint_without_its_file_list_is_verified_by_its_arrays(tmp_path):
-    """Saved before files.json existed (or killed between orbax's rename and the list)."""
+    """Saved before files.json existed (or killed between orbax's rename and the list): it
+    restores, and an array whose checksum differs is still refused by name."""
     with Checkpointer(tmp_path, {"x": 1}) as ck:
         ck.save(1, _state(1))
     (tmp_path / "1" / FILES_NAME).unlink()
     with Checkpointer(tmp_path, {"x": 1}) as ck:
         _assert_trees_equal(ck.restore(1, _state(0)), _state(1))
-        ck.save(2, _state(2))
+    stored = tmp_path / "1" / "checksums" / "metadata"
+    sums = json.loads(stored.read_text())
+    sums["arrays"]["params.w"] = "0" * 64
+    stored.write_text(json.dumps(sums))
     with Checkpointer(tmp_path, {"x": 1}) as ck:
-        (tmp_path / "2" / "checksums" / "metadata").unlink()
-        with pytest.raises(CheckpointError, match=r"/2: checksums/metadata missing$"):
-            ck.restore(2, _state(0))
+        for load in (lambda: ck.restore(1, _state(0)), lambda: ck.restore_raw(1)):
+            with pytest.raises(CheckpointError, match=r"/1: 1 arrays differ from their "
+                                                      r"checksums \(first: params\.w\)$"):
+                load()
+
+
+def test_a_file_missing_from_the_list_is_named(tmp_path):
+    with Checkpointer(tmp_path, {"x": 1}) as ck:
+        ck.save(1, _state(1))
+        (tmp_path / "1" / "checksums" / "metadata").unlink()
+        with pytest.raises(CheckpointError, match=r"/1: checksums/metadata missing$"):
+            ck.restore(1, _state(0))
 
 
 FULL_DISK = textwrap.dedent("""
