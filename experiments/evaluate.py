@@ -2,7 +2,8 @@
 
 Full autoregressive rollouts of a split (`experiments.rollouts`: vmapped per size bucket, started
 from the first two true frames, kinematic vertices on their script), errors per SPEC §4 with the
-spread over trajectories, and the constant-velocity reference on the same frames. ms/step is timed
+spread over trajectories, and the model-free predictors on the same frames (constant velocity,
+the scripted fit) with the model's ratio to the better of them. ms/step is timed
 after compilation on single-trajectory rollouts (what a user calling `Simulator.rollout` pays).
 Rollouts that went non-finite are left out of the RMSE and counted.
 
@@ -41,6 +42,7 @@ from maven_jax.cache import enable_compilation_cache
 from maven_jax.data import Dataset, DatasetError
 
 TIMED_ROLLOUTS = 3  # single-trajectory rollouts timed for ms/step
+REFERENCE_LABELS = {"baseline": "const.vel.", "scripted_fit": "fit alone"}  # rollouts.MODEL_FREE
 
 
 def format_table(rows: list[dict]) -> str:
@@ -100,15 +102,24 @@ def time_rollouts(sim, variables, episodes) -> tuple[float, float]:
 
 
 def summarize(errors: rollouts.Errors, field_names) -> dict:
-    """Mean (SPEC §4) and spread over trajectories of the model and of constant velocity."""
+    """Mean and spread over trajectories of the model and of each model-free predictor
+    (`rollouts.MODEL_FREE`), the better of those per field and horizon, and the model's ratio
+    to it (< 1: the model earns its keep)."""
     good = [e for e in errors.model if e is not None]
     if good:
         summary = {**metrics.summarize(_by_field(good)), **rollouts.spread(good)}
     else:
         names = ("pos", *field_names)
         summary = {k: dict.fromkeys(names) for k in ("rmse_50", "rmse_all")}
-    base = {**metrics.summarize(_by_field(errors.baseline)), **rollouts.spread(errors.baseline)}
-    summary.update({f"baseline_{k}": v for k, v in base.items()})
+    for name, per_traj in errors.model_free.items():
+        free = {**metrics.summarize(_by_field(per_traj)), **rollouts.spread(per_traj)}
+        summary.update({f"{name}_{k}": v for k, v in free.items()})
+    for key in ("rmse_50", "rmse_all"):  # the better model-free predictor, field by field
+        best = {f: min(summary[f"{name}_{key}"][f] for name in errors.model_free)
+                for f in summary[f"baseline_{key}"]}
+        summary[f"best_model_free_{key}"] = best
+        summary[f"ratio_{key}"] = {f: None if summary[key].get(f) is None
+                                   else summary[key][f] / max(v, 1e-12) for f, v in best.items()}
     summary["first_frame_pos"] = [  # error of the first predicted frame (the one-step floor)
         None if e is None else metrics.SCALE * float(e["pos"][0]) for e in errors.model]
     summary["per_trajectory"] = [
@@ -150,9 +161,11 @@ def write_results(run_dir: Path, result: dict, data: Path | None, config, ds: Da
         np.savez(path, pos=saved.pos, fields=saved.fields, finite=saved.finite)
     path = metrics_path(run_dir, data)
     path.write_text(json.dumps(result, indent=2) + "\n")
-    reference = {"model": "const.vel.", **{k[len("baseline_"):]: v for k, v in result.items()
-                                           if k.startswith("baseline_")}}
-    print(format_table([result, reference]))
+    references = [{"model": label, "dataset": result["dataset"],
+                   **{k[len(name) + 1:]: v for k, v in result.items()
+                      if k.startswith(f"{name}_rmse")}}
+                  for name, label in REFERENCE_LABELS.items()]
+    print(format_table([result, *references]))
     split = ds.split(config.eval.split)
     pictures = plots.draw_run(run_dir, split, config, spec) if data is None else []
     print(f"metrics: {path}\ncheckpoints: {run_dir / CHECKPOINT_DIR}\n"
@@ -195,6 +208,8 @@ def evaluate_run(run_dir: str | Path, step: int | None = None, progress: bool = 
         "contact_overflow_pairs": int(sum(np.sum(o) for o in overflow)),
         "compile_s": compile_s,
         "baseline": "constant velocity (positions), constant fields",
+        "scripted_fit": "each body moved by the affine fit of its kinematic vertices' motion "
+                        "(positions), constant fields",
     }
     i = config.eval.plot_trajectory
     saved = outs[i] if data is None and i < len(outs) else None

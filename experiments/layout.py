@@ -6,7 +6,10 @@ read it here, so `train -> evaluate -> plots` imports one way.
     RUN/run.json            dataset folder and fingerprint, command line, device and
                             process counts
     RUN/train_log.jsonl     one JSON object per line: train lines ("loss") and validation lines
-                            ("valid_loss", "valid_rollout", "valid_rollout_baseline")
+                            ("valid_loss"; "valid_rollout", "valid_rollout_50": position
+                            RMSE of the validation rollouts over both horizons;
+                            "valid_rollout_baseline", "valid_rollout_scripted_fit": those of
+                            the model-free predictors; "valid_score", which ranks checkpoints)
     RUN/checkpoints/STEP/   orbax checkpoints (`experiments.checkpoint`)
     RUN/metrics.json        test-split evaluation (SPEC §5); metrics-<folder>.json for another
     RUN/rollouts/, plots/   the saved rollout (+ XDMF) and pictures of one test trajectory

@@ -26,16 +26,18 @@ from maven_jax.mesh import boundary_facets  # noqa: E402
 
 def plot_losses(log: Sequence[dict], out: str | Path, title: str = "") -> Path:
     """Training/validation loss curves from the entries of a training log and, beside them, the
-    validation rollout error that chooses the checkpoint (with constant velocity's)."""
+    validation rollout error that chooses the checkpoint (with the model-free predictors')."""
     train = [(e["step"], e["loss"]) for e in log if "loss" in e]
     valid = [(e["step"], e["valid_loss"]) for e in log if "valid_loss" in e]
-    rollout = [(e["step"], e["valid_rollout"], e.get("valid_rollout_baseline", np.nan))
+    rollout = [(e["step"], e["valid_rollout"], e.get("valid_rollout_baseline", np.nan),
+                e.get("valid_rollout_scripted_fit", np.nan))
                for e in log if "valid_rollout" in e]
     fig, (ax, ax_r) = plt.subplots(1, 2, figsize=(11, 4))
     if rollout:
-        steps, err, base = (np.asarray(v) for v in zip(*rollout))
+        steps, err, base, fit = (np.asarray(v) for v in zip(*rollout))
         ax_r.plot(steps, err, "o-", lw=1.5, label="model")
         ax_r.plot(steps, base, "--", color="0.5", label="constant velocity")
+        ax_r.plot(steps, fit, ":", color="0.3", label="scripted fit")
         ax_r.set_yscale("log")
         ax_r.set_xlabel("step")
         ax_r.set_ylabel("validation rollout pos RMSE (x10³)")

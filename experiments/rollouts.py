@@ -3,8 +3,12 @@
 A rollout starts from the first two true frames; kinematic vertices follow their scripted
 positions. `run_rollouts` runs the trajectories of one size bucket together (`jax.vmap` over
 `Simulator.rollout`, all at the group's longest horizon, extra steps cut off), so validating a
-checkpoint on many trajectories costs one compiled call per bucket. `constant_velocity` is the
-reference every learned error is reported against.
+checkpoint on many trajectories costs one compiled call per bucket.
+
+Two model-free predictors are the yardsticks every learned error is reported against
+(docs/metrics.md): `constant_velocity` and `scripted_fit` (each deformable body moved by the
+affine fit of its own kinematic vertices' prescribed motion). A model earns its keep where it is
+below the better of the two (`best_model_free`) on both horizons.
 """
 
 from __future__ import annotations
@@ -13,10 +17,12 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from experiments import input_pipeline as ip
 from experiments import metrics
+from maven_jax import features
 from maven_jax.data import NodeType
 from maven_jax.simulator import Simulator, State
 
@@ -53,6 +59,29 @@ def constant_velocity(episode: ip.Episode, num_steps: int) -> tuple[np.ndarray, 
     return np.stack(out), np.repeat(episode.fields[1:2], num_steps, axis=0)
 
 
+@jax.jit
+def _fit_steps(scene, script) -> jnp.ndarray:
+    """[T-1,V,3] the scripted fit (`features.scripted_fit`) of each step of a script [T,V,3]."""
+    return jax.vmap(lambda a, b: features.scripted_fit(scene, a, b))(script[:-1], script[1:])
+
+
+def scripted_fit(episode: ip.Episode, num_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Reference rollout without a model: each step every NORMAL vertex moves by its body's
+    affine least-squares fit, in rest coordinates, of the body's kinematic vertices' prescribed
+    motion x^{t+1} - x^t (a body whose kinematic vertices do not move stands still); kinematic
+    vertices follow the script, fields stay at frame 1."""
+    normal = normal_mask(episode.scene)[:, None]
+    script = np.concatenate([episode.world_pos[1:2], scripted_positions(episode, num_steps)])
+    moved = episode.world_pos[1] + np.cumsum(np.asarray(_fit_steps(episode.scene, script)), 0)
+    return (np.where(normal, moved, script[1:]),
+            np.repeat(episode.fields[1:2], num_steps, axis=0))
+
+
+MODEL_FREE = {"baseline": constant_velocity, "scripted_fit": scripted_fit}
+# the model-free predictors by the key prefix of their entries in a metrics file
+# ("baseline_rmse_50" is constant velocity's, "scripted_fit_rmse_50" the fit's)
+
+
 def frame_errors(episode: ip.Episode, pos, fields, field_names) -> dict[str, np.ndarray]:
     """Per-frame RMSE {"pos": [T-2], field: [T-2]} of a rollout against the trajectory."""
     mask = normal_mask(episode.scene)
@@ -77,7 +106,7 @@ class Errors(NamedTuple):
     """Per-trajectory frame errors of a set of rollouts (lists in episode order)."""
 
     model: list  # per trajectory {field: [T-2]}; None where the rollout went non-finite
-    baseline: list  # constant velocity on the same frames
+    model_free: dict  # MODEL_FREE key -> the same list for that predictor, on the same frames
 
 
 def batched_rollout(sim: Simulator):
@@ -118,18 +147,19 @@ def model_errors(episodes: Sequence[ip.Episode], outs: Sequence[Rollout], field_
             for ep, o in zip(episodes, outs)]
 
 
-def baseline_errors(episodes: Sequence[ip.Episode], field_names) -> list:
-    """Frame errors of constant velocity on the same frames (fixed for a set of episodes:
-    compute it once, not per checkpoint)."""
-    return [frame_errors(ep, *constant_velocity(ep, ep.num_frames - 2), field_names)
-            for ep in episodes]
+def model_free_errors(episodes: Sequence[ip.Episode], field_names) -> dict:
+    """{MODEL_FREE key: frame errors of that predictor} on the same frames (fixed for a set of
+    episodes: compute them once, not per checkpoint)."""
+    return {name: [frame_errors(ep, *predict(ep, ep.num_frames - 2), field_names)
+                   for ep in episodes]
+            for name, predict in MODEL_FREE.items()}
 
 
 def rollout_errors(episodes: Sequence[ip.Episode], outs: Sequence[Rollout],
                    field_names) -> Errors:
-    """`model_errors` and `baseline_errors` together."""
+    """`model_errors` and `model_free_errors` together."""
     return Errors(model_errors(episodes, outs, field_names),
-                  baseline_errors(episodes, field_names))
+                  model_free_errors(episodes, field_names))
 
 
 def spread(per_traj: Sequence[dict[str, np.ndarray]]) -> dict:
@@ -143,9 +173,25 @@ def spread(per_traj: Sequence[dict[str, np.ndarray]]) -> dict:
     return out
 
 
-def selection_score(per_traj: Sequence) -> float:
-    """The checkpoint-selection score of per-trajectory frame errors (`Errors.model`): position
-    RMSE over whole rollouts (x10³, SPEC §4 "ALL"); inf when any rollout went non-finite."""
+def position_errors(per_traj: Sequence) -> dict[str, float]:
+    """{"rmse_50", "rmse_all"}: position RMSE (x10³) of per-trajectory frame errors over both
+    horizons; inf when any rollout went non-finite."""
     if any(e is None for e in per_traj):
-        return float("inf")
-    return metrics.summarize({"pos": [e["pos"] for e in per_traj]})["rmse_all"]["pos"]
+        return {"rmse_50": float("inf"), "rmse_all": float("inf")}
+    s = metrics.summarize({"pos": [e["pos"] for e in per_traj]})
+    return {k: s[k]["pos"] for k in ("rmse_50", "rmse_all")}
+
+
+def best_model_free(model_free: dict) -> dict[str, float]:
+    """{"rmse_50", "rmse_all"}: per horizon the lower position error of the model-free
+    predictors (`model_free_errors`)."""
+    errs = [position_errors(e) for e in model_free.values()]
+    return {k: min(e[k] for e in errs) for k in ("rmse_50", "rmse_all")}
+
+
+def selection_score(err: dict[str, float], reference: dict[str, float]) -> float:
+    """The checkpoint-selection score of a model's `position_errors`: the worse of the two
+    horizons' error relative to `reference` (`best_model_free` of the same frames), so that
+    neither the first 50 steps nor the whole rollout is traded for the other; < 1 where the
+    model beats every model-free predictor on both; inf when a rollout went non-finite."""
+    return max(err[k] / max(reference[k], 1e-12) for k in ("rmse_50", "rmse_all"))

@@ -50,6 +50,10 @@ from experiments.layout import (  # noqa: E402
 )
 
 CURVE_MODELS = ("maven", "maven+fit", "mgn", "mgn+fit")  # rows drawn in the learning-curve plot
+# The model-free predictors of docs/study.json by the key prefix of their entries in a run's
+# metrics.json (`experiments.rollouts.MODEL_FREE`)
+MODEL_FREE_KEYS = {"constant_velocity": "baseline", "scripted_fit": "scripted_fit"}
+FREE_LABELS = {"constant_velocity": "constant velocity", "scripted_fit": "scripted fit alone"}
 
 
 def label(model: str, scripted_fit: bool, variant: str = "") -> str:
@@ -86,8 +90,8 @@ def result_record(run: Path, seed: int, preset: str, command: str, variant: str 
     config = json.loads((run / CONFIG_NAME).read_text())
     log = read_log(run / LOG_NAME)
     train = [e for e in log if "loss" in e]
-    keys = ("rmse_50", "rmse_all", "rmse_50_std", "rmse_all_std", "baseline_rmse_50",
-            "baseline_rmse_all")
+    keys = ("rmse_50", "rmse_all", "rmse_50_std", "rmse_all_std",
+            *[f"{name}_{k}" for name in MODEL_FREE_KEYS.values() for k in ("rmse_50", "rmse_all")])
     return {
         "model": m["model"], "dataset": m["dataset"], "seed": seed, "preset": preset,
         "scripted_fit": config["model"].get("scripted_fit", False),
@@ -95,7 +99,7 @@ def result_record(run: Path, seed: int, preset: str, command: str, variant: str 
         "latent": config["model"]["latent"], "layers": config["model"]["layers"],
         "num_params": m["num_params"], "train_steps": train[-1]["step"],
         "train_minutes": train[-1]["train_s"] / 60.0, "ms_per_step": m["ms_per_step"],
-        **{k: m[k] for k in keys}, "checkpoint_step": m["checkpoint_step"],
+        **{k: m[k] for k in keys if k in m}, "checkpoint_step": m["checkpoint_step"],
         "num_trajectories": m["num_trajectories"], "nonfinite_rollouts": m["nonfinite_rollouts"],
         "device": m["device"], "curve": learning_curve(log), "command": command,
         "per_trajectory_pos_all": [None if t is None else t["pos"] for t in m["per_trajectory"]],
@@ -155,14 +159,23 @@ def by_model(records: Sequence[dict]) -> dict[str, list[dict]]:
     return {k: out[k] for k in order if k in out}
 
 
-def constant_velocity(records: Sequence[dict]) -> dict:
-    """{dataset: {"rmse_50", "rmse_all"}}: the baseline, identical for every run of a dataset
-    (same test frames)."""
-    out = {}
+def model_free(records: Sequence[dict]) -> dict:
+    """{dataset: {predictor: {"rmse_50", "rmse_all"}}} for the model-free predictors of
+    MODEL_FREE_KEYS, identical for every run of a dataset (same test frames); a predictor is
+    taken from the first record that carries it (result files from before the scripted fit was
+    reported have constant velocity only)."""
+    out: dict = {}
     for r in records:
-        out.setdefault(r["dataset"], {"rmse_50": r["baseline_rmse_50"],
-                                      "rmse_all": r["baseline_rmse_all"]})
+        for predictor, prefix in MODEL_FREE_KEYS.items():
+            if f"{prefix}_rmse_50" in r:
+                out.setdefault(r["dataset"], {}).setdefault(
+                    predictor, {k: r[f"{prefix}_{k}"] for k in ("rmse_50", "rmse_all")})
     return out
+
+
+def best_of(predictors: dict, key: str, field: str) -> float:
+    """The lowest error of the model-free `predictors` (one dataset of `model_free`)."""
+    return min(p[key][field] for p in predictors.values())
 
 
 def paired(a: Sequence[dict], b: Sequence[dict]) -> tuple[int, int, float] | None:
@@ -187,8 +200,8 @@ def _pm(values: Sequence[float], spec: str = ",.1f") -> str:
 
 def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
     groups = by_model(records)
-    cv = next(iter(constant_velocity(records).values()))
-    fields = [f for f in metrics.REPORTED if f in cv["rmse_all"]]
+    free = next(iter(model_free(records).values()))
+    fields = [f for f in metrics.REPORTED if f in free["constant_velocity"]["rmse_all"]]
     first = records[0]
     steps, preset = first["train_steps"], first["preset"]
     lines = [
@@ -218,18 +231,21 @@ def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
         minutes = _pm([r["train_minutes"] for r in rs], ".1f")
         lines.append(f"| {model} | {len(rs)} | {rs[0]['latent']} x {rs[0]['layers']} | "
                      f"{rs[0]['num_params']:,} | {ms} | {minutes} | " + " | ".join(cells) + " |")
-    lines.append("| constant velocity | - | - | 0 | - | - | " + " | ".join(
-        f"{cv['rmse_50'][f]:,.1f} | {cv['rmse_all'][f]:,.1f}" for f in fields) + " |")
+    for predictor, p in free.items():
+        lines.append(f"| {FREE_LABELS[predictor]} | - | - | 0 | - | - | " + " | ".join(
+            f"{p['rmse_50'][f]:,.1f} | {p['rmse_all'][f]:,.1f}" for f in fields) + " |")
     few = [m for m, rs in groups.items() if len(rs) < 3]
     if few:
         lines += ["", f"**Incomplete**: {', '.join(few)} have fewer than 3 seeds so far; a row "
                   "with one seed is an anecdote, not a result. `make study` continues."]
-    lines += ["", "Position error relative to constant velocity (mean over seeds; < 1 is better):",
-              ""]
+    names = " and ".join(FREE_LABELS[p] for p in free)
+    lines += ["", f"Position error relative to the better model-free predictor ({names}) on each "
+              "horizon (mean over seeds; < 1 on both: the model earns its keep):", ""]
     for model, rs in groups.items():
-        r50 = np.mean([r["rmse_50"]["pos"] for r in rs]) / cv["rmse_50"]["pos"]
-        rall = np.mean([r["rmse_all"]["pos"] for r in rs]) / cv["rmse_all"]["pos"]
-        lines.append(f"- {model}: 50 steps {r50:.2f}, whole rollout {rall:.2f}")
+        r50, rall = (np.mean([r[k]["pos"] for r in rs]) / best_of(free, k, "pos")
+                     for k in ("rmse_50", "rmse_all"))
+        keep = "earns its keep" if max(r50, rall) < 1 else "does not earn its keep"
+        lines.append(f"- {model}: 50 steps {r50:.2f}, whole rollout {rall:.2f} ({keep})")
     # maven and each variant without the fit against every row; each row with the fit (a few)
     # against the other rows with the fit
     references = [m for m, rs in groups.items() if m == CURVE_MODELS[0]
@@ -287,9 +303,11 @@ def write_report(records: Sequence[dict], docs: Path, command: str) -> None:
     """docs/study.json (SPEC §5 schema) and docs/study.md (+ docs/study_curve.png)."""
     keys = ("model", "dataset", "seed", "latent", "layers", "num_params", "train_steps",
             "train_minutes", "ms_per_step", "rmse_50", "rmse_all")
+    free = model_free(records)
     study = {"runs": [{**{k: r[k] for k in keys}, "scripted_fit": r.get("scripted_fit", False),
                        "variant": r.get("variant", "")} for r in records],
-             "constant_velocity": constant_velocity(records), "command": command}
+             "constant_velocity": {d: p["constant_velocity"] for d, p in free.items()},
+             "model_free": free, "command": command}
     (docs / "study.json").write_text(json.dumps(study, indent=1) + "\n")
     plot = plot_curves(records, docs / "study_curve.png")
     (docs / "study.md").write_text(markdown(records, command, plot.name if plot else None))

@@ -304,23 +304,28 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
     mesh = ip.local_sharding(trainer.sharding)  # validation: each process alone, same result
     valid_batches = [jax.device_put(b, mesh) for b in trainer.valid]
     valid_rollout = rollouts.batched_rollout(valid_sim)
-    valid_baseline = rollouts.selection_score(
-        rollouts.baseline_errors(trainer.valid_episodes, trainer.spec.fields))
+    model_free = rollouts.model_free_errors(trainer.valid_episodes, trainer.spec.fields)
+    reference = rollouts.best_model_free(model_free)
+    valid_model_free = {f"valid_rollout_{k}": rollouts.position_errors(e)["rmse_all"]
+                        for k, e in model_free.items()}
     lr = lr_schedule(config)
 
     def validate(state: TrainState, done: int, train_s: float) -> None:
         """One-step loss and rollout error on the validation split; the checkpoint is kept by
-        the rollout error (SPEC §3: one-step loss does not rank rollouts). Every process
+        the rollout error on both horizons relative to the better model-free predictor
+        (`rollouts.selection_score`; one-step loss does not rank rollouts). Every process
         computes it on its own replica of the state; all of them save the checkpoint."""
         mine = ip.local_replica(state, mesh)
         valid_loss = float(np.mean([valid_fn(mine, b) for b in valid_batches]))
         variables = {"params": eval_params(mine), "norm": mine.norm}
         eps = trainer.valid_episodes
-        score = rollouts.selection_score(rollouts.model_errors(
+        err = rollouts.position_errors(rollouts.model_errors(
             eps, rollouts.run_rollouts(valid_sim, variables, eps, valid_rollout),
             trainer.spec.fields))
-        log.write(step=done, valid_loss=valid_loss, valid_rollout=score,
-                  valid_rollout_baseline=valid_baseline, train_s=train_s)
+        score = rollouts.selection_score(err, reference)
+        log.write(step=done, valid_loss=valid_loss, valid_rollout=err["rmse_all"],
+                  valid_rollout_50=err["rmse_50"], valid_score=score, **valid_model_free,
+                  train_s=train_s)
         ckpt.save(done, state, score)
 
     budget_s = 60.0 * t.minutes if t.minutes else float("inf")

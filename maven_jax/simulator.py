@@ -39,7 +39,7 @@ from maven_jax.nn import (
 from maven_jax.scene import Scene
 from maven_jax.types import PHYSICAL_FIELDS, NodeType
 
-TARGETS = ("velocity", "acceleration")  # see ModelConfig.target
+TARGETS = ("velocity", "acceleration", "fit")  # see ModelConfig.target
 # Each contact search: (function, DataSpec radius, Scene capacity attribute).
 _SEARCHES = {"facets": (find_facet_contacts, "r_facet", "contact_capacity"),
              "world_edges": (find_world_edges, "r_world", "world_capacity")}
@@ -219,10 +219,18 @@ class Simulator:
             noise = noise * jax.random.uniform(jax.random.fold_in(rng, 1), (), noise.dtype)
         frames, target_dx = noisy_inputs(sample.world_pos, noise)
         frames = frames.at[0].add(self.spec.noise_history * noise)
-        if self.config.target == "acceleration":
-            target_dx = target_dx - (frames[1] - frames[0])
+        target_dx = target_dx - self._reference_dx(scene, frames[0], frames[1], frames[2])
         target = jnp.concatenate([target_dx, sample.fields[1] - sample.fields[0]], -1)
         return frames, target, normal
+
+    def _reference_dx(self, scene: Scene, prev_pos, pos, next_pos) -> jnp.ndarray:
+        """[V,3] what the network's Δx is a correction to (`ModelConfig.target`): 0, the last
+        velocity, or each body's scripted fit of the step."""
+        if self.config.target == "acceleration":
+            return pos - prev_pos
+        if self.config.target == "fit":
+            return feat.scripted_fit(jax.tree_util.tree_map(jnp.asarray, scene), pos, next_pos)
+        return jnp.zeros_like(pos)
 
     def update_normalizers(self, norm: dict, scene: Scene, sample: Sample, rng) -> dict:
         """Accumulate every normaliser on this (noisy) sample, as MGN does while training (the
@@ -286,9 +294,7 @@ class Simulator:
         delta = denormalize(_frozen(variables)["target"], pred)
         normal = _normal(scene)[:, None]
         scripted = feat.is_scripted(scene)[:, None]
-        dx = delta[:, :3]
-        if self.config.target == "acceleration":
-            dx = dx + (state.pos - state.prev_pos)
+        dx = delta[:, :3] + self._reference_dx(scene, state.prev_pos, state.pos, next_kinematic)
         pos = jnp.where(normal, state.pos + dx,
                         jnp.where(scripted, next_kinematic, state.pos))
         fields = jnp.where(normal, state.fields + delta[:, 3:], state.fields)

@@ -1,17 +1,22 @@
-"""Rollouts shared by evaluation and checkpoint selection (`experiments.rollouts`), and the
-acceleration target: against analytic values (constant velocity is exact on uniform motion, a
-zero correction is constant velocity) and a second method (vmapped = one by one)."""
+"""Rollouts shared by evaluation and checkpoint selection (`experiments.rollouts`), the
+model-free predictors, and the acceleration and fit targets: against analytic values (constant
+velocity is exact on uniform motion, the scripted fit on affine motion, a zero correction is the
+predictor it corrects) and a second method (vmapped = one by one, the fit by numpy lstsq over
+scipy's connected components)."""
 
 from __future__ import annotations
 
 import jax
 import numpy as np
 import pytest
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
 from experiments import input_pipeline as ip
 from experiments import metrics, rollouts
 from experiments.benchmark import scenes
 from maven_jax import scene as scene_lib
+from maven_jax.data import NodeType
 from maven_jax.simulator import Simulator, model_config
 
 
@@ -83,7 +88,7 @@ def test_zero_acceleration_correction_is_constant_velocity(setup):
 
 
 def test_unknown_target_is_refused():
-    with pytest.raises(ValueError, match="unknown target 'jerk'; known: velocity, acceleration"):
+    with pytest.raises(ValueError, match="unknown target 'jerk'; known: velocity, acceleration, fit"):
         Simulator(model_config("maven", target="jerk"), scenes.data_spec("mbd"))
 
 
@@ -94,9 +99,100 @@ def test_errors_spread_and_selection_score():
     assert s["rmse_50_std"]["pos"] == pytest.approx(1e3)  # per-trajectory 1 and 3 (x10³)
     assert s["rmse_all_std"]["pos"] == pytest.approx(1.5e3)  # 1 and 4
     assert s["rmse_all_std"]["stress"] == 0.0
-    assert rollouts.selection_score([a, b]) == pytest.approx(
+    err = rollouts.position_errors([a, b])
+    assert err["rmse_all"] == pytest.approx(
         metrics.SCALE * metrics.dataset_error([a["pos"], b["pos"]]))
-    assert rollouts.selection_score([a, None]) == float("inf")
+    assert err["rmse_50"] == pytest.approx(2e3)  # (50 x 1 + 50 x 3) / 100 frames
+    # the worse horizon relative to the better model-free predictor ranks checkpoints
+    c = {"pos": np.full(60, 2.5), "stress": np.full(60, 2.0)}
+    best = rollouts.best_model_free({"x": [a, b], "y": [c, c]})
+    assert best == pytest.approx({"rmse_50": 2e3, "rmse_all": 2.5e3})
+    assert rollouts.selection_score({"rmse_50": 1e3, "rmse_all": 3e3}, best) == pytest.approx(1.2)
+    assert rollouts.selection_score({"rmse_50": 3e3, "rmse_all": 1e3}, best) == pytest.approx(1.5)
+    assert rollouts.selection_score(rollouts.position_errors([a, None]), best) == float("inf")
+
+
+def _lstsq_fit(traj: dict, script: np.ndarray) -> np.ndarray:
+    """[T-1,V,3] per step, each body's (scipy connected component of cells and facets)
+    least-squares affine map in rest coordinates of its kinematic vertices' motion, min-norm
+    (numpy lstsq), at every vertex of the body; 0 on a body without kinematic vertices."""
+    rest, kin = traj["mesh_pos"], traj["node_type"] != int(NodeType.NORMAL)
+    v = len(rest)
+    elems = [e[e >= 0] for key in ("cells_hex", "cells_tet", "obstacle_facets")
+             for e in traj.get(key, np.zeros((0, 4), int))]
+    rows = np.concatenate([np.full(len(e) - 1, e[0]) for e in elems])
+    cols = np.concatenate([e[1:] for e in elems])
+    _, body = connected_components(sp.coo_matrix((np.ones(len(rows)), (rows, cols)), (v, v)))
+    out = np.zeros((len(script) - 1, v, 3))
+    for b in np.unique(body):
+        mine, src = body == b, (body == b) & kin
+        if not src.any():
+            continue
+        centre = rest[src].mean(0)
+        basis = lambda m: np.c_[np.ones(m.sum()), rest[m] - centre]
+        for t in range(len(script) - 1):
+            coef = np.linalg.lstsq(basis(src), (script[t + 1] - script[t])[src], rcond=1e-6)[0]
+            out[t, mine] = basis(mine) @ coef
+    return out
+
+
+def test_scripted_fit_matches_an_independent_lstsq(setup):
+    """The scripted-fit predictor on a trajectory whose kinematic vertices move at random: each
+    NORMAL vertex's path is the running sum of its body's numpy lstsq fit of the script."""
+    _, eps, _ = setup
+    ep = eps[0]
+    traj = scenes.mbd_scene(10, (1, 2, 4), (2.0, 6.0, 20.0)).traj
+    rng = np.random.default_rng(3)
+    n = ep.num_frames - 2
+    real = traj["mesh_pos"].shape[0]
+    wp = ep.world_pos.copy()
+    wp[:, :real] += np.cumsum(1e-3 * rng.standard_normal((ep.num_frames, real, 3)), 0)
+    ep = ep._replace(world_pos=wp.astype(np.float32))
+    pos, fields = rollouts.scripted_fit(ep, n)
+    expected = wp[1, :real] + np.cumsum(_lstsq_fit(traj, wp[1:, :real]), 0)
+    normal = rollouts.normal_mask(ep.scene)[:real]
+    np.testing.assert_allclose(pos[:, :real][:, normal], expected[:, normal], atol=2e-5)
+    kin = ~normal
+    np.testing.assert_array_equal(pos[:, :real][:, kin], wp[2:, :real][:, kin])
+    np.testing.assert_array_equal(fields, np.repeat(ep.fields[1:2], n, 0))
+
+
+def test_scripted_fit_is_exact_on_affine_motion_and_still_without_motion(setup):
+    """A body moved by one affine map (its kinematic vertices too) is predicted exactly; with
+    the kinematic vertices at rest the bodies stand still. The bar's clamped vertices lie in
+    the plane z = 0, so the map has no slope along z (which they could not tell)."""
+    _, eps, _ = setup
+    ep = eps[0]
+    rest = ep.scene.mesh_pos
+    a = np.array([[0.01, 0.002, 0.0], [0.0, -0.004, 0.0], [0.003, 0.001, 0.0]], np.float32)
+    t = np.arange(ep.num_frames, dtype=np.float32)[:, None, None]
+    moving = ep._replace(world_pos=(rest + t * (rest @ a.T + [0.05, 0.0, -0.02])).astype(
+        np.float32))
+    n = ep.num_frames - 2
+    pos, _ = rollouts.scripted_fit(moving, n)
+    err = rollouts.frame_errors(moving, pos, np.zeros((n, pos.shape[1], 2)), ())
+    np.testing.assert_allclose(err["pos"], 0.0, atol=2e-5)
+    still = ep._replace(world_pos=np.repeat(ep.world_pos[1:2], ep.num_frames, 0))
+    pos, _ = rollouts.scripted_fit(still, n)
+    normal = rollouts.normal_mask(ep.scene)
+    np.testing.assert_allclose(pos[:, normal], np.repeat(still.world_pos[1:2, normal], n, 0),
+                               atol=1e-6)
+
+
+def test_zero_fit_correction_is_the_scripted_fit(setup):
+    """With the fit target an all-zero network output (zeroed position head, identity
+    normaliser) integrates to exactly the scripted-fit predictor."""
+    _, eps, _ = setup
+    sim = Simulator(model_config("maven", latent=8, layers=1, target="fit"),
+                    scenes.data_spec("mbd"))
+    ep = eps[0]
+    variables = sim.init(jax.random.PRNGKey(1), ep.scene, ip.sample_at(ep, 1))
+    head = variables["params"]["decoder"]["pos_head"]
+    variables["params"]["decoder"]["pos_head"] = jax.tree_util.tree_map(np.zeros_like, head)
+    out = rollouts.run_rollouts(sim, variables, [ep])[0]
+    fit, _ = rollouts.scripted_fit(ep, ep.num_frames - 2)
+    normal = rollouts.normal_mask(ep.scene)
+    np.testing.assert_allclose(out.pos[:, normal], fit[:, normal], atol=2e-5)
 
 
 def test_pushforward_rolls_the_model_over_the_earlier_frames(setup):

@@ -56,7 +56,10 @@ class ModelConfig(NamedTuple):
     target: str = "velocity"  # what the network predicts for NORMAL vertices (see TARGETS):
     #   "velocity": x^{t+1} - x^t (paper Table 4, first-order update);
     #   "acceleration": x^{t+1} - 2x^t + x^{t-1}, the correction to constant velocity (MGN's
-    #   second-order update; an all-zero output is constant-velocity extrapolation)
+    #   second-order update; an all-zero output is constant-velocity extrapolation);
+    #   "fit": x^{t+1} - x^t minus each body's scripted fit of the step (`features.scripted_fit`),
+    #   the correction to the model-free scripted-fit predictor (a zero correction is that
+    #   predictor, so the network refines it instead of relearning it)
     scripted_fit: bool = False  # add each body's affine fit of the scripted motion to the
     #   vertex inputs (`maven_jax.features.scripted_fit`: the clamps' motion, body-wide)
 
