@@ -1,14 +1,18 @@
 """Cavity Grasping converter on pickles in the GGNS layout: SOFA volume meshes with interior
-vertices (tets recovered from `tissue_mesh_edges`), the gripper point/mesh variants, the panda
-arm, and refusals that print plain integers."""
+vertices (tets recovered from `tissue_mesh_edges`, against the mesh's own: a structured box, a
+gmsh cup whose edge graph has many 4-cliques that are not cells, a dented box), the gripper
+point/mesh variants, the panda arm, and refusals that print plain integers."""
 
 from __future__ import annotations
 
+import json
 import pickle
 
+import gmsh
 import numpy as np
 import pytest
 
+from data_tools import inspect
 from data_tools.convert.__main__ import main
 from data_tools.convert.cavity_grasping import convert_cavity_grasping
 from data_tools.convert.common import ConvertError
@@ -133,3 +137,100 @@ def test_cli_panda_and_tets_from_edges(tmp_path):
     ds = data.Dataset(tmp_path / "ds")
     assert ds.meta["source"]["params"]["panda"] == "kinematic body"
     assert ds.split("test")[0]["world_pos"].shape[1] == 64 + 8 + 8
+
+
+def gmsh_cup():
+    """gmsh's tet mesh of a thick-walled cup (radius 1, bore 0.35, height 1, floor 0.45): 144
+    vertices (11 inside the wall), 424 tets; points [V,3] and tets [C,4] numbered from 0."""
+    gmsh.initialize(interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("cup")
+        occ = gmsh.model.occ
+        occ.cut([(3, occ.addCylinder(0, 0, 0, 0, 0, 1, 1))],
+                [(3, occ.addCylinder(0, 0, 0.45, 0, 0, 1, 0.35))])
+        occ.synchronize()
+        gmsh.option.setNumber("Mesh.MeshSizeMin", 0.4)
+        gmsh.option.setNumber("Mesh.MeshSizeMax", 0.4)
+        gmsh.model.mesh.generate(3)
+        tags, xyz, _ = gmsh.model.mesh.getNodes()
+        types, _, nodes = gmsh.model.mesh.getElements(3)
+        tets = np.asarray(nodes[list(types).index(4)], np.int64).reshape(-1, 4)
+    finally:
+        gmsh.finalize()
+    index = np.zeros(int(tags.max()) + 1, np.int64)
+    index[tags] = np.arange(len(tags))
+    return xyz.reshape(-1, 3), index[tets]
+
+
+def signed_volumes(x, tets):
+    x = np.asarray(x, np.float64)[tets]
+    return np.einsum("ij,ij->i", np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]),
+                     x[:, 3] - x[:, 0]) / 6
+
+
+def volume_dict(pts, tets, num_frames=4, seed=0):
+    """A GGNS trajectory dict for the tet mesh (pts, tets): its positions per frame (frame 0 the
+    mesh), surface, all tet edges, a gripper box and the panda arm."""
+    d, _ = ggns_dict(num_frames, seed)
+    rng = np.random.default_rng(seed)
+    motion = rng.normal(0, 0.01, (num_frames, *pts.shape))
+    motion[0] = 0
+    d["tissue_mesh_positions"] = (pts + motion).astype(np.float32)
+    d["tissue_mesh_triangles"] = boundary_facets(tets, None)[:, :3].astype(np.int64)
+    d["tissue_mesh_edges"] = tet_edges(tets)
+    return d
+
+
+def test_thick_volume_mesh_converts_to_its_own_tets(tmp_path, capsys):
+    pts, tets = gmsh_cup()
+    num = len(pts)
+    tri = boundary_facets(tets, None)[:, :3]
+    assert num - len(np.unique(tri)) == 11  # vertices inside the wall
+    d = volume_dict(pts, tets)
+    src = _write(tmp_path, [d])
+    ds = convert_cavity_grasping(src, tmp_path / "ds")
+    traj = ds.split("test")[0]
+    rest = d["tissue_mesh_positions"][0]
+    assert {tuple(sorted(t)) for t in traj["cells_tet"].tolist()} == {
+        tuple(sorted(t)) for t in tets.tolist()}
+    vol = signed_volumes(traj["mesh_pos"], traj["cells_tet"])
+    assert len(vol) == len(tets) and np.all(vol > 0)
+    assert vol.sum() == pytest.approx(np.abs(signed_volumes(rest, tets)).sum(), rel=1e-6)
+    np.testing.assert_array_equal(traj["world_pos"][:, :num], d["tissue_mesh_positions"])
+    assert inspect.main([str(tmp_path / "ds"), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)["splits"]["test"]
+    assert summary["sizes"]["vertices"] == [num + 8] * 3  # the tissue and the gripper box
+    assert summary["node_types"]["NORMAL"] == num and summary["node_types"]["OBSTACLE"] == 8
+
+
+def test_clique_outside_a_dent_is_not_a_tet(tmp_path):
+    """A boundary tet whose fourth vertex is inside the box, taken out: its vertices and edges
+    stay in the mesh, the clique now lies outside the surface and must not come back."""
+    d, tets = ggns_dict()
+    faces = {tuple(sorted(f[:3])) for f in boundary_facets(tets, None).tolist()}
+    inner = np.setdiff1d(np.arange(64), [v for f in faces for v in f])
+    dent = next(k for k, t in enumerate(tets.tolist())
+                if sum(tuple(sorted(set(t) - {v})) in faces for v in t) == 1
+                and np.isin(t, inner).any())
+    rest = np.delete(tets, dent, axis=0)
+    d["tissue_mesh_triangles"] = boundary_facets(rest, None)[:, :3].astype(np.int64)
+    d["tissue_mesh_edges"] = tet_edges(rest)
+    np.testing.assert_array_equal(tet_edges(rest), tet_edges(tets))  # same edge graph
+    traj = convert_cavity_grasping(_write(tmp_path, [d]), tmp_path / "ds").split("test")[0]
+    assert {tuple(sorted(t)) for t in traj["cells_tet"].tolist()} == {
+        tuple(sorted(t)) for t in rest.tolist()}
+
+
+def test_volume_mesh_with_no_consistent_tets_is_refused(tmp_path):
+    pts, tets = gmsh_cup()
+    d = volume_dict(pts, tets)
+    tri = boundary_facets(tets, None)[:, :3]
+    on_surface = {tuple(e) for e in np.sort(tri[:, [[0, 1], [1, 2], [2, 0]]], axis=2)
+                  .reshape(-1, 2).tolist()}
+    inside = next(k for k, e in enumerate(d["tissue_mesh_edges"].tolist())
+                  if tuple(e) not in on_surface)
+    d["tissue_mesh_edges"] = np.delete(d["tissue_mesh_edges"], inside, axis=0)
+    msg = _refused(tmp_path, d)
+    assert "trajectory 0: tissue_mesh_edges: not the edges of a tet mesh of the surface: the " \
+        "boundary of the tets has" in msg

@@ -6,9 +6,9 @@ mesh, interior vertices included), `tissue_mesh_triangles [F,3]` (its closed sur
 (`gripper_position[_k] [T,Vg,3]` with `gripper_triangles[_k]`, or `gripper_mesh_positions` with
 `gripper_mesh_triangles`), the robot arm (`panda_position`, `panda_triangles`), `poisson_ratio`,
 and point clouds that are not used. Pickles are loaded with `safe_pickle.load` (no code runs).
-Tets are recovered from the edges (every tet of a tet mesh is a 4-clique of its edge graph) and
-checked; without edges they are built on the rest shape with gmsh from the surface alone, never
-adding a vertex, so every cell vertex has a known trajectory.
+Tets are recovered from the edges (the 4-cliques of the edge graph that hold no other vertex and
+are crossed by no edge) and checked; without edges they are built on the rest shape with gmsh
+from the surface alone, never adding a vertex, so every cell vertex has a known trajectory.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from typing import Any
 
 import gmsh
 import numpy as np
+from scipy.spatial import cKDTree
 
 from data_tools.convert import safe_pickle
 from data_tools.convert.common import (
@@ -42,6 +43,7 @@ TISSUE_EDGES = "tissue_mesh_edges"
 _GRIPPER_POS = re.compile(r"^gripper_(mesh_)?positions?(_\d+)?$")
 PANDA = ("panda_position", "panda_triangles")
 PANDA_CHOICES = ("drop", "kinematic")
+_TET_EDGES = [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]
 SPLIT_NAMES = {"train": "train", "eval": "valid", "valid": "valid", "val": "valid",
                "test": "test"}
 
@@ -77,17 +79,101 @@ def enclosed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
     return abs(float(np.einsum("ij,ij->i", x[:, 0], np.cross(x[:, 1], x[:, 2])).sum()) / 6)
 
 
+def _orient3d(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Signed volumes of the tets (a, b, c, d), row by row ([..., 3] each)."""
+    return np.einsum("...i,...i->...", np.cross(b - a, c - a), d - a) / 6
+
+
+def tet_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Signed volumes of tets [C,4] (float64)."""
+    x = np.asarray(points, np.float64)[tets]
+    return _orient3d(x[:, 0], x[:, 1], x[:, 2], x[:, 3])
+
+
+def _near(x: np.ndarray, tets: np.ndarray, items: np.ndarray, reach: float
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """(tet, item) index pairs whose item centre `items` lies within the tet's bounding sphere
+    widened by `reach`."""
+    centre = x[tets].mean(axis=1)
+    radius = np.linalg.norm(x[tets] - centre[:, None], axis=2).max(axis=1)
+    hits = cKDTree(items).query_ball_point(centre, radius * (1 + 1e-9) + reach)
+    rows = np.repeat(np.arange(len(tets)), [len(h) for h in hits])
+    cols = np.array([i for h in hits for i in h], np.int64)
+    return rows, cols
+
+
+def _empty_cliques(x: np.ndarray, tets: np.ndarray, pairs: np.ndarray, triangles: np.ndarray
+                   ) -> np.ndarray:
+    """Mask of the positively oriented cliques `tets` that are cells of the mesh: no other vertex
+    in the closed tet, no edge of `pairs` through the inside of one of its faces, and inside
+    the surface.
+
+    For the edges of a valid tet mesh this is exact: a clique that is not a cell overlaps a cell,
+    and two overlapping tets either hold a vertex of one another or have an edge of one through
+    a face of the other (never a cell's vertex or edge, as cells do not overlap). A clique crossed
+    by nothing is wholly inside or wholly outside; only one whose edges all lie on the surface can
+    be outside, so only those are tested with the winding number of their centroid.
+    """
+    corner = x[tets]
+    size = np.ptp(corner, axis=1).max(axis=1)
+    tol = 1e-9 * size ** 3
+    keep = np.ones(len(tets), bool)
+    rows, cols = _near(x, tets, x, 0.0)
+    other = ~np.any(tets[rows] == cols[:, None], axis=1)
+    rows, cols = rows[other], cols[other]
+    p = x[cols]
+    c = corner[rows]
+    inside = np.ones(len(rows), bool)
+    for i in range(4):
+        sub = c.copy()
+        sub[:, i] = p
+        inside &= _orient3d(*sub.transpose(1, 0, 2)) >= -tol[rows]
+    keep[rows[inside]] = False
+    ends = x[pairs]
+    half = np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1).max(initial=0) / 2
+    rows, cols = _near(x, tets, ends.mean(axis=1), half)
+    for face in ([1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]):
+        tri = tets[rows][:, face]
+        apart = ~np.any(tri[:, :, None] == pairs[cols][:, None, :], axis=(1, 2))
+        r, e = rows[apart], cols[apart]
+        a, b, d = (x[tets[r, f]] for f in face)
+        u, v = ends[e, 0], ends[e, 1]
+        t = tol[r]
+        su, sv = _orient3d(a, b, d, u), _orient3d(a, b, d, v)
+        sides = ((su > t) & (sv < -t)) | ((su < -t) & (sv > t))
+        w = np.stack([_orient3d(u, v, a, b), _orient3d(u, v, b, d), _orient3d(u, v, d, a)])
+        through = sides & (np.all(w > t, axis=0) | np.all(w < -t, axis=0))
+        keep[r[through]] = False
+    on_surface = {tuple(e) for e in np.sort(triangles[:, [[0, 1], [1, 2], [2, 0]]], axis=2)
+                  .reshape(-1, 2).tolist()}
+    ordered = np.sort(tets, axis=1)[:, _TET_EDGES]
+    test = [k for k in np.flatnonzero(keep)
+            if all(tuple(e) in on_surface for e in ordered[k].tolist())]
+    if test:
+        rel = x[triangles][None] - corner[test].mean(axis=1)[:, None, None]
+        a, b, c = rel[:, :, 0], rel[:, :, 1], rel[:, :, 2]
+        la, lb, lc = (np.linalg.norm(y, axis=2) for y in (a, b, c))
+        num = np.einsum("kfi,kfi->kf", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("kfi,kfi->kf", a, b) * lc
+               + np.einsum("kfi,kfi->kf", a, c) * lb + np.einsum("kfi,kfi->kf", b, c) * la)
+        winding = np.arctan2(num, den).sum(axis=1) / (2 * np.pi)
+        keep[np.asarray(test)[np.abs(winding) < 0.5]] = False
+    return keep
+
+
 def tets_from_edges(points: np.ndarray, edges: np.ndarray, triangles: np.ndarray,
                     where: str) -> np.ndarray:
     """The tets of a tet mesh given by its edges and its surface, checked, oriented positive.
 
-    Candidates are the 4-cliques of the edge graph with non-zero volume. Accepted only if every
-    vertex and every edge is in a tet, no face is shared by more than two tets, the faces used
-    once are exactly `triangles`, and the volumes add up to the volume the surface encloses (no
-    overlaps).
+    Candidates are the 4-cliques of the edge graph with non-zero volume; in a volume mesh four
+    mutually connected vertices are often not a cell, so only the empty ones are kept
+    (`_empty_cliques`). Accepted only if every vertex and every edge is in a tet, every face is
+    shared by at most two tets, the faces used once are exactly `triangles`, and the volumes
+    add up to the volume the surface encloses (no overlaps, no holes).
     """
     _check_closed(triangles, where)
     num = len(points)
+    x = np.asarray(points, np.float64)
     key = f"{where}: {TISSUE_EDGES}"
     pairs = np.unique(np.sort(edges, axis=1), axis=0)
     pairs = pairs[pairs[:, 0] != pairs[:, 1]]
@@ -101,43 +187,36 @@ def tets_from_edges(points: np.ndarray, edges: np.ndarray, triangles: np.ndarray
         for i, c in enumerate(common):
             cliques.extend((a, b, c, d) for d in common[i + 1:] if d in adj[c])
     tets = np.array(cliques, np.int64).reshape(-1, 4)
-    scale = np.ptp(np.asarray(points, np.float64), axis=0).max() if num else 1.0
-    tets = tets[np.abs(tet_volumes(points, tets)) > 1e-9 * scale ** 3]
+    flat = np.abs(tet_volumes(x, tets)) <= 1e-6 * np.ptp(x[tets], axis=1).max(axis=1) ** 3
+    tets = tets[~flat]  # the threshold of `orient_cells`
+    tets = orient_cells(x, tets, f"{where}: tets from edges")
+    if len(tets):
+        tets = tets[_empty_cliques(x, tets, pairs, triangles)]
     lost = np.setdiff1d(np.arange(num), tets)
     if len(lost):
         raise ConvertError(f"{key}: vertex {int(lost[0])} is in no tetrahedron of the edge graph "
                            f"({len(lost)} such vertices); refusing to drop them")
-    tets = orient_cells(np.asarray(points, np.float64), tets, f"{where}: tets from edges")
     faces = np.sort(tets[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
     uniq, count = np.unique(faces, axis=0, return_counts=True)
     surface = {tuple(t) for t in np.sort(triangles, axis=1).tolist()}
     boundary = {tuple(f) for f in uniq[count == 1].tolist()}
-    ordered = np.sort(tets, axis=1)
-    covered = {tuple(e) for e in ordered[:, [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]]
-               .reshape(-1, 2).tolist()}
+    covered = {tuple(e) for e in np.sort(tets, axis=1)[:, _TET_EDGES].reshape(-1, 2).tolist()}
     stray = [e for e in pairs.tolist() if tuple(e) not in covered]
-    volume, want = float(np.sum(tet_volumes(points, tets))), enclosed_volume(points, triangles)
+    volume, want = float(np.sum(tet_volumes(x, tets))), enclosed_volume(x, triangles)
     problem = None
-    if np.any(count > 2):
-        problem = f"{int(np.sum(count > 2))} faces are shared by more than two 4-cliques"
-    elif boundary != surface:
-        problem = (f"the boundary of the 4-cliques has {len(boundary)} faces, "
-                   f"{len(boundary & surface)} of the {len(surface)} {TISSUE_TRI}")
-    elif stray:
+    if stray:
         problem = f"edge {[int(v) for v in stray[0]]} is in no tetrahedron"
+    elif np.any(count > 2):
+        problem = f"{int(np.sum(count > 2))} faces are shared by more than two tets"
+    elif boundary != surface:
+        problem = (f"the boundary of the tets has {len(boundary)} faces, "
+                   f"{len(boundary & surface)} of the {len(surface)} {TISSUE_TRI}")
     elif abs(volume - want) > 1e-6 * want:
         problem = f"tet volumes add up to {volume:g}, the surface encloses {want:g} (overlaps)"
     if problem:
         raise ConvertError(f"{key}: not the edges of a tet mesh of the surface: {problem}; "
                            f"name a tets key with --tets-key")
     return tets
-
-
-def tet_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """Signed volumes of tets [C,4] (float64)."""
-    x = np.asarray(points, np.float64)[tets]
-    return np.einsum("ij,ij->i", np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]),
-                     x[:, 3] - x[:, 0]) / 6
 
 
 def tetrahedralize_surface(points: np.ndarray, triangles: np.ndarray, where: str) -> np.ndarray:
