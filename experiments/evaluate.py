@@ -4,7 +4,10 @@ Full autoregressive rollouts of a split (`experiments.rollouts`: vmapped per siz
 from the first two true frames, kinematic vertices on their script), errors per SPEC §4 with the
 spread over trajectories, and the constant-velocity reference on the same frames. ms/step is timed
 after compilation on single-trajectory rollouts (what a user calling `Simulator.rollout` pays).
-Rollouts that went non-finite are left out of the RMSE and counted.
+Rollouts that went non-finite are left out of the RMSE and counted. The metrics file holds the
+errors x10³ in dataset units; the printed table shows them in the dataset's unit (meta.json
+`units`) at a scale that puts each column's largest value in [1, 1000): an SI prefix for m and
+Pa (0.0035 m -> 3.50 mm, 9,367 Pa -> 9.37 kPa), a power of ten for other units and strains.
 
 `--data OTHER` evaluates the run on another dataset folder of the same family (fresh scenes) and
 writes `RUN/metrics-<OTHER name>.json`, never `RUN/metrics.json`; a folder whose family, units,
@@ -43,24 +46,71 @@ from maven_jax.data import Dataset, DatasetError
 TIMED_ROLLOUTS = 3  # single-trajectory rollouts timed for ms/step
 
 
-def format_table(rows: list[dict]) -> str:
-    """Paper-Table-1-like text table: one row per (model, rollout) and a column per field."""
-    fields = [f for f in metrics.REPORTED if any(f in r["rmse_all"] for r in rows)]
-    head = f"{'Model':<10} {'Rollout':<8}" + "".join(f"{f.capitalize():>20}" for f in fields)
-    lines = [f"Rollout RMSE (x10^3, mean ± std over trajectories), {rows[0]['dataset']}", head,
-             "-" * len(head)]
-    for r in rows:
-        for label, key in (("50", "rmse_50"), ("ALL", "rmse_all")):
-            std = r.get(f"{key}_std", {})
-            cells = "".join(f"{_fmt(r[key].get(f), std.get(f)):>20}" for f in fields)
-            lines.append(f"{r['model']:<10} {label:<8}{cells}")
-    return "\n".join(lines)
+UNIT_KEYS = {"pos": "length", "stress": "stress"}  # meta.json `units` key of a field; peeq: none
+_PREFIXES = {-9: "n", -6: "µ", -3: "m", 0: "", 3: "k", 6: "M", 9: "G"}
+_POWERS = {v: k for k, v in _PREFIXES.items()}
+_SI_BASES = ("Pa", "m")  # units rescaled with an SI prefix (mm -> µm, Pa -> kPa, ...)
 
 
-def _fmt(v, std=None) -> str:
+def _column_unit(values: list[float], unit: str | None) -> tuple[float, str]:
+    """(divisor, unit label) printing a column of errors given x10³ in `unit` (None: a
+    dimensionless field) so its largest value lies in [1, 1000): an SI prefix on m and Pa
+    (between n and G), a power of ten otherwise ("10^-3 unknown")."""
+    big = max((abs(v) for v in values if np.isfinite(v) and v != 0), default=metrics.SCALE)
+    exp = 3 * int(np.floor(np.log10(big / metrics.SCALE) / 3))
+    power, base = 0, None
+    for name in _SI_BASES:
+        if unit and unit.endswith(name) and unit[:-len(name)] in _POWERS:
+            base, power = name, _POWERS[unit[:-len(name)]]
+    if base is not None:
+        exp = min(max(exp + power, min(_PREFIXES)), max(_PREFIXES)) - power
+        label = _PREFIXES[exp + power] + base
+    else:
+        label = " ".join(p for p in (f"10^{exp}" if exp else "", unit or "") if p)
+    return metrics.SCALE * 10.0 ** exp, label
+
+
+def _cell(v: float | None, std: float | None) -> str:
+    """`v` to three significant digits (no exponent, at most six decimals), `± std` to as many
+    decimals; "n/a" for no value."""
     if v is None:
         return "n/a"
-    return f"{v:,.2f}" if std is None else f"{v:,.1f} ± {std:,.1f}"
+    digits = 2 - int(np.floor(np.log10(abs(v)))) if np.isfinite(v) and v != 0 else 2
+    text = [f"{x:,.{min(6, max(0, digits))}f}" for x in (v, std) if x is not None]
+    return " ± ".join(text)
+
+
+def format_table(rows: list[dict], units: dict[str, str] | None = None) -> str:
+    """Paper-Table-1-like text table: one row per (model, rollout) and a column per field.
+
+    The rows hold errors x10³ in dataset units (metrics.json); each column is printed in the
+    dataset unit of its field (`units`: meta.json `units`; a missing one reads "unknown") at
+    the scale `_column_unit` picks, named in the header, and sized to its widest entry.
+    """
+    units = units or {}
+    fields = [f for f in metrics.REPORTED if any(f in r["rmse_all"] for r in rows)]
+    header = ["Model", "Rollout"]
+    body = [[r["model"], label] for r in rows for label in ("50", "ALL")]
+    for f in fields:
+        values = [r[k].get(f) for r in rows for k in ("rmse_50", "rmse_all")]
+        unit = units.get(UNIT_KEYS[f], "unknown") if f in UNIT_KEYS else None
+        div, label = _column_unit([v for v in values if v is not None], unit)
+        header.append(f"{f.capitalize()} [{label}]" if label else f.capitalize())
+        cells = iter(body)
+        for r in rows:
+            for key in ("rmse_50", "rmse_all"):
+                v, std = r[key].get(f), r.get(f"{key}_std", {}).get(f)
+                next(cells).append(_cell(None if v is None else v / div,
+                                         None if std is None else std / div))
+    widths = [max(len(line[i]) for line in [header, *body]) for i in range(len(header))]
+
+    def line(entries: list[str]) -> str:
+        return "  ".join(c.ljust(w) if i < 2 else c.rjust(w)
+                         for i, (c, w) in enumerate(zip(entries, widths)))
+
+    head = line(header)
+    return "\n".join([f"Rollout RMSE (mean ± std over trajectories), {rows[0]['dataset']}",
+                      head, "-" * len(head), *map(line, body)])
 
 
 def check_compatible(trained: Dataset, other: Dataset, spec, split: str) -> None:
@@ -152,7 +202,7 @@ def write_results(run_dir: Path, result: dict, data: Path | None, config, ds: Da
     path.write_text(json.dumps(result, indent=2) + "\n")
     reference = {"model": "const.vel.", **{k[len("baseline_"):]: v for k, v in result.items()
                                            if k.startswith("baseline_")}}
-    print(format_table([result, reference]))
+    print(format_table([result, reference], ds.meta["units"]))
     split = ds.split(config.eval.split)
     pictures = plots.draw_run(run_dir, split, config, spec) if data is None else []
     print(f"metrics: {path}\ncheckpoints: {run_dir / CHECKPOINT_DIR}\n"
