@@ -32,7 +32,7 @@ from maven_jax.cache import enable_compilation_cache
 FAMILIES = ("mbd", "dp", "cg")
 SPLITS = ("train", "valid", "test")
 # (train, valid, test) trajectories per preset; small: >= 10 test trajectories so that a test
-# error is more than noise (docs/training.md), generated in ~5 min on two cores.
+# error is more than noise (docs/training.md), ~6,600 load steps (docs/generator.md: timings).
 DEFAULT_SPLITS = {"tiny": (2, 1, 1), "small": (48, 6, 12), "paper": (800, 100, 100)}
 MAX_ATTEMPTS = 5
 UNITS = {
@@ -396,13 +396,15 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m data_tools.generate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("family", help=f"one of {', '.join(FAMILIES)}")
-    p.add_argument("--out", required=True)
-    p.add_argument("--train", type=int)
-    p.add_argument("--valid", type=int)
-    p.add_argument("--test", type=int)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--preset", default="small")
+    p.add_argument("--out", required=True, help="dataset folder")
+    for split in SPLITS:
+        p.add_argument(f"--{split}", type=int, help="trajectories (default: the preset's)")
+    p.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    sizes = ", ".join(f"{k} {'/'.join(map(str, v))}" for k, v in DEFAULT_SPLITS.items())
+    p.add_argument("--preset", default="small",
+                   help=f"scene size and train/valid/test trajectories: {sizes} (default "
+                        f"small; docs/generator.md)")
     p.add_argument("--steps", type=int, help="load steps per trajectory (default: preset's)")
     p.add_argument("--shard", metavar="I/N",
                    help="solve only part I of N (0 <= I < N: every N-th trajectory from the "

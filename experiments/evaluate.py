@@ -1,13 +1,14 @@
 """Evaluate a run: `python -m experiments.evaluate --run DIR [--data OTHER]` -> metrics + pictures.
 
 Full autoregressive rollouts of a split (`experiments.rollouts`: vmapped per size bucket, started
-from the first two true frames, kinematic vertices on their script), errors per SPEC §4 with the
-spread over trajectories, and the constant-velocity reference on the same frames. ms/step is timed
-after compilation on single-trajectory rollouts (what a user calling `Simulator.rollout` pays).
-Rollouts that went non-finite are left out of the RMSE and counted. The metrics file holds the
-errors x10³ in dataset units; the printed table shows them in the dataset's unit (meta.json
-`units`) at a scale that puts each column's largest value in [1, 1000): an SI prefix for m and
-Pa (0.0035 m -> 3.50 mm, 9,367 Pa -> 9.37 kPa), a power of ten for other units and strains.
+from the first two true frames, kinematic vertices on their script), errors (`experiments.metrics`)
+with the spread over trajectories, and the constant-velocity reference on the same frames.
+ms/step is timed after compilation on single-trajectory rollouts (what a user calling
+`Simulator.rollout` pays). Rollouts that went non-finite are left out of the RMSE and counted.
+The metrics file holds the errors x10³ in dataset units; the printed table shows them in the
+dataset's unit (meta.json `units`) at a scale that puts each column's largest value in
+[1, 1000): an SI prefix for m and Pa (0.0035 m -> 3.50 mm, 9,367 Pa -> 9.37 kPa), a power of
+ten for other units and strains.
 
 `--data OTHER` evaluates the run on another dataset folder of the same family (fresh scenes) and
 writes `RUN/metrics-<OTHER name>.json`, never `RUN/metrics.json`; a folder whose family, units,
@@ -150,7 +151,8 @@ def time_rollouts(sim, variables, episodes) -> tuple[float, float]:
 
 
 def summarize(errors: rollouts.Errors, field_names) -> dict:
-    """Mean (SPEC §4) and spread over trajectories of the model and of constant velocity."""
+    """Mean (`metrics.summarize`) and spread over trajectories of the model and of constant
+    velocity."""
     good = [e for e in errors.model if e is not None]
     if good:
         summary = {**metrics.summarize(_by_field(good)), **rollouts.spread(good)}

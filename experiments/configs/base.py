@@ -8,7 +8,7 @@ Presets:
   with bfloat16 matrix products (`model.matmul_dtype`; measured in docs/training.md; on a CPU,
   where XLA emulates them, pass `--config.model.matmul_dtype=float32`).
 - `small`: what trains to a meaningful result on two CPU cores in about 10-20 minutes on the
-  `small` generated dataset (sizes chosen by measuring, see docs/results.md).
+  `small` generated dataset (sizes chosen by measuring, see docs/training.md).
 - `tiny`: seconds; used by the tests (latent 16, 2 layers, a generated `tiny` dataset).
 """
 
