@@ -38,10 +38,11 @@ def _parser() -> argparse.ArgumentParser:
                              "train=0.8 valid=0.1 test=0.1 (default: all in train)")
     common.add_argument("--max-trajectories", type=int, default=None,
                         help="convert at most N trajectories (per split for public datasets)")
-    common.add_argument("--start", type=int, default=0, help="first frame kept")
+    common.add_argument("--start", type=int, default=0, help="first frame kept (default 0)")
     common.add_argument("--num-frames", type=int, default=None, help="frames kept (window)")
-    common.add_argument("--stride", type=int, default=1, help="keep every k-th frame")
-    common.add_argument("--per-shard", type=int, default=16, help="trajectories per npz shard")
+    common.add_argument("--stride", type=int, default=1, help="keep every k-th frame (default 1)")
+    common.add_argument("--per-shard", type=int, default=16,
+                        help="trajectories per npz shard (default 16)")
     common.add_argument("--units", nargs="+", default=None, metavar="QUANTITY=UNIT",
                         help="units recorded in meta.json, e.g. length=mm stress=MPa")
     common.add_argument("--overwrite", action="store_true",
@@ -106,7 +107,8 @@ def _parser() -> argparse.ArgumentParser:
                                           "per trajectory")
     p.add_argument("--displacement", action="store_true",
                    help="CSV columns 2-4 are displacements, not current coordinates")
-    p.add_argument("--dt", type=float, default=1.0, help="time between frames")
+    p.add_argument("--dt", type=float, default=1.0,
+                   help="time between frames (default 1)")
     return parser
 
 
