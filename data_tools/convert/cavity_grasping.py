@@ -44,6 +44,7 @@ _GRIPPER_POS = re.compile(r"^gripper_(mesh_)?positions?(_\d+)?$")
 PANDA = ("panda_position", "panda_triangles")
 PANDA_CHOICES = ("drop", "kinematic")
 _TET_EDGES = [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]
+_FACES = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])  # face f: opposite corner f
 SPLIT_NAMES = {"train": "train", "eval": "valid", "valid": "valid", "val": "valid",
                "test": "test"}
 
@@ -90,23 +91,28 @@ def tet_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return _orient3d(x[:, 0], x[:, 1], x[:, 2], x[:, 3])
 
 
-def _near(x: np.ndarray, tets: np.ndarray, items: np.ndarray, reach: float
+def _near(centre: np.ndarray, radius: np.ndarray, items: np.ndarray, reach: float
           ) -> tuple[np.ndarray, np.ndarray]:
-    """(tet, item) index pairs whose item centre `items` lies within the tet's bounding sphere
-    widened by `reach`."""
-    centre = x[tets].mean(axis=1)
-    radius = np.linalg.norm(x[tets] - centre[:, None], axis=2).max(axis=1)
+    """(sphere, item) index pairs whose item centre `items` lies within the sphere (`centre`,
+    `radius`) widened by `reach`."""
     hits = cKDTree(items).query_ball_point(centre, radius * (1 + 1e-9) + reach)
-    rows = np.repeat(np.arange(len(tets)), [len(h) for h in hits])
-    cols = np.array([i for h in hits for i in h], np.int64)
+    rows = np.repeat(np.arange(len(centre)), [len(h) for h in hits])
+    cols = np.concatenate([np.asarray(h, np.int64) for h in hits]) if len(hits) else rows
     return rows, cols
 
 
-def _empty_cliques(x: np.ndarray, tets: np.ndarray, pairs: np.ndarray, triangles: np.ndarray
-                   ) -> np.ndarray:
-    """Mask of the positively oriented cliques `tets` that are cells of the mesh: no other vertex
-    in the closed tet, no edge of `pairs` through the inside of one of its faces, and inside
-    the surface.
+def _face_planes(corner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(a point, the inward normal x face area x2) of each face of the tets `corner` [C,4,3],
+    face f opposite corner f; both [C,4,3]."""
+    a, b, d = (corner[:, _FACES[:, k]] for k in range(3))
+    normal = np.cross(b - a, d - a)
+    return a, normal * np.sign(np.einsum("cfi,cfi->cf", corner - a, normal))[..., None]
+
+
+def _empty_cliques(x: np.ndarray, tets: np.ndarray, pairs: np.ndarray, triangles: np.ndarray,
+                   chunk: int = 100_000) -> np.ndarray:
+    """Mask of the cliques `tets` that are cells of the mesh: no other vertex in the closed tet,
+    no edge of `pairs` through the inside of one of its faces, and inside the surface.
 
     For the edges of a valid tet mesh this is exact: a clique that is not a cell overlaps a cell,
     and two overlapping tets either hold a vertex of one another or have an edge of one through
@@ -115,35 +121,39 @@ def _empty_cliques(x: np.ndarray, tets: np.ndarray, pairs: np.ndarray, triangles
     be outside, so only those are tested with the winding number of their centroid.
     """
     corner = x[tets]
-    size = np.ptp(corner, axis=1).max(axis=1)
-    tol = 1e-9 * size ** 3
+    tol = 1e-9 * np.ptp(corner, axis=1).max(axis=1) ** 3  # on determinants (6 x volume)
     keep = np.ones(len(tets), bool)
-    rows, cols = _near(x, tets, x, 0.0)
+    origin, inward = _face_planes(corner)
+
+    def sides(points: np.ndarray, rows: np.ndarray) -> np.ndarray:  # [n,4], > 0: inner side
+        return np.einsum("nfi,nfi->nf", points[:, None] - origin[rows], inward[rows])
+
+    centre = corner.mean(axis=1)
+    radius = np.linalg.norm(corner - centre[:, None], axis=2).max(axis=1)
+    rows, cols = _near(centre, radius, x, 0.0)
     other = ~np.any(tets[rows] == cols[:, None], axis=1)
     rows, cols = rows[other], cols[other]
-    p = x[cols]
-    c = corner[rows]
-    inside = np.ones(len(rows), bool)
-    for i in range(4):
-        sub = c.copy()
-        sub[:, i] = p
-        inside &= _orient3d(*sub.transpose(1, 0, 2)) >= -tol[rows]
-    keep[rows[inside]] = False
+    keep[rows[np.all(sides(x[cols], rows) >= -tol[rows, None], axis=1)]] = False
     ends = x[pairs]
     half = np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1).max(initial=0) / 2
-    rows, cols = _near(x, tets, ends.mean(axis=1), half)
-    for face in ([1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]):
-        tri = tets[rows][:, face]
-        apart = ~np.any(tri[:, :, None] == pairs[cols][:, None, :], axis=(1, 2))
-        r, e = rows[apart], cols[apart]
-        a, b, d = (x[tets[r, f]] for f in face)
-        u, v = ends[e, 0], ends[e, 1]
-        t = tol[r]
-        su, sv = _orient3d(a, b, d, u), _orient3d(a, b, d, v)
-        sides = ((su > t) & (sv < -t)) | ((su < -t) & (sv > t))
-        w = np.stack([_orient3d(u, v, a, b), _orient3d(u, v, b, d), _orient3d(u, v, d, a)])
-        through = sides & (np.all(w > t, axis=0) | np.all(w < -t, axis=0))
-        keep[r[through]] = False
+    rows, cols = _near(centre, radius, ends.mean(axis=1), half)
+    step = ends[cols, 1] - ends[cols, 0]
+    at = np.clip(np.einsum("ni,ni->n", centre[rows] - ends[cols, 0], step)
+                 / np.maximum(np.einsum("ni,ni->n", step, step), np.finfo(float).tiny), 0, 1)
+    gap = np.linalg.norm(ends[cols, 0] + at[:, None] * step - centre[rows], axis=1)
+    near = gap <= radius[rows] * (1 + 1e-9)  # the segment meets the sphere
+    rows, cols = rows[near], cols[near]
+    for lo in range(0, len(rows), chunk):
+        r, e = rows[lo:lo + chunk], cols[lo:lo + chunk]
+        u, v, t = ends[e, 0], ends[e, 1], tol[r, None]
+        su, sv = sides(u, r), sides(v, r)
+        split = ((su > t) & (sv < -t)) | ((su < -t) & (sv > t))  # [n,4]: ends apart, per face
+        rel = corner[r] - u[:, None]
+        turn = np.einsum("nki,nli->nkl", np.cross((v - u)[:, None], rel), rel)  # [n,4,4]
+        w = turn[:, _FACES, np.roll(_FACES, -1, axis=1)]  # [n,4,3]: along each face's edges
+        through = np.all(w > t[..., None], axis=2) | np.all(w < -t[..., None], axis=2)
+        apart = ~np.any(tets[r][:, _FACES][..., None] == pairs[e][:, None, None], axis=(2, 3))
+        keep[r[np.any(split & through & apart, axis=1)]] = False
     on_surface = {tuple(e) for e in np.sort(triangles[:, [[0, 1], [1, 2], [2, 0]]], axis=2)
                   .reshape(-1, 2).tolist()}
     ordered = np.sort(tets, axis=1)[:, _TET_EDGES]
