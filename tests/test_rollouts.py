@@ -88,7 +88,8 @@ def test_zero_acceleration_correction_is_constant_velocity(setup):
 
 
 def test_unknown_target_is_refused():
-    with pytest.raises(ValueError, match="unknown target 'jerk'; known: velocity, acceleration, fit"):
+    with pytest.raises(ValueError,
+                       match="unknown target 'jerk'; known: velocity, acceleration, fit"):
         Simulator(model_config("maven", target="jerk"), scenes.data_spec("mbd"))
 
 
@@ -129,10 +130,11 @@ def _lstsq_fit(traj: dict, script: np.ndarray) -> np.ndarray:
         if not src.any():
             continue
         centre = rest[src].mean(0)
-        basis = lambda m: np.c_[np.ones(m.sum()), rest[m] - centre]
+        a_src = np.c_[np.ones(src.sum()), rest[src] - centre]
+        a_mine = np.c_[np.ones(mine.sum()), rest[mine] - centre]
         for t in range(len(script) - 1):
-            coef = np.linalg.lstsq(basis(src), (script[t + 1] - script[t])[src], rcond=1e-6)[0]
-            out[t, mine] = basis(mine) @ coef
+            coef = np.linalg.lstsq(a_src, (script[t + 1] - script[t])[src], rcond=1e-6)[0]
+            out[t, mine] = a_mine @ coef
     return out
 
 
