@@ -31,7 +31,7 @@ from experiments import input_pipeline as ip
 from experiments import metrics, plots, rollouts
 from experiments.benchmark.timing import device_name
 from experiments.checkpoint import CheckpointError, ConfigMismatch
-from experiments.configs import DEFAULTS, dataset_family
+from experiments.configs import DEFAULTS, dataset_family, get_config, known
 from experiments.layout import (
     CHECKPOINT_DIR,
     LOG_NAME,
@@ -162,21 +162,48 @@ def summarize(errors: rollouts.Errors, field_names) -> dict:
     else:
         names = ("pos", *field_names)
         summary = {k: dict.fromkeys(names) for k in ("rmse_50", "rmse_all")}
-    for name, per_traj in errors.model_free.items():
-        free = {**metrics.summarize(_by_field(per_traj)), **rollouts.spread(per_traj)}
-        summary.update({f"{name}_{k}": v for k, v in free.items()})
-    for key in ("rmse_50", "rmse_all"):  # the better model-free predictor, field by field
-        best = {f: min(summary[f"{name}_{key}"][f] for name in errors.model_free)
-                for f in summary[f"baseline_{key}"]}
-        summary[f"best_model_free_{key}"] = best
+    summary.update(summarize_model_free(errors.model_free))
+    for key in ("rmse_50", "rmse_all"):
         summary[f"ratio_{key}"] = {f: None if summary[key].get(f) is None
-                                   else summary[key][f] / max(v, 1e-12) for f, v in best.items()}
+                                   else summary[key][f] / max(v, 1e-12)
+                                   for f, v in summary[f"best_model_free_{key}"].items()}
     summary["first_frame_pos"] = [  # error of the first predicted frame (the one-step floor)
         None if e is None else metrics.SCALE * float(e["pos"][0]) for e in errors.model]
     summary["per_trajectory"] = [
         None if e is None else {f: metrics.SCALE * metrics.dataset_error([v]) for f, v in e.items()}
         for e in errors.model]
     return summary
+
+
+def summarize_model_free(model_free: dict) -> dict:
+    """`{name}_rmse_50`, `{name}_rmse_all` (+ `_std`) of each model-free predictor
+    (`rollouts.model_free_errors`), and `best_model_free_rmse_50` / `_all`: the better of them,
+    field by field."""
+    summary = {}
+    for name, per_traj in model_free.items():
+        free = {**metrics.summarize(_by_field(per_traj)), **rollouts.spread(per_traj)}
+        summary.update({f"{name}_{k}": v for k, v in free.items()})
+    for key in ("rmse_50", "rmse_all"):
+        summary[f"best_model_free_{key}"] = {
+            f: min(summary[f"{name}_{key}"][f] for name in model_free)
+            for f in summary[f"baseline_{key}"]}
+    return summary
+
+
+def evaluate_model_free(data: str | Path, split: str = "test", progress: bool = True) -> dict:
+    """The model-free predictors on a dataset split (no run needed): its metrics-file entries,
+    with the dataset, split and trajectory count."""
+    ds = Dataset(data)
+    family = dataset_family(ds.meta)
+    config = get_config(family if family in known("dataset") else DEFAULTS["dataset"])
+    spec = ip.data_spec(config, ds.fields)
+    try:
+        episodes = ip.load_episodes(ds.split(split), spec, progress=progress)
+    except ValueError as e:
+        raise DatasetError(f"{ds.root}: {e}") from None
+    return {"dataset": family, "data": str(Path(ds.root).absolute()), "split": split,
+            "num_trajectories": len(episodes),
+            **summarize_model_free(rollouts.model_free_errors(episodes, spec.fields))}
 
 
 def _by_field(per_traj) -> dict[str, list[np.ndarray]]:
@@ -202,6 +229,13 @@ def rollout_split(sim, variables, episodes, fields, progress: bool = True):
     return outs, errors
 
 
+def _reference_rows(result: dict) -> list[dict]:
+    """The model-free predictors' entries of a metrics dict as `format_table` rows."""
+    return [{"model": label, "dataset": result["dataset"],
+             **{k[len(name) + 1:]: v for k, v in result.items() if k.startswith(f"{name}_rmse")}}
+            for name, label in REFERENCE_LABELS.items()]
+
+
 def write_results(run_dir: Path, result: dict, data: Path | None, config, ds: Dataset, spec,
                   saved: rollouts.Rollout | None) -> tuple[Path, list[Path]]:
     """Write the metrics file, the saved rollout and (own data only) the pictures; print the
@@ -212,11 +246,7 @@ def write_results(run_dir: Path, result: dict, data: Path | None, config, ds: Da
         np.savez(path, pos=saved.pos, fields=saved.fields, finite=saved.finite)
     path = metrics_path(run_dir, data)
     path.write_text(json.dumps(result, indent=2) + "\n")
-    references = [{"model": label, "dataset": result["dataset"],
-                   **{k[len(name) + 1:]: v for k, v in result.items()
-                      if k.startswith(f"{name}_rmse")}}
-                  for name, label in REFERENCE_LABELS.items()]
-    print(format_table([result, *references], ds.meta["units"]))
+    print(format_table([result, *_reference_rows(result)], ds.meta["units"]))
     split = ds.split(config.eval.split)
     pictures = plots.draw_run(run_dir, split, config, spec) if data is None else []
     print(f"metrics: {path}\ncheckpoints: {run_dir / CHECKPOINT_DIR}\n"
@@ -279,10 +309,23 @@ def main(argv=None) -> None:
     p.add_argument("--data", default=None,
                    help="another dataset folder of the same family; writes "
                         "RUN/metrics-<folder name>.json instead of RUN/metrics.json")
+    p.add_argument("--model-free", action="store_true",
+                   help="only the model-free predictors (constant velocity, the scripted fit) "
+                        "on the test split of --data (no run): prints their table and, with "
+                        "--out, writes their metrics entries there")
+    p.add_argument("--out", default=None, help="JSON file for --model-free")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
     enable_compilation_cache()
     try:
+        if args.model_free:
+            if args.data is None:
+                p.error("--model-free needs --data DIR")
+            result = evaluate_model_free(args.data, progress=not args.quiet)
+            print(format_table(_reference_rows(result), Dataset(args.data).meta["units"]))
+            if args.out:
+                Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+            return
         run = args.run or default_run_dir(args.dataset, args.model)
         evaluate_run(run, args.step, progress=not args.quiet, data=args.data)
     except (DatasetError, CheckpointError, ConfigMismatch, RunError) as e:

@@ -8,8 +8,9 @@ read it here, so `train -> evaluate -> plots` imports one way.
     RUN/train_log.jsonl     one JSON object per line: train lines ("loss") and validation lines
                             ("valid_loss"; "valid_rollout", "valid_rollout_50": position
                             RMSE of the validation rollouts over both horizons;
-                            "valid_rollout_baseline", "valid_rollout_scripted_fit": those of
-                            the model-free predictors; "valid_score", which ranks checkpoints)
+                            "valid_rollout[_50]_baseline", "valid_rollout[_50]_scripted_fit":
+                            those of the model-free predictors; "valid_score", which ranks
+                            checkpoints: `rollouts.selection_score`)
     RUN/checkpoints/STEP/   orbax checkpoints (`experiments.checkpoint`)
     RUN/metrics.json        test-split evaluation (SPEC §5); metrics-<folder>.json for another
     RUN/rollouts/, plots/   the saved rollout (+ XDMF) and pictures of one test trajectory

@@ -306,8 +306,11 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
     valid_rollout = rollouts.batched_rollout(valid_sim)
     model_free = rollouts.model_free_errors(trainer.valid_episodes, trainer.spec.fields)
     reference = rollouts.best_model_free(model_free)
-    valid_model_free = {f"valid_rollout_{k}": rollouts.position_errors(e)["rmse_all"]
-                        for k, e in model_free.items()}
+    valid_model_free = {}  # logged beside each validation: "valid_rollout[_50]_<predictor>"
+    for name, per_traj in model_free.items():
+        err = rollouts.position_errors(per_traj)
+        valid_model_free.update({f"valid_rollout_{name}": err["rmse_all"],
+                                 f"valid_rollout_50_{name}": err["rmse_50"]})
     lr = lr_schedule(config)
 
     def validate(state: TrainState, done: int, train_s: float) -> None:

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
 from maven_jax import data
 
@@ -59,6 +61,31 @@ def tiny_meta(splits: dict[str, int], shards: dict[str, int], stress: bool = Tru
         "splits": {s: {"num_trajectories": n, "num_shards": shards[s]} for s, n in splits.items()},
         "source": {"generator": "tests", "params": {}, "seed": 0},
     }
+
+
+def lstsq_scripted_fit(traj: dict, script: np.ndarray) -> np.ndarray:
+    """[T-1,V,3] per step, each body's (scipy connected component of cells and facets)
+    least-squares affine map in rest coordinates of its kinematic vertices' motion, min-norm
+    (numpy lstsq), at every vertex of the body; 0 on a body without kinematic vertices."""
+    rest, kin = traj["mesh_pos"], traj["node_type"] != int(data.NodeType.NORMAL)
+    v = len(rest)
+    elems = [e[e >= 0] for key in ("cells_hex", "cells_tet", "obstacle_facets")
+             for e in traj.get(key, np.zeros((0, 4), int))]
+    rows = np.concatenate([np.full(len(e) - 1, e[0]) for e in elems])
+    cols = np.concatenate([e[1:] for e in elems])
+    _, body = connected_components(sp.coo_matrix((np.ones(len(rows)), (rows, cols)), (v, v)))
+    out = np.zeros((len(script) - 1, v, 3))
+    for b in np.unique(body):
+        mine, src = body == b, (body == b) & kin
+        if not src.any():
+            continue
+        centre = rest[src].mean(0)
+        a_src = np.c_[np.ones(src.sum()), rest[src] - centre]
+        a_mine = np.c_[np.ones(mine.sum()), rest[mine] - centre]
+        for t in range(len(script) - 1):
+            coef = np.linalg.lstsq(a_src, (script[t + 1] - script[t])[src], rcond=1e-6)[0]
+            out[t, mine] = a_mine @ coef
+    return out
 
 
 @pytest.fixture

@@ -9,14 +9,12 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+from conftest import lstsq_scripted_fit
 
 from experiments import input_pipeline as ip
 from experiments import metrics, rollouts
 from experiments.benchmark import scenes
 from maven_jax import scene as scene_lib
-from maven_jax.data import NodeType
 from maven_jax.simulator import Simulator, model_config
 
 
@@ -113,31 +111,6 @@ def test_errors_spread_and_selection_score():
     assert rollouts.selection_score(rollouts.position_errors([a, None]), best) == float("inf")
 
 
-def _lstsq_fit(traj: dict, script: np.ndarray) -> np.ndarray:
-    """[T-1,V,3] per step, each body's (scipy connected component of cells and facets)
-    least-squares affine map in rest coordinates of its kinematic vertices' motion, min-norm
-    (numpy lstsq), at every vertex of the body; 0 on a body without kinematic vertices."""
-    rest, kin = traj["mesh_pos"], traj["node_type"] != int(NodeType.NORMAL)
-    v = len(rest)
-    elems = [e[e >= 0] for key in ("cells_hex", "cells_tet", "obstacle_facets")
-             for e in traj.get(key, np.zeros((0, 4), int))]
-    rows = np.concatenate([np.full(len(e) - 1, e[0]) for e in elems])
-    cols = np.concatenate([e[1:] for e in elems])
-    _, body = connected_components(sp.coo_matrix((np.ones(len(rows)), (rows, cols)), (v, v)))
-    out = np.zeros((len(script) - 1, v, 3))
-    for b in np.unique(body):
-        mine, src = body == b, (body == b) & kin
-        if not src.any():
-            continue
-        centre = rest[src].mean(0)
-        a_src = np.c_[np.ones(src.sum()), rest[src] - centre]
-        a_mine = np.c_[np.ones(mine.sum()), rest[mine] - centre]
-        for t in range(len(script) - 1):
-            coef = np.linalg.lstsq(a_src, (script[t + 1] - script[t])[src], rcond=1e-6)[0]
-            out[t, mine] = a_mine @ coef
-    return out
-
-
 def test_scripted_fit_matches_an_independent_lstsq(setup):
     """The scripted-fit predictor on a trajectory whose kinematic vertices move at random: each
     NORMAL vertex's path is the running sum of its body's numpy lstsq fit of the script."""
@@ -151,7 +124,7 @@ def test_scripted_fit_matches_an_independent_lstsq(setup):
     wp[:, :real] += np.cumsum(1e-3 * rng.standard_normal((ep.num_frames, real, 3)), 0)
     ep = ep._replace(world_pos=wp.astype(np.float32))
     pos, fields = rollouts.scripted_fit(ep, n)
-    expected = wp[1, :real] + np.cumsum(_lstsq_fit(traj, wp[1:, :real]), 0)
+    expected = wp[1, :real] + np.cumsum(lstsq_scripted_fit(traj, wp[1:, :real]), 0)
     normal = rollouts.normal_mask(ep.scene)[:real]
     np.testing.assert_allclose(pos[:, :real][:, normal], expected[:, normal], atol=2e-5)
     kin = ~normal

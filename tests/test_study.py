@@ -147,9 +147,13 @@ def test_study_refuses_a_variant_without_overrides_and_an_unknown_override(capsy
 def test_checkpoint_is_chosen_by_validation_rollout_and_minutes_stop_training(reference,
                                                                              tmp_path):
     log = layout.read_log(reference["run"] / layout.LOG_NAME)
-    valid = {e["step"]: e["valid_rollout"] for e in log if "valid_rollout" in e}
+    valid = {e["step"]: e["valid_score"] for e in log if "valid_score" in e}
     assert sorted(valid) == [10, 20, 30] and all(math.isfinite(v) for v in valid.values())
-    assert all("valid_rollout_baseline" in e for e in log if "valid_rollout" in e)
+    for e in (e for e in log if "valid_score" in e):  # the worse horizon against the better
+        ref = {h: min(e[f"valid_rollout{h}_{p}"] for p in ("baseline", "scripted_fit"))  # predictor
+               for h in ("", "_50")}
+        assert e["valid_score"] == pytest.approx(max(e["valid_rollout"] / ref[""],
+                                                     e["valid_rollout_50"] / ref["_50"]))
     config = json.loads((reference["run"] / layout.CONFIG_NAME).read_text())
     with Checkpointer(reference["run"] / "checkpoints", config) as ck:
         assert ck.best_step() == min(valid, key=valid.get)

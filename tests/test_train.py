@@ -17,9 +17,9 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from conftest import ROOT, TRAIN_CLI, run_train, train_env
+from conftest import ROOT, TRAIN_CLI, lstsq_scripted_fit, run_train, train_env
 
-from experiments import factory, layout, train
+from experiments import evaluate, factory, layout, train
 from experiments.checkpoint import Checkpointer
 from experiments.configs import get_config
 from maven_jax.data import Dataset
@@ -90,6 +90,27 @@ def test_end_to_end_generates_trains_and_evaluates(reference):
     values = [*m["rmse_50"].values(), *m["rmse_all"].values(), m["ms_per_step"]]
     assert all(math.isfinite(v) and v > 0 for v in values)
     assert m["num_params"] > 0 and m["nonfinite_rollouts"] == 0
+    # the model-free predictors on the same frames: the scripted fit recomputed by numpy lstsq
+    # from the test data, the better of the two and the model's ratio to it
+    test = Dataset(reference["data"]).split("test")
+    per_frame = []
+    for i in range(len(test)):
+        traj = test[i]
+        wp, normal = traj["world_pos"].astype(np.float64), traj["node_type"] == 0
+        pred = wp[1] + np.cumsum(lstsq_scripted_fit(traj, wp[1:]), 0)
+        per_frame.append(np.sqrt(np.mean(np.sum((pred - wp[2:]) ** 2, -1)[:, normal], 1)))
+    expected = 1e3 * np.concatenate(per_frame).mean()
+    assert m["scripted_fit_rmse_all"]["pos"] == pytest.approx(expected, rel=1e-4)
+    for h in ("50", "all"):
+        best = {f: min(m[f"baseline_rmse_{h}"][f], m[f"scripted_fit_rmse_{h}"][f])
+                for f in m[f"rmse_{h}"]}
+        assert m[f"best_model_free_rmse_{h}"] == pytest.approx(best)
+        assert m[f"ratio_{h}"] == pytest.approx({f: m[f"rmse_{h}"][f] / best[f] for f in best})
+    free = evaluate.evaluate_model_free(reference["data"], progress=False)  # without the run
+    assert free["num_trajectories"] == len(test)
+    assert {k: v for k, v in free.items() if "rmse" in k} == pytest.approx(
+        {k: v for k, v in m.items() if k.startswith(("baseline_rmse", "scripted_fit_rmse",
+                                                     "best_model_free"))})
     losses = _train_losses(run)
     assert sorted(losses) == list(range(1, 31)) and all(map(math.isfinite, losses.values()))
     assert sorted(int(p.name) for p in (run / "checkpoints").iterdir()) == [10, 20, 30]
