@@ -54,6 +54,7 @@ CURVE_MODELS = ("maven", "maven+fit", "mgn", "mgn+fit")  # rows drawn in the lea
 # metrics.json (`experiments.rollouts.MODEL_FREE`)
 MODEL_FREE_KEYS = {"constant_velocity": "baseline", "scripted_fit": "scripted_fit"}
 FREE_LABELS = {"constant_velocity": "constant velocity", "scripted_fit": "scripted fit alone"}
+FREE_ENTRIES = ("rmse_50", "rmse_all", "rmse_50_std", "rmse_all_std")  # spread over test scenes
 
 
 def label(model: str, scripted_fit: bool, variant: str = "") -> str:
@@ -91,7 +92,7 @@ def result_record(run: Path, seed: int, preset: str, command: str, variant: str 
     log = read_log(run / LOG_NAME)
     train = [e for e in log if "loss" in e]
     keys = ("rmse_50", "rmse_all", "rmse_50_std", "rmse_all_std",
-            *[f"{name}_{k}" for name in MODEL_FREE_KEYS.values() for k in ("rmse_50", "rmse_all")])
+            *[f"{name}_{k}" for name in MODEL_FREE_KEYS.values() for k in FREE_ENTRIES])
     return {
         "model": m["model"], "dataset": m["dataset"], "seed": seed, "preset": preset,
         "scripted_fit": config["model"].get("scripted_fit", False),
@@ -160,7 +161,7 @@ def by_model(records: Sequence[dict]) -> dict[str, list[dict]]:
 
 
 def model_free(records: Sequence[dict]) -> dict:
-    """{dataset: {predictor: {"rmse_50", "rmse_all"}}} for the model-free predictors of
+    """{dataset: {predictor: {"rmse_50", "rmse_all" (+ "_std")}}} for the model-free predictors of
     MODEL_FREE_KEYS, identical for every run of a dataset (same test frames); a predictor is
     taken from the first record that carries it (result files from before the scripted fit was
     reported have constant velocity only)."""
@@ -169,7 +170,8 @@ def model_free(records: Sequence[dict]) -> dict:
         for predictor, prefix in MODEL_FREE_KEYS.items():
             if f"{prefix}_rmse_50" in r:
                 out.setdefault(r["dataset"], {}).setdefault(
-                    predictor, {k: r[f"{prefix}_{k}"] for k in ("rmse_50", "rmse_all")})
+                    predictor, {k: r[f"{prefix}_{k}"] for k in FREE_ENTRIES
+                                if f"{prefix}_{k}" in r})
     return out
 
 
@@ -231,9 +233,14 @@ def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
         minutes = _pm([r["train_minutes"] for r in rs], ".1f")
         lines.append(f"| {model} | {len(rs)} | {rs[0]['latent']} x {rs[0]['layers']} | "
                      f"{rs[0]['num_params']:,} | {ms} | {minutes} | " + " | ".join(cells) + " |")
+    def free_cell(p: dict, key: str, f: str) -> str:
+        std = p.get(f"{key}_std", {}).get(f)
+        return f"{p[key][f]:,.1f}" + ("" if std is None else f" (± {std:,.1f} over scenes)")
+
     for predictor, p in free.items():
         lines.append(f"| {FREE_LABELS[predictor]} | - | - | 0 | - | - | " + " | ".join(
-            f"{p['rmse_50'][f]:,.1f} | {p['rmse_all'][f]:,.1f}" for f in fields) + " |")
+            f"{free_cell(p, 'rmse_50', f)} | {free_cell(p, 'rmse_all', f)}" for f in fields)
+            + " |")
     few = [m for m, rs in groups.items() if len(rs) < 3]
     if few:
         lines += ["", f"**Incomplete**: {', '.join(few)} have fewer than 3 seeds so far; a row "

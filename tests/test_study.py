@@ -32,7 +32,8 @@ def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
     fit = dict(_record("maven", 0, 20.0, 60.0), scripted_fit=True)  # a row of its own
     # the scripted-fit predictor, from the first record that has it (older files do not)
     newer = dict(_record("maven", 1, 60.0, 300.0), scripted_fit_rmse_50={"pos": 30.0},
-                 scripted_fit_rmse_all={"pos": 800.0})
+                 scripted_fit_rmse_all={"pos": 800.0}, scripted_fit_rmse_50_std={"pos": 3.0},
+                 scripted_fit_rmse_all_std={"pos": 8.0})
     records = [fit, _record("mgn", 0, 80.0, 500.0), _record("maven", 0, 40.0, 100.0), newer]
     study.write_report(records, tmp_path, "python -m experiments.study ...")
     page = (tmp_path / "study.md").read_text()
@@ -44,7 +45,8 @@ def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
     assert "Rows marked `+fit` come from `--scripted-fit on`" in page
     assert "| mgn | 1 | 32 x 3 | 1,000 | 5.0 | 1.0 | 80.0 | 500.0 |" in page  # no spread of one
     assert "| constant velocity | - | - | 0 | - | - | 100.0 | 400.0 |" in page
-    assert "| scripted fit alone | - | - | 0 | - | - | 30.0 | 800.0 |" in page
+    assert ("| scripted fit alone | - | - | 0 | - | - | 30.0 (± 3.0 over scenes) | "
+            "800.0 (± 8.0 over scenes) |") in page
     assert "**Incomplete**: maven, maven+fit, mgn have fewer than 3 seeds" in page
     # against the better predictor per horizon: the fit's 30 over 50 steps, constant velocity's
     # 400 over the whole rollout
@@ -55,7 +57,8 @@ def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
     cv = {"rmse_50": {"pos": 100.0}, "rmse_all": {"pos": 400.0}}
     assert saved["constant_velocity"] == {"mbd": cv}
     assert saved["model_free"] == {"mbd": {"constant_velocity": cv, "scripted_fit": {
-        "rmse_50": {"pos": 30.0}, "rmse_all": {"pos": 800.0}}}}
+        "rmse_50": {"pos": 30.0}, "rmse_all": {"pos": 800.0}, "rmse_50_std": {"pos": 3.0},
+        "rmse_all_std": {"pos": 8.0}}}}
     assert {k for r in saved["runs"] for k in r} == {
         "model", "dataset", "seed", "latent", "layers", "num_params", "train_steps",
         "train_minutes", "ms_per_step", "rmse_50", "rmse_all", "scripted_fit", "variant"}
