@@ -56,8 +56,12 @@ def summarize(root: str | Path, limit: int | None = None) -> dict:
         sizes = {k: [] for k in SIZES}
         ranges = {f: [np.inf, -np.inf] for f in float_fields}
         types = {t.name: 0 for t in NodeType}
+        motion = []
         for i in tqdm(range(n), desc=f"inspect {name}", unit="traj", leave=False):
             traj = split[i]
+            normal = traj["node_type"] == int(NodeType.NORMAL)
+            motion.append(np.linalg.norm(np.diff(traj["world_pos"][:, normal], axis=0), axis=-1)
+                          .ravel())
             for k, s in _scene_sizes(traj).items():
                 sizes[k].append(s)
             for f in float_fields:
@@ -76,6 +80,9 @@ def summarize(root: str | Path, limit: int | None = None) -> dict:
                 k: [min(v), float(np.mean(v)), max(v)] if v else None for k, v in sizes.items()
             },
             "ranges": ranges if n else {},
+            # |x^{t+1} - x^t| of NORMAL vertices over all steps (length unit): the scale that
+            # training noise is compared with (docs/training.md)
+            "step_motion": _median_mean_max(np.concatenate(motion)) if n else None,
             "node_types": types,
         }
         split.close()
@@ -91,6 +98,10 @@ def summarize(root: str | Path, limit: int | None = None) -> dict:
         "source": meta["source"],
         "splits": splits,
     }
+
+
+def _median_mean_max(x: np.ndarray) -> list[float] | None:
+    return [float(np.median(x)), float(np.mean(x)), float(np.max(x))] if x.size else None
 
 
 def _table(rows: list[list[str]]) -> str:
@@ -133,6 +144,10 @@ def format_summary(s: dict) -> str:
                     + [[f, _g(a), _g(b)] for f, (a, b) in v["ranges"].items()]
                 )
             )
+        if v["step_motion"]:
+            med, mean, top = map(_g, v["step_motion"])
+            lines += ["", f"[{name}] per-step motion of NORMAL vertices "
+                      f"({s['units'].get('length', '')}): median {med}, mean {mean}, max {top}"]
         lines += ["", f"[{name}] node types (vertices, all scenes)"]
         lines.append(_table([list(v["node_types"]), [str(c) for c in v["node_types"].values()]]))
     return "\n".join(lines)

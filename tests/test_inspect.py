@@ -35,6 +35,13 @@ def test_summary_values(tiny_dataset, make_trajectory):
         assert split["ranges"]["stress"] == [float(stress.min()), float(stress.max())]
         n = len(seeds)
         assert split["node_types"] == {"NORMAL": 11 * n, "OBSTACLE": 7 * n, "HANDLE": n}
+        steps = []  # |x^{t+1} - x^t| of each NORMAL vertex at every step, one by one
+        for t in trajs:
+            wp = t["world_pos"].astype(np.float32)
+            steps += [float(np.sqrt(np.sum((wp[k + 1, v] - wp[k, v]) ** 2)))
+                      for k in range(len(wp) - 1) for v in np.flatnonzero(t["node_type"] == 0)]
+        assert split["step_motion"] == pytest.approx(
+            [np.median(steps), np.mean(steps), np.max(steps)], rel=1e-5)
 
 
 def test_cli_table_and_limit(tiny_dataset, capsys):
@@ -44,6 +51,8 @@ def test_cli_table_and_limit(tiny_dataset, capsys):
     assert re.search(r"^valid\s+2\s+1$", out, re.M), out
     assert "[train] per scene (first 1)" in out
     assert re.search(r"^steps\s+3\s+3\.0\s+3$", out, re.M), out  # only seed 0: T = 3
+    assert re.search(r"^\[train\] per-step motion of NORMAL vertices \(m\): median \S+, "
+                     r"mean \S+, max \S+$", out, re.M), out
 
 
 def test_cli_module_json(tiny_dataset):
