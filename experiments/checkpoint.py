@@ -10,7 +10,8 @@ damaged bytes never reach orbax's decoders (a flipped bit in compressed data can
 then recomputes the array checksums, and raises `CheckpointError` (one line) on a damaged or
 incomplete checkpoint;
 `restore_latest` then falls back to the newest intact one. Retention: the last `keep`
-checkpoints plus the one with the lowest validation loss.
+checkpoints plus the one with the lowest validation rollout error (the score `save` is given,
+stored in orbax's metrics as `valid_rollout`, the name of the same number in the training log).
 """
 
 from __future__ import annotations
@@ -30,7 +31,10 @@ import orbax.checkpoint as ocp
 from experiments.configs import ADDED_KEYS, RESUMABLE_KEYS, flatten
 from experiments.processes import any_process, sync_processes
 
-VALID_KEY = "valid_loss"
+VALID_KEY = "valid_rollout"
+# The name checkpoints written before the rename stored the same score under (it was never the
+# one-step validation loss the training log calls `valid_loss`); read so that they still rank.
+OLD_VALID_KEY = "valid_loss"
 FILES_NAME = "files.json"
 
 
@@ -118,7 +122,8 @@ def config_differences(saved: dict, current: dict, ignore=RESUMABLE_KEYS) -> lis
 
 
 def _best_metric(metrics) -> float:
-    return float(metrics[VALID_KEY])
+    """The score a checkpoint is ranked by, under its name now or the one before the rename."""
+    return float(metrics[VALID_KEY] if VALID_KEY in metrics else metrics[OLD_VALID_KEY])
 
 
 class Checkpointer:
@@ -142,15 +147,16 @@ class Checkpointer:
         self.manager = ocp.CheckpointManager(self.directory, options=options,
                                              item_handlers=handlers)
 
-    def save(self, step: int, state, valid_loss: float | None = None) -> None:
-        """Save `state` at `step` with its checksums (blocking; the folder appears only when
-        complete). A state with NaN/inf or a failed write (e.g. out of space) raises
-        CheckpointError in one line, so every checkpoint on disk is finite and complete."""
+    def save(self, step: int, state, valid_rollout: float | None = None) -> None:
+        """Save `state` at `step` with its checksums and the validation rollout error it is ranked
+        by (lower is better; None: kept only as one of the last `keep`), blocking: the folder
+        appears only when complete. A state with NaN/inf or a failed write (e.g. out of space)
+        raises CheckpointError in one line, so every checkpoint on disk is finite and complete."""
         bad = nonfinite_leaves(state)
         if bad:
             raise CheckpointError(f"{self.directory / str(step)}: not saved: {len(bad)} arrays "
                                   f"hold NaN/inf (first: {bad[0]})")
-        metrics = None if valid_loss is None else {VALID_KEY: float(valid_loss)}
+        metrics = None if valid_rollout is None else {VALID_KEY: float(valid_rollout)}
         sums = {"arrays": array_checksums(state), "config": _json_checksum(self.config)}
         try:
             with _quiet_orbax():

@@ -15,6 +15,7 @@ import numpy as np
 import optax
 import pytest
 
+from experiments import checkpoint
 from experiments.checkpoint import (
     FILES_NAME,
     Checkpointer,
@@ -44,7 +45,7 @@ def _assert_trees_equal(a, b):
 def test_round_trip_is_exact(tmp_path):
     config = get_config("mbd", "maven", "tiny").to_dict()
     with Checkpointer(tmp_path, config) as ck:
-        ck.save(7, _state(7), valid_loss=1.5)
+        ck.save(7, _state(7), valid_rollout=1.5)
     with Checkpointer(tmp_path, config) as ck:
         assert ck.latest_step() == 7
         restored = ck.restore(7, _state(0))
@@ -52,13 +53,37 @@ def test_round_trip_is_exact(tmp_path):
     assert isinstance(restored["opt_state"][0], optax.ScaleByAdamState)
 
 
+SCORES = {1: 5.0, 2: 1.0, 3: 4.0, 4: 3.0, 5: 6.0, 6: 2.0}  # validation rollout errors
+
+
 def test_keeps_last_k_and_the_best(tmp_path):
     config = get_config("mbd", "maven", "tiny").to_dict()
-    losses = {1: 5.0, 2: 1.0, 3: 4.0, 4: 3.0, 5: 6.0, 6: 2.0}
     with Checkpointer(tmp_path, config, keep=2) as ck:
-        for step, loss in losses.items():
-            ck.save(step, _state(step), loss)
-        assert ck.all_steps() == [2, 5, 6]  # last two + the lowest validation loss
+        for step, score in SCORES.items():
+            ck.save(step, _state(step), score)
+        assert ck.all_steps() == [2, 5, 6]  # last two + the lowest validation rollout error
+        assert ck.best_step() == 2
+        _assert_trees_equal(ck.restore(2, _state(0)), _state(2))
+    stored = json.loads((tmp_path / "6" / "metrics" / "metrics").read_text())
+    assert stored == {"valid_rollout": 2.0}  # named as in the training log
+
+
+def test_checkpoints_that_stored_the_score_as_valid_loss_still_rank(tmp_path, monkeypatch):
+    """Steps 1-3 saved as the code before the rename saved them (the score under `valid_loss`),
+    4-6 as now: one ranking over both, as if all had one name, and the old ones restore."""
+    config = get_config("mbd", "maven", "tiny").to_dict()
+    with monkeypatch.context() as m:
+        m.setattr(checkpoint, "VALID_KEY", "valid_loss")
+        with Checkpointer(tmp_path, config, keep=2) as ck:
+            for step in (1, 2, 3):
+                ck.save(step, _state(step), SCORES[step])
+    assert json.loads((tmp_path / "2" / "metrics" / "metrics").read_text()) == {"valid_loss": 1.0}
+    with Checkpointer(tmp_path, config, keep=2) as ck:
+        assert ck.best_step() == 2
+        for step in (4, 5, 6):
+            ck.save(step, _state(step), SCORES[step])
+        assert ck.all_steps() == [2, 5, 6] and ck.best_step() == 2
+    with Checkpointer(tmp_path, config, keep=2) as ck:
         assert ck.best_step() == 2
         _assert_trees_equal(ck.restore(2, _state(0)), _state(2))
 
@@ -151,7 +176,7 @@ def test_damaged_latest_checkpoint_falls_back_to_the_newest_intact(tmp_path, dam
     config = {"x": 1}
     with Checkpointer(tmp_path, config) as ck:
         for step in (1, 2):
-            ck.save(step, _state(step), valid_loss=1.0)
+            ck.save(step, _state(step), valid_rollout=1.0)
     DAMAGE[damage](tmp_path / "2")
     said = []
     with Checkpointer(tmp_path, config) as ck:
