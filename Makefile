@@ -37,7 +37,8 @@ endif
 
 help:
 	@echo "make train DATASET=<$(DATASETS)> [MODEL=name] [STEPS=N] [RUN=dir] [DATA=dir]"
-	@echo "           [PRESET=small|tiny|paper] [RESUME=1 to continue RUN from its last checkpoint]"
+	@echo "           [PRESET=small|tiny|paper] [RESUME=1 to continue RUN from its last checkpoint,"
+	@echo "            with STEPS=N to a new total of N steps]"
 	@echo "           [MINUTES=m: wall-clock training budget]"
 	@echo "make test | make data DATASET=... [DATA=dir] | make eval RUN=dir [DATA=other dataset dir]"
 	@echo "make bench [QUICK=1] | make study [DATASET=mbd] [STEPS=N] [SEEDS=0,1,2]"

@@ -283,16 +283,22 @@ class Checkpointer:
         """Restore the state at `step` into the structure, dtypes and shardings of `target`;
         ConfigMismatch (naming every differing key) for another config, CheckpointError for a
         missing or damaged one. The files are verified and the checksums read once."""
+        return self._restore(step, target)[0]
+
+    def _restore(self, step: int, target):
+        """(state, the config saved with it) of `restore`."""
         sums = self._checksums(step)
-        diffs = config_differences(self._saved_config(step, sums), self.config)
+        saved = self._saved_config(step, sums)
+        diffs = config_differences(saved, self.config)
         if diffs:
             raise ConfigMismatch(f"checkpoint {self.directory / str(step)} does not match this "
                                  f"run's config: " + "; ".join(diffs))
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, target)
-        return self._verified(step, abstract, sums)
+        return self._verified(step, abstract, sums), saved
 
     def restore_latest(self, target, say: Callable[[str], None] = print):
-        """(step, state) of the newest intact checkpoint. Each damaged newer one is moved aside
+        """(step, state, the config saved with it) of the newest intact checkpoint (the config:
+        what a resume continues, e.g. its `train.steps`). Each damaged newer one is moved aside
         to `damaged-<step>` (kept, never listed again) with one line through `say`.
         CheckpointError when none is intact, ConfigMismatch as in `restore`. With several
         processes a checkpoint that any of them cannot read is skipped by all, and process 0
@@ -300,11 +306,11 @@ class Checkpointer:
         skipped = []
         for step in reversed(self.all_steps()):
             try:
-                state, error = self.restore(step, target), None
+                (state, saved), error = self._restore(step, target), None
             except CheckpointError as e:
-                state, error = None, e
+                state, saved, error = None, None, e
             if not any_process(error is not None):
-                return step, state
+                return step, state, saved
             if jax.process_index() == 0:
                 aside = self.directory / f"damaged-{step}"
                 k = 0

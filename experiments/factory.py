@@ -50,10 +50,29 @@ def eval_params(state: TrainState):
 
 
 def lr_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
-    """Learning rate decaying exponentially from lr_init to lr_final over train.steps."""
+    """Learning rate decaying exponentially from lr_init to lr_final over train.steps. After each
+    change of the total on resume (`train.steps_changes`: (step k, total before)) it decays
+    exponentially from its value at k to lr_final at the new total, so the rate stays continuous
+    and the schedule is a function of the config alone (docs/training.md, "Training longer")."""
     t = config.train
-    return optax.exponential_decay(t.lr_init, transition_steps=max(t.steps, 1),
-                                   decay_rate=t.lr_final / t.lr_init)
+    starts = [0, *(int(k) for k, _ in t.steps_changes)]
+    totals = [*(int(n) for _, n in t.steps_changes), t.steps]
+    value, schedules = t.lr_init, []
+    for i, (start, total) in enumerate(zip(starts, totals)):
+        span = max(total - start, 1)
+        schedules.append(optax.exponential_decay(value, transition_steps=span,
+                                                 decay_rate=t.lr_final / value))
+        if i + 1 < len(starts):
+            value *= (t.lr_final / value) ** ((starts[i + 1] - start) / span)
+    return schedules[0] if len(schedules) == 1 else optax.join_schedules(schedules, starts[1:])
+
+
+def resumed_steps_changes(saved: dict, step: int, steps: int) -> tuple:
+    """`train.steps_changes` of a run resumed from checkpoint `step` (saved with the config
+    `saved`) to the total `steps`: the checkpoint's, plus (step, its total) if the total changes."""
+    t = saved["train"]
+    changes = tuple(tuple(c) for c in t.get("steps_changes", ()))
+    return changes if steps == t["steps"] else (*changes, (step, t["steps"]))
 
 
 def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:

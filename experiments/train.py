@@ -16,7 +16,10 @@ evaluation is then a single-process step of its own (`python -m experiments.eval
 Before the first step the normalisers are warmed up on `train.norm_warmup` batches (as in
 MeshGraphNets, which accumulates statistics before updating parameters) and then kept fixed.
 Everything a step uses is a pure function of (seed, step), so `--resume` reproduces an
-uninterrupted run exactly.
+uninterrupted run exactly. `--resume --steps N` continues a run to a new total N (at least the
+checkpoint's step): the learning rate then decays exponentially from its value at the resumed
+step to lr_final at step N, and the config records the change (`train.steps_changes`), so a
+later resume rebuilds the same schedule (`factory.lr_schedule`; docs/training.md).
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ from experiments.factory import (
     lr_schedule,
     make_optimizer,
     make_simulator,
+    resumed_steps_changes,
     run_keys,
 )
 from experiments.layout import (
@@ -258,9 +262,10 @@ class Trainer:
 
 def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str | Path,
           resume: bool = False, progress: bool = True, devices=None,
-          other_data: bool = False) -> TrainState:
+          other_data: bool = False, keep_steps: bool = False) -> TrainState:
     """Train one run into `run_dir` (checkpoints, log, config); return the final state.
-    `run_dir` is locked meanwhile; `other_data` lets a resume use another dataset folder.
+    `run_dir` is locked meanwhile; `other_data` lets a resume use another dataset folder. A
+    resume trains to `train.steps`, or with `keep_steps` to the resumed checkpoint's total.
     In a multi-process run every process calls this with the same arguments."""
     run_dir, data_dir = Path(run_dir), Path(data_dir)
     primary = jax.process_index() == 0  # writes the side files, holds the lock, reports
@@ -276,6 +281,9 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
     if latest is not None and not resume:  # before any data is generated, loaded or searched
         raise SystemExit(f"{run_dir} already has checkpoints (last step {latest}); pass --resume "
                          f"to continue it or choose another --run")
+    if latest is not None and not keep_steps and t.steps < latest:
+        raise RunError(f"{ckpt.directory / str(latest)}: the run is at step {latest}, past "
+                       f"train.steps {t.steps} (--steps); pass --steps {latest} or more")
     sync_processes("run folder checked")  # connected now, before process 0 may generate data
     if primary:
         ensure_dataset(config, data_dir)
@@ -285,8 +293,18 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
     ckpt.config = config.to_dict()  # what checkpoints store and resumes compare, now complete
     state = trainer.start_state()
     if latest is not None:  # newest intact checkpoint, before config.json / run.json change
-        latest, state = ckpt.restore_latest(state, say=lambda m: say(m, file=sys.stderr))
-        say(f"resumed {run_dir} from step {latest}", flush=True)
+        latest, state, saved = ckpt.restore_latest(state, say=lambda m: say(m, file=sys.stderr))
+        before = saved["train"]["steps"]
+        if keep_steps:
+            t.steps = before
+        t.steps_changes = resumed_steps_changes(saved, latest, t.steps)
+        ckpt.config = config.to_dict()  # later checkpoints record the schedule trained on
+        trainer.tx = make_optimizer(config)  # the same optimiser state, the resumed schedule
+        change = "" if t.steps == before else (
+            f"; train.steps {before} -> {t.steps}: the learning rate decays from "
+            f"{float(lr_schedule(config)(latest)):.3g} to lr_final {t.lr_final:g} at step "
+            f"{t.steps}")
+        say(f"resumed {run_dir} from step {latest}{change}", flush=True)
     else:
         state = trainer.warm_up(state, progress)
     if primary:
@@ -310,7 +328,7 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
 
     def validate(state: TrainState, done: int, train_s: float) -> None:
         """One-step loss and rollout error on the validation split; the checkpoint is kept by
-        the rollout error (SPEC §3: one-step loss does not rank rollouts). Every process
+        the rollout error (one-step loss does not rank rollouts). Every process
         computes it on its own replica of the state; all of them save the checkpoint."""
         mine = ip.local_replica(state, mesh)
         valid_loss = float(np.mean([valid_fn(mine, b) for b in valid_batches]))
@@ -387,7 +405,10 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict
     for kind in ("dataset", "model", "preset"):
         p.add_argument(f"--{kind}", default=DEFAULTS[kind],
                        help=f"one of {', '.join(known(kind))} (default {DEFAULTS[kind]})")
-    p.add_argument("--steps", type=int, default=None, help="training steps (train.steps)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="training steps (train.steps; default: the preset's); with --resume the "
+                        "run's new total, at least its checkpoint's step (not given: the run's "
+                        "own total)")
     p.add_argument("--minutes", type=float, default=None,
                    help="wall-clock training budget in minutes (train.minutes; validation and "
                         "compilation not counted): training stops at the first of --steps and "
@@ -395,7 +416,9 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict
     p.add_argument("--run", default=None, help="run folder (default runs/DATASET-MODEL)")
     p.add_argument("--data", default=None, help="dataset folder (default data/DATASET); "
                                                 "generated when missing or empty")
-    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the last checkpoint; with a new --steps to that total, the "
+                        "learning rate decaying from its value there to lr_final at the new total")
     p.add_argument("--other-data", action="store_true",
                    help="let --resume continue on a dataset other than the run's")
     p.add_argument("--no-eval", action="store_true",
@@ -442,6 +465,11 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict
         config.train.steps = args.steps
     if args.minutes is not None:
         config.train.minutes = args.minutes
+    args.keep_steps = args.steps is None and not any(
+        a.startswith("--config.train.steps=") for a in rest)
+    if config.train.steps_changes:
+        p.error("train.steps_changes is the record --resume keeps of changes of --steps; it is "
+                "not set by hand")
     for key in POSITIVE_TRAIN_KEYS:
         if not config.train[key] >= 1:
             p.error(f"train.{key} must be at least 1, got {config.train[key]}")
@@ -465,7 +493,7 @@ def main(argv=None) -> None:
     distributed = init_distributed(args)
     try:
         train(config, args.run, args.data, resume=args.resume, progress=not args.quiet,
-              other_data=args.other_data)
+              other_data=args.other_data, keep_steps=args.keep_steps)
     except (ConfigMismatch, DatasetError, CheckpointError, RunError) as e:
         raise SystemExit(f"error: {e}") from None
     except OSError as e:  # out of space, permissions: what was written before is kept

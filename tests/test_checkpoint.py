@@ -95,13 +95,15 @@ def test_config_mismatch_is_refused_by_name(tmp_path):
     other = get_config("mbd", "maven", "tiny")
     other.model.latent = 32
     other.train.lr_init = 3e-4
+    other.train.steps = 60  # a new total is not a mismatch (a resume continues to it)
     with Checkpointer(tmp_path, other.to_dict()) as ck, pytest.raises(ConfigMismatch) as err:
         ck.restore(1, _state(0))
-    assert "model.latent: checkpoint 16, now 32" in str(err.value)
-    assert "train.lr_init" in str(err.value)
+    assert str(err.value).endswith("config: model.latent: checkpoint 16, now 32; "
+                                   "train.lr_init: checkpoint 0.0001, now 0.0003")
     cadence = get_config("mbd", "maven", "tiny")
     cadence.train.checkpoint_every = 3  # does not change results: accepted
     cadence.eval.max_trajectories = 2
+    cadence.train.steps, cadence.train.steps_changes = 60, ((1, 30),)  # the learning-rate rule
     assert config_differences(config.to_dict(), cadence.to_dict()) == []
     with Checkpointer(tmp_path, cadence.to_dict()) as ck:
         _assert_trees_equal(ck.restore(1, _state(0)), _state(1))
@@ -183,8 +185,9 @@ def test_damaged_latest_checkpoint_falls_back_to_the_newest_intact(tmp_path, dam
         with pytest.raises(CheckpointError) as err:
             ck.restore(2, _state(0))
         assert str(err.value).startswith(f"{tmp_path / '2'}: ") and "\n" not in str(err.value)
-        step, state = ck.restore_latest(_state(0), say=said.append)
+        step, state, saved = ck.restore_latest(_state(0), say=said.append)
     assert step == 1 and len(said) == 1 and str(tmp_path / "2") in said[0]
+    assert saved == config
     _assert_trees_equal(state, _state(1))
     assert (tmp_path / "damaged-2").is_dir() and not (tmp_path / "2").exists()  # kept aside
     with Checkpointer(tmp_path, config) as ck:

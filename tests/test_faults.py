@@ -13,8 +13,11 @@ import sys
 import textwrap
 from pathlib import Path
 
+import jax
+import numpy as np
 import pytest
 from conftest import ROOT, tiny_meta, tiny_trajectory, train_env
+from test_train import _final_state
 
 from experiments import layout, train
 from maven_jax import data
@@ -130,6 +133,80 @@ def test_resume_on_another_dataset_is_refused_unless_asked(trained, tmp_path, ca
     assert json.loads((run / layout.RUN_NAME).read_text())["data"] == str(other)
 
 
+class Killed(Exception):
+    """Raised out of a training step in place of a SIGKILL: nothing after it writes to the run
+    (no checkpoint, no log line), so the run folder is what a kill there leaves."""
+
+
+def _dies_in_step(n: int):
+    """A `make_train_step` whose step function raises Killed instead of training step `n`."""
+    make = train.make_train_step
+
+    def make_dying(*args, **kwargs):
+        step_fn = make(*args, **kwargs)
+
+        def step(state, batch):
+            if int(state.step) == n - 1:
+                raise Killed
+            return step_fn(state, batch)
+
+        return step
+
+    return make_dying
+
+
+@pytest.mark.slow  # trains (tiny preset): 4 + 3 + 2 steps
+def test_a_finished_run_trains_on_to_a_larger_total_and_resumes_exactly(trained, tmp_path,
+                                                                         monkeypatch, capsys):
+    """The 4-step run continued with `--resume --steps 8`: the log holds steps 1-8 once each and
+    from step 4 (its end) the rate stays at lr_final, the rule's value there. The same extension
+    killed in step 8 (checkpoint 6 the last; log lines to 7) and resumed again without --steps
+    reaches step 8 with the uninterrupted extension's rates and parameters."""
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    for run in (whole, cut):
+        shutil.copytree(trained["run"], run)
+    args = lambda run: [*TINY, "--run", str(run), "--data", str(trained["data"]), "--resume"]
+    capsys.readouterr()
+    train.main([*args(whole), "--steps", "8"])
+    assert f"resumed {whole} from step 4; train.steps 4 -> 8" in capsys.readouterr().out
+    with monkeypatch.context() as m:
+        m.setattr(train, "make_train_step", _dies_in_step(8))
+        with pytest.raises(Killed):
+            train.main([*args(cut), "--steps", "8"])
+    assert [e["step"] for e in layout.read_log(cut / layout.LOG_NAME) if "loss" in e][-1] == 7
+    assert _final_state(cut)[0] == 6
+    train.main(args(cut))  # no --steps: the run's own total, 8
+    assert f"resumed {cut} from step 6\n" in capsys.readouterr().out
+    rates = {}
+    for run in (whole, cut):
+        entries = layout.read_log(run / layout.LOG_NAME)
+        assert [e["step"] for e in entries if "loss" in e] == list(range(1, 9))
+        config = json.loads((run / layout.CONFIG_NAME).read_text())["train"]
+        assert (config["steps"], config["steps_changes"]) == (8, [[4, 4]])
+        rates[run] = {e["step"]: e["lr"] for e in entries if "loss" in e}
+    assert rates[cut] == rates[whole]
+    lr0, lr1 = config["lr_init"], config["lr_final"]
+    for line, lr in rates[whole].items():  # the line of step n trained with lr(n - 1)
+        want = lr0 * (lr1 / lr0) ** ((line - 1) / 4) if line <= 5 else lr1
+        assert lr == pytest.approx(want, rel=1e-5), line
+    (step, state), (whole_step, whole_state) = _final_state(cut), _final_state(whole)
+    assert step == whole_step == 8
+    for a, b in zip(*(jax.tree_util.tree_leaves(s) for s in (state, whole_state)), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+
+
+def test_a_resume_to_fewer_steps_than_the_checkpoint_is_one_line(trained, tmp_path):
+    """Refused before any data is read or generated, the run left as it was."""
+    run = _copy_run(trained, tmp_path)
+    config = (run / layout.CONFIG_NAME).read_bytes()
+    missing = tmp_path / "no_data"
+    with pytest.raises(SystemExit) as err:
+        train.main([*TINY, "--steps", "3", "--run", str(run), "--data", str(missing), "--resume"])
+    assert _one_line_error(err) == (f"error: {run / 'checkpoints' / '4'}: the run is at step 4, "
+                                    f"past train.steps 3 (--steps); pass --steps 4 or more")
+    assert not missing.exists() and (run / layout.CONFIG_NAME).read_bytes() == config
+
+
 @pytest.mark.parametrize(("dataset", "name", "problem"), [
     ("mbd", "tiny", "units length 'm', but --dataset mbd has its radii and noise in 'mm'"),
     ("cg", "dp-tiny", "dataset 'dp-tiny' is dp data, not cg; pass --dataset dp"),
@@ -209,7 +286,9 @@ def test_bad_paths_and_counts_are_one_line(trained, tmp_path, capsys):
         assert _one_line_error(err) == f"error: {a_file}: {problem}"
     for bad, key in ((["--steps", "0"], "train.steps must be at least 1, got 0"),
                      (["--steps", "-3"], "train.steps must be at least 1, got -3"),
-                     (["--config.train.batch_size=0"], "train.batch_size must be at least 1")):
+                     (["--config.train.batch_size=0"], "train.batch_size must be at least 1"),
+                     (["--config.train.steps_changes=((1, 2),)"],
+                      "train.steps_changes is the record --resume keeps")):
         with pytest.raises(SystemExit) as err:
             train.parse_args(bad)
         assert err.value.code == 2 and key in capsys.readouterr().err

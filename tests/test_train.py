@@ -76,6 +76,37 @@ def test_learning_rate_decays_from_1e_4_to_1e_5():
     assert all(a > b for a, b in zip(sizes, sizes[1:]))
 
 
+def test_a_changed_total_continues_the_rate_from_the_resumed_step():
+    """Killed at step 5 of 10 and resumed to 20: the rate follows the 10-step decay up to step 5,
+    then decays exponentially from there to lr_final at 20; extended again at 12 to 30 the same
+    from step 12. A resume from a checkpoint of the extended run (step 15, same total) rebuilds
+    its schedule from the recorded changes, and a run that never changed is the plain decay."""
+    lr = lambda c: np.array([float(factory.lr_schedule(c)(s)) for s in range(31)])
+    plain = get_config("mbd", "maven", "tiny")
+    plain.train.steps = 10
+    lr0, lr1 = plain.train.lr_init, plain.train.lr_final
+    decay = lambda a, t: a * (lr1 / a) ** t  # a at t = 0, lr_final at t = 1
+    s = np.arange(31)
+    np.testing.assert_allclose(lr(plain), decay(lr0, s / 10), rtol=1e-5)
+    extended = get_config("mbd", "maven", "tiny")
+    extended.train.steps = 20
+    extended.train.steps_changes = factory.resumed_steps_changes(plain.to_dict(), 5, 20)
+    at5 = decay(lr0, 0.5)
+    want = np.where(s < 5, decay(lr0, s / 10), decay(at5, (s - 5) / 15))
+    np.testing.assert_allclose(lr(extended)[:21], want[:21], rtol=1e-5)
+    again = get_config("mbd", "maven", "tiny")  # resumed from step 15 of the extended run
+    again.train.steps = 20
+    again.train.steps_changes = factory.resumed_steps_changes(extended.to_dict(), 15, 20)
+    np.testing.assert_array_equal(lr(again), lr(extended))
+    longer = get_config("mbd", "maven", "tiny")
+    longer.train.steps = 30
+    longer.train.steps_changes = factory.resumed_steps_changes(extended.to_dict(), 12, 30)
+    at12 = decay(at5, 7 / 15)
+    want = np.where(s < 12, want, decay(at12, (s - 12) / 18))
+    np.testing.assert_allclose(lr(longer), want, rtol=1e-5)
+    assert lr(longer)[30] == pytest.approx(lr1, rel=1e-5)
+
+
 @pytest.mark.slow
 def test_end_to_end_generates_trains_and_evaluates(reference):
     run = reference["run"]

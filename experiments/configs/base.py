@@ -132,6 +132,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "pushforward": 0,  # model-rolled frames before each trained step (0 = plain one-step)
             "ema_decay": 0.0,  # > 0: validate, choose and evaluate a moving average of the params
             "prefetch": 2,
+            "steps_changes": (),  # ((step, total before), ...): each resume that changed steps
         },
         "eval": {
             "split": "test",
@@ -147,11 +148,16 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
 # Keys added after runs were first written, each with the value that a run written before it
 # existed was trained with: `config_from_dict` and the checkpoint check read an absent key so.
 ADDED_KEYS = {"model.scripted_fit": False, "model.scan_unroll": 1,
-              "model.matmul_dtype": "float32", "model.processor_mlp_layers": 1}
+              "model.matmul_dtype": "float32", "model.processor_mlp_layers": 1,
+              "train.steps_changes": ()}
 
-# Keys that may change between a checkpoint and a resumed run: they do not affect the result.
+# Keys that may change between a checkpoint and a resumed run: those that do not affect the
+# result, and the total `train.steps` (`--resume --steps N`, N at least the checkpoint's step)
+# with its record `train.steps_changes`, which `factory.lr_schedule` continues from the resumed
+# step (`factory.resumed_steps_changes`; docs/training.md, "Training longer").
 RESUMABLE_KEYS = ("train.checkpoint_every", "train.keep", "train.log_every", "train.prefetch",
-                  "train.minutes", "model.scan_unroll", "eval", "generate")
+                  "train.minutes", "model.scan_unroll", "eval", "generate", "train.steps",
+                  "train.steps_changes")
 
 
 def _parse_value(text: str):
