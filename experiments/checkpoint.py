@@ -10,7 +10,9 @@ damaged bytes never reach orbax's decoders (a flipped bit in compressed data can
 then recomputes the array checksums, and raises `CheckpointError` (one line) on a damaged or
 incomplete checkpoint;
 `restore_latest` then falls back to the newest intact one. Retention: the last `keep`
-checkpoints plus the one with the lowest validation loss.
+checkpoints plus the one with the lowest validation score (the rollout error that `save` is
+given, `experiments.rollouts.selection_score`, stored in orbax's metrics as `valid_score`, the
+name of the same number in the training log).
 """
 
 from __future__ import annotations
@@ -30,7 +32,11 @@ import orbax.checkpoint as ocp
 from experiments.configs import ADDED_KEYS, RESUMABLE_KEYS, flatten
 from experiments.processes import any_process, sync_processes
 
-VALID_KEY = "valid_loss"
+VALID_KEY = "valid_score"
+# The name checkpoints written before the rename stored their score under (the whole-rollout
+# error then, never the one-step validation loss the training log calls `valid_loss`); read so
+# that they still rank.
+OLD_VALID_KEY = "valid_loss"
 FILES_NAME = "files.json"
 
 
@@ -118,7 +124,8 @@ def config_differences(saved: dict, current: dict, ignore=RESUMABLE_KEYS) -> lis
 
 
 def _best_metric(metrics) -> float:
-    return float(metrics[VALID_KEY])
+    """The score a checkpoint is ranked by, under its name now or the one before the rename."""
+    return float(metrics[VALID_KEY] if VALID_KEY in metrics else metrics[OLD_VALID_KEY])
 
 
 class Checkpointer:
@@ -142,15 +149,16 @@ class Checkpointer:
         self.manager = ocp.CheckpointManager(self.directory, options=options,
                                              item_handlers=handlers)
 
-    def save(self, step: int, state, valid_loss: float | None = None) -> None:
-        """Save `state` at `step` with its checksums (blocking; the folder appears only when
-        complete). A state with NaN/inf or a failed write (e.g. out of space) raises
-        CheckpointError in one line, so every checkpoint on disk is finite and complete."""
+    def save(self, step: int, state, valid_score: float | None = None) -> None:
+        """Save `state` at `step` with its checksums and the validation rollout error it is ranked
+        by (lower is better; None: kept only as one of the last `keep`), blocking: the folder
+        appears only when complete. A state with NaN/inf or a failed write (e.g. out of space)
+        raises CheckpointError in one line, so every checkpoint on disk is finite and complete."""
         bad = nonfinite_leaves(state)
         if bad:
             raise CheckpointError(f"{self.directory / str(step)}: not saved: {len(bad)} arrays "
                                   f"hold NaN/inf (first: {bad[0]})")
-        metrics = None if valid_loss is None else {VALID_KEY: float(valid_loss)}
+        metrics = None if valid_score is None else {VALID_KEY: float(valid_score)}
         sums = {"arrays": array_checksums(state), "config": _json_checksum(self.config)}
         try:
             with _quiet_orbax():
@@ -277,16 +285,22 @@ class Checkpointer:
         """Restore the state at `step` into the structure, dtypes and shardings of `target`;
         ConfigMismatch (naming every differing key) for another config, CheckpointError for a
         missing or damaged one. The files are verified and the checksums read once."""
+        return self._restore(step, target)[0]
+
+    def _restore(self, step: int, target):
+        """(state, the config saved with it) of `restore`."""
         sums = self._checksums(step)
-        diffs = config_differences(self._saved_config(step, sums), self.config)
+        saved = self._saved_config(step, sums)
+        diffs = config_differences(saved, self.config)
         if diffs:
             raise ConfigMismatch(f"checkpoint {self.directory / str(step)} does not match this "
                                  f"run's config: " + "; ".join(diffs))
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, target)
-        return self._verified(step, abstract, sums)
+        return self._verified(step, abstract, sums), saved
 
     def restore_latest(self, target, say: Callable[[str], None] = print):
-        """(step, state) of the newest intact checkpoint. Each damaged newer one is moved aside
+        """(step, state, the config saved with it) of the newest intact checkpoint (the config:
+        what a resume continues, e.g. its `train.steps`). Each damaged newer one is moved aside
         to `damaged-<step>` (kept, never listed again) with one line through `say`.
         CheckpointError when none is intact, ConfigMismatch as in `restore`. With several
         processes a checkpoint that any of them cannot read is skipped by all, and process 0
@@ -294,11 +308,11 @@ class Checkpointer:
         skipped = []
         for step in reversed(self.all_steps()):
             try:
-                state, error = self.restore(step, target), None
+                (state, saved), error = self._restore(step, target), None
             except CheckpointError as e:
-                state, error = None, e
+                state, saved, error = None, None, e
             if not any_process(error is not None):
-                return step, state
+                return step, state, saved
             if jax.process_index() == 0:
                 aside = self.directory / f"damaged-{step}"
                 k = 0

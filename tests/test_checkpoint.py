@@ -15,6 +15,7 @@ import numpy as np
 import optax
 import pytest
 
+from experiments import checkpoint
 from experiments.checkpoint import (
     FILES_NAME,
     Checkpointer,
@@ -44,7 +45,7 @@ def _assert_trees_equal(a, b):
 def test_round_trip_is_exact(tmp_path):
     config = get_config("mbd", "maven", "tiny").to_dict()
     with Checkpointer(tmp_path, config) as ck:
-        ck.save(7, _state(7), valid_loss=1.5)
+        ck.save(7, _state(7), valid_score=1.5)
     with Checkpointer(tmp_path, config) as ck:
         assert ck.latest_step() == 7
         restored = ck.restore(7, _state(0))
@@ -52,13 +53,37 @@ def test_round_trip_is_exact(tmp_path):
     assert isinstance(restored["opt_state"][0], optax.ScaleByAdamState)
 
 
+SCORES = {1: 5.0, 2: 1.0, 3: 4.0, 4: 3.0, 5: 6.0, 6: 2.0}  # validation rollout errors
+
+
 def test_keeps_last_k_and_the_best(tmp_path):
     config = get_config("mbd", "maven", "tiny").to_dict()
-    losses = {1: 5.0, 2: 1.0, 3: 4.0, 4: 3.0, 5: 6.0, 6: 2.0}
     with Checkpointer(tmp_path, config, keep=2) as ck:
-        for step, loss in losses.items():
-            ck.save(step, _state(step), loss)
-        assert ck.all_steps() == [2, 5, 6]  # last two + the lowest validation loss
+        for step, score in SCORES.items():
+            ck.save(step, _state(step), score)
+        assert ck.all_steps() == [2, 5, 6]  # last two + the lowest validation rollout error
+        assert ck.best_step() == 2
+        _assert_trees_equal(ck.restore(2, _state(0)), _state(2))
+    stored = json.loads((tmp_path / "6" / "metrics" / "metrics").read_text())
+    assert stored == {"valid_score": 2.0}  # named as in the training log
+
+
+def test_checkpoints_that_stored_the_score_as_valid_loss_still_rank(tmp_path, monkeypatch):
+    """Steps 1-3 saved as the code before the rename saved them (the score under `valid_loss`),
+    4-6 as now: one ranking over both, as if all had one name, and the old ones restore."""
+    config = get_config("mbd", "maven", "tiny").to_dict()
+    with monkeypatch.context() as m:
+        m.setattr(checkpoint, "VALID_KEY", "valid_loss")
+        with Checkpointer(tmp_path, config, keep=2) as ck:
+            for step in (1, 2, 3):
+                ck.save(step, _state(step), SCORES[step])
+    assert json.loads((tmp_path / "2" / "metrics" / "metrics").read_text()) == {"valid_loss": 1.0}
+    with Checkpointer(tmp_path, config, keep=2) as ck:
+        assert ck.best_step() == 2
+        for step in (4, 5, 6):
+            ck.save(step, _state(step), SCORES[step])
+        assert ck.all_steps() == [2, 5, 6] and ck.best_step() == 2
+    with Checkpointer(tmp_path, config, keep=2) as ck:
         assert ck.best_step() == 2
         _assert_trees_equal(ck.restore(2, _state(0)), _state(2))
 
@@ -70,13 +95,15 @@ def test_config_mismatch_is_refused_by_name(tmp_path):
     other = get_config("mbd", "maven", "tiny")
     other.model.latent = 32
     other.train.lr_init = 3e-4
+    other.train.steps = 60  # a new total is not a mismatch (a resume continues to it)
     with Checkpointer(tmp_path, other.to_dict()) as ck, pytest.raises(ConfigMismatch) as err:
         ck.restore(1, _state(0))
-    assert "model.latent: checkpoint 16, now 32" in str(err.value)
-    assert "train.lr_init" in str(err.value)
+    assert str(err.value).endswith("config: model.latent: checkpoint 16, now 32; "
+                                   "train.lr_init: checkpoint 0.0001, now 0.0003")
     cadence = get_config("mbd", "maven", "tiny")
     cadence.train.checkpoint_every = 3  # does not change results: accepted
     cadence.eval.max_trajectories = 2
+    cadence.train.steps, cadence.train.steps_changes = 60, ((1, 30),)  # the learning-rate rule
     assert config_differences(config.to_dict(), cadence.to_dict()) == []
     with Checkpointer(tmp_path, cadence.to_dict()) as ck:
         _assert_trees_equal(ck.restore(1, _state(0)), _state(1))
@@ -151,15 +178,16 @@ def test_damaged_latest_checkpoint_falls_back_to_the_newest_intact(tmp_path, dam
     config = {"x": 1}
     with Checkpointer(tmp_path, config) as ck:
         for step in (1, 2):
-            ck.save(step, _state(step), valid_loss=1.0)
+            ck.save(step, _state(step), valid_score=1.0)
     DAMAGE[damage](tmp_path / "2")
     said = []
     with Checkpointer(tmp_path, config) as ck:
         with pytest.raises(CheckpointError) as err:
             ck.restore(2, _state(0))
         assert str(err.value).startswith(f"{tmp_path / '2'}: ") and "\n" not in str(err.value)
-        step, state = ck.restore_latest(_state(0), say=said.append)
+        step, state, saved = ck.restore_latest(_state(0), say=said.append)
     assert step == 1 and len(said) == 1 and str(tmp_path / "2") in said[0]
+    assert saved == config
     _assert_trees_equal(state, _state(1))
     assert (tmp_path / "damaged-2").is_dir() and not (tmp_path / "2").exists()  # kept aside
     with Checkpointer(tmp_path, config) as ck:
