@@ -33,7 +33,7 @@ from experiments.benchmark.timing import (
     split_ms,
     step_flops,
 )
-from experiments.configs import SCRIPTED_FIT, get_config
+from experiments.configs import SCRIPTED_FIT, TARGET, get_config
 from maven_jax.models import REGISTRY, get_model
 from maven_jax.simulator import Simulator, model_config
 
@@ -77,13 +77,14 @@ def parse_model(spec: str) -> tuple[str, tuple[int, int] | None]:
 def simulator(model: str, family: str, latent: int | None = None,
               layers: int | None = None) -> Simulator:
     """The Simulator of a NAME or NAME@LATENTxLAYERS spec on the family's DataSpec, with the
-    family's default vertex inputs (`configs.SCRIPTED_FIT`: what `make train` runs); a size in
+    family's default vertex inputs and target (`configs.SCRIPTED_FIT`, `configs.TARGET`: what
+    `make train` runs); a size in
     the spec wins over `latent` / `layers` (None: the model's paper size)."""
     name, size = parse_model(model)
     latent, layers = size or (latent, layers)
     overrides = {k: v for k, v in (("latent", latent), ("layers", layers)) if v}
-    return Simulator(model_config(name, **overrides, scripted_fit=SCRIPTED_FIT[family]),
-                     data_spec(family))
+    return Simulator(model_config(name, **overrides, scripted_fit=SCRIPTED_FIT[family],
+                                  target=TARGET[family]), data_spec(family))
 
 
 def train_rate(sim: Simulator, variables: dict, ep: ip.Episode, steps: int,

@@ -8,6 +8,7 @@ from experiments.configs.base import (
     PRESETS,
     RESUMABLE_KEYS,
     SCRIPTED_FIT,
+    TARGET,
     apply_overrides,
     check_name,
     config_from_dict,
@@ -19,6 +20,6 @@ from experiments.configs.base import (
 
 __all__ = [
     "ADDED_KEYS", "DATASETS", "DEFAULTS", "MODELS", "PRESETS", "RESUMABLE_KEYS", "SCRIPTED_FIT",
-    "apply_overrides", "check_name", "config_from_dict", "dataset_family", "flatten", "get_config",
-    "known",
+    "TARGET", "apply_overrides", "check_name", "config_from_dict", "dataset_family", "flatten",
+    "get_config", "known",
 ]

@@ -27,7 +27,7 @@ from maven_jax.models import REGISTRY
 # The output fields are those each family's ground-truth scene makes (`data_tools.scenes`).
 DATASETS = {
     "mbd": dict(fields=mbd.OUTPUTS, input_fields=mbd.OUTPUTS, r_facet=0.3,
-                r_world=1.0, noise_std=0.1, node_types=("NORMAL", "OBSTACLE", "HANDLE")),
+                r_world=1.0, noise_std=0.01, node_types=("NORMAL", "OBSTACLE", "HANDLE")),
     "dp": dict(fields=dp.OUTPUTS, input_fields=dp.OUTPUTS, r_facet=0.01, r_world=0.03,
                noise_std=0.003, node_types=("NORMAL", "OBSTACLE", "HANDLE")),
     "cg": dict(fields=cg.OUTPUTS, input_fields=cg.OUTPUTS, r_facet=0.05, r_world=0.1,
@@ -41,6 +41,12 @@ DATASETS = {
 # (dp's clamped face, cg's base on the table) and the motion comes from separate rigid bodies
 # (actuator, jaws), so the fit is 0 on the deformable body.
 SCRIPTED_FIT = {"mbd": True, "dp": False, "cg": False}
+# Where the fit is on, the network also predicts the correction to it (`model.target` "fit": a
+# zero correction is the model-free scripted-fit predictor), and the training noise is of the
+# order of the data's median per-step motion (`data_tools.inspect`: 0.018 mm on mbd, so
+# 0.01 mm, not the paper's 0.1 mm), since with that target the noise the network learns to undo
+# would otherwise bury the correction (measured in docs/training.md).
+TARGET = {name: "fit" if fit else "velocity" for name, fit in SCRIPTED_FIT.items()}
 
 # Paper Table 3 (SPEC §3: MAVEN hidden 96 x 15 layers, MGN 128 x 15), from the model registry.
 MODELS = {name: dict(latent=m.latent, layers=m.layers) for name, m in REGISTRY.items()}
@@ -110,7 +116,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "scan_layers": True,
             "scan_unroll": 0,
             "matmul_dtype": p["matmul_dtype"],
-            "target": "velocity",
+            "target": TARGET[dataset],
             "scripted_fit": SCRIPTED_FIT[dataset],
             "contact": DEFAULT_SEARCH._asdict(),
         },
