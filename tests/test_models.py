@@ -13,8 +13,8 @@ import numpy as np
 import optax
 import pytest
 from test_simulator import (
+    DATA_SPEC,
     SMALL,
-    SPEC,
     _batch,
     _state,
     jitted,
@@ -31,7 +31,7 @@ from maven_jax.simulator import DataSpec, Simulator, model_config
 NAMES = sorted(REGISTRY)
 
 
-def _sim(name: str, spec: DataSpec = SPEC) -> Simulator:
+def _sim(name: str, spec: DataSpec = DATA_SPEC) -> Simulator:
     """The model with the scripted fit in its vertex inputs (mbd's default), so the contract
     covers that feature too; tests/test_simulator.py covers the inputs without it."""
     return Simulator(model_config(name, **SMALL, scripted_fit=True), spec)
@@ -52,7 +52,20 @@ def test_registry_entries_and_defaults():
     with pytest.raises(ValueError, match="unknown model 'nope'; known: maven, mgn"):
         get_model("nope")
     with pytest.raises(ValueError, match="unknown matmul_dtype 'fp8'; known: float32, bfloat16"):
-        Simulator(model_config("maven", matmul_dtype="fp8"), SPEC)
+        Simulator(model_config("maven", matmul_dtype="fp8"), DATA_SPEC)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_network_gets_each_setting_by_its_name(name):
+    """Distinct values for every setting, so that two swapped ints (or flags) show."""
+    config = model_config(name, latent=24, layers=5, mlp_layers=3, processor_mlp_layers=4,
+                          aggregator="equivariant", scan_layers=False, scan_unroll=2,
+                          matmul_dtype="bfloat16")
+    net = REGISTRY[name].network(config, 7)
+    assert (net.latent, net.layers, net.mlp_layers, net.num_fields, net.scan_layers,
+            net.scan_unroll, net.matmul_dtype) == (24, 5, 3, 7, False, 2, "bfloat16")
+    if hasattr(net, "processor_mlp_layers"):
+        assert (net.processor_mlp_layers, net.aggregator) == (4, "equivariant")
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -102,7 +115,7 @@ def test_padding_invariance(name):
     np.testing.assert_allclose(s1.pos[:n], s2.pos[:n], atol=1e-5)
     np.testing.assert_allclose(s1.fields[:n], s2.fields[:n], atol=1e-4)
     # the noise draw depends on V, so the loss is compared without training noise
-    quiet = Simulator(sim.config, DataSpec(**{**SPEC.__dict__, "noise_std": 0.0}))
+    quiet = Simulator(sim.config, DataSpec(**{**DATA_SPEC.__dict__, "noise_std": 0.0}))
     key = jax.random.PRNGKey(3)
     l1, l2 = (jitted(quiet, "loss")(variables, sc, sa, key)[0]
               for sc, sa in ((scene, sample), (scene2, sample2)))
@@ -177,7 +190,7 @@ def test_unrolling_the_layer_scan_keeps_parameters_and_outputs(name):
     scene, sample = _case(name, tiny_trajectory())
     wp = sample.world_pos
     default = _sim(name)
-    looped = Simulator(default.config._replace(scan_unroll=1), SPEC)
+    looped = Simulator(default.config._replace(scan_unroll=1), DATA_SPEC)
     variables = trained_variables(default)
     shapes = lambda sim: jax.eval_shape(sim.init, jax.random.PRNGKey(0), scene, sample)
     chex.assert_trees_all_equal_shapes_and_dtypes(shapes(looped), shapes(default))
@@ -200,7 +213,7 @@ def test_bfloat16_products_reach_every_network_and_stay_close(name):
         lambda v, scene, wp, f: sim._forward(v, scene, *wp, f)[0])(
         variables, scene, wp, sample.fields[0]))
     y32 = forward(default)
-    y16 = forward(Simulator(default.config._replace(matmul_dtype="bfloat16"), SPEC))
+    y16 = forward(Simulator(default.config._replace(matmul_dtype="bfloat16"), DATA_SPEC))
     assert np.all(np.isfinite(y16)) and not np.array_equal(y16, y32)
     scale = np.max(np.abs(y32))
     assert np.max(np.abs(y16 - y32)) < 0.1 * scale, (np.max(np.abs(y16 - y32)), scale)
@@ -210,9 +223,9 @@ def test_bfloat16_products_reach_every_network_and_stay_close(name):
 @pytest.mark.parametrize("name", NAMES)
 def test_overfit_one_scene(name):
     """100 Adam steps on one sample drive the one-step loss down >= 10x."""
-    spec = DataSpec(**{**SPEC.__dict__, "noise_std": 0.0})
+    spec = DataSpec(**{**DATA_SPEC.__dict__, "noise_std": 0.0})
     sim = _sim(name, spec)
-    variables = trained_variables(Simulator(sim.config, SPEC))
+    variables = trained_variables(Simulator(sim.config, DATA_SPEC))
     scene, sample = _case(name, tiny_trajectory())
     opt = optax.adam(3e-3)
     key = jax.random.PRNGKey(0)

@@ -61,6 +61,13 @@ class ModelConfig(NamedTuple):
     #   vertex inputs (`maven_jax.features.scripted_fit`: the clamps' motion, body-wide)
 
 
+def network_settings(config: ModelConfig, num_fields: int) -> dict[str, Any]:
+    """The settings every network takes, as keyword arguments (so that no two ints can swap)."""
+    c = config
+    return dict(latent=c.latent, layers=c.layers, mlp_layers=c.mlp_layers, num_fields=num_fields,
+                scan_layers=c.scan_layers, scan_unroll=c.scan_unroll, matmul_dtype=c.matmul_dtype)
+
+
 class Step(NamedTuple):
     """What the simulator hands a model for one step: raw positions and inputs, no statistics."""
 
@@ -98,10 +105,6 @@ class Model(abc.ABC):
         if config.matmul_dtype not in MATMUL_DTYPES:
             raise ValueError(f"unknown matmul_dtype {config.matmul_dtype!r}; known: "
                              f"{', '.join(MATMUL_DTYPES)}")
-
-    @abc.abstractmethod
-    def geometry(self, scene: Scene, pos: jnp.ndarray) -> Any:
-        """The per-step geometry of this model at positions pos [V,3] (shared by all layers)."""
 
     @abc.abstractmethod
     def features(self, step: Step) -> tuple[Raw, Any]:

@@ -24,7 +24,7 @@ import chex
 import flax.linen as nn
 import jax.numpy as jnp
 
-from maven_jax.models.base import ModelConfig
+from maven_jax.models.base import ModelConfig, network_settings
 from maven_jax.models.mgn import MeshGraphNetModel, MgnInputs, encode
 from maven_jax.nn import (
     FFN,
@@ -150,9 +150,7 @@ class GraphTransformerModel(MeshGraphNetModel):
     """A registered GT: MGN's features, inputs and world-edge search, `GraphTransformer`."""
 
     def network(self, config: ModelConfig, num_fields: int) -> GraphTransformer:
-        c = config
-        return GraphTransformer(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers,
-                                c.scan_unroll, c.matmul_dtype)
+        return GraphTransformer(**network_settings(config, num_fields))
 
 
 GT = GraphTransformerModel("gt", "Graph Transformer: attention over mesh and world edges",

@@ -26,7 +26,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from maven_jax import features as feat
-from maven_jax.models.base import ModelConfig, Raw, Step
+from maven_jax.models.base import ModelConfig, Raw, Step, network_settings
 from maven_jax.models.gt import HEADS, EdgeAttention, EdgeSet, GraphTransformer
 from maven_jax.models.mgn import MeshGeometry, MeshGraphNetModel, MgnInputs, encode
 from maven_jax.nn import MLP, Decoder, Dense, layer_stack, uses_matmul_dtype
@@ -172,9 +172,7 @@ class HcmtModel(MeshGraphNetModel):
                           step.scene.hierarchy.level_mask)
 
     def network(self, config: ModelConfig, num_fields: int) -> Hcmt:
-        c = config
-        return Hcmt(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers, c.scan_unroll,
-                    c.matmul_dtype)
+        return Hcmt(**network_settings(config, num_fields))
 
 
 HCMT = HcmtModel("hcmt", "HCMT: contact mesh transformer + hierarchical mesh transformer",

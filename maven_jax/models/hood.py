@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from maven_jax import features as feat
-from maven_jax.models.base import ModelConfig, Raw, Step
+from maven_jax.models.base import ModelConfig, Raw, Step, network_settings
 from maven_jax.models.mgn import MeshGeometry, MeshGraphNetModel, MgnInputs, encode
 from maven_jax.nn import MLP, Decoder, layer_stack, segment_sum, uses_matmul_dtype
 from maven_jax.scene import Scene
@@ -141,8 +141,9 @@ class HoodNet(nn.Module):
             else:
                 ctx = (x.coarse_senders[lvl - 1], x.coarse_receivers[lvl - 1],
                        x.coarse_mask[lvl - 1], None)
-            stage = HoodStage(n, self.latent, self.mlp_layers, self.scan_layers,
-                              self.scan_unroll, name=f"stage{i}_level{lvl}")
+            stage = HoodStage(blocks=n, latent=self.latent, mlp_layers=self.mlp_layers,
+                              scan_layers=self.scan_layers, scan_unroll=self.scan_unroll,
+                              name=f"stage{i}_level{lvl}")
             h, edges[lvl], w_out = stage((h, edges[lvl], w if lvl == 0 else None), ctx)
             w = w_out if lvl == 0 else w
         return Decoder(self.latent, self.num_fields, self.mlp_layers, name="decoder")(h)
@@ -197,9 +198,7 @@ class HoodModel(MeshGraphNetModel):
                           structure.coarse_mask)
 
     def network(self, config: ModelConfig, num_fields: int) -> HoodNet:
-        c = config
-        return HoodNet(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers,
-                       c.scan_unroll, c.matmul_dtype, self.fine_fraction)
+        return HoodNet(**network_settings(config, num_fields), fine_fraction=self.fine_fraction)
 
 
 HOOD = HoodModel("hood", "HOOD: MGN blocks in a U over a 3-level mesh hierarchy, world edges",

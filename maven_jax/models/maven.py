@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from maven_jax import features as feat
 from maven_jax.contact import ContactPairs
 from maven_jax.features import StepGeometry
-from maven_jax.models.base import Model, ModelConfig, Raw, Step
+from maven_jax.models.base import Model, ModelConfig, Raw, Step, network_settings
 from maven_jax.models.mgn import MeshGraphNetModel
 from maven_jax.nn import (
     FFN,
@@ -176,8 +176,8 @@ class Maven(nn.Module):
         cell, facet = (x.cell, x.facet) if self.geometric_features else \
             (jnp.zeros_like(x.cell), jnp.zeros_like(x.facet))
         mlp = lambda name: MLP(self.latent, self.latent, self.mlp_layers, name=name)
-        weights = lambda name: ElementWeights(self.latent, self.aggregator, self.mlp_layers,
-                                              name=name)
+        weights = lambda name: ElementWeights(hidden=self.latent, mode=self.aggregator,
+                                              num_hidden=self.mlp_layers, name=name)
         fmask = g.facet_vmask & scene.facet_mask[:, None]
         a_fv = weights("facet_weights")(g.facet_vec, fmask) if self.geometric_weights \
             else _uniform(fmask)
@@ -259,10 +259,9 @@ class MavenModel(Model):
                            step.pairs)
 
     def network(self, config: ModelConfig, num_fields: int) -> Maven:
-        c = config
-        return Maven(c.latent, c.layers, c.mlp_layers, c.processor_mlp_layers, num_fields,
-                     c.aggregator, c.scan_layers, c.scan_unroll, c.matmul_dtype,
-                     use_cells=self.use_cells,
+        return Maven(**network_settings(config, num_fields),
+                     processor_mlp_layers=config.processor_mlp_layers,
+                     aggregator=config.aggregator, use_cells=self.use_cells,
                      geometric_weights=self.geometric_weights,
                      geometric_features=self.geometric_features)
 

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from maven_jax import features as feat
 from maven_jax.contact import ContactPairs
-from maven_jax.models.base import Model, ModelConfig, Raw, Step
+from maven_jax.models.base import Model, ModelConfig, Raw, Step, network_settings
 from maven_jax.nn import MLP, Decoder, layer_stack, segment_sum, uses_matmul_dtype
 from maven_jax.scene import Scene
 
@@ -132,9 +132,7 @@ class MeshGraphNetModel(Model):
                          geom.edge_mask, n.get("world_edge"), step.pairs)
 
     def network(self, config: ModelConfig, num_fields: int) -> MeshGraphNet:
-        c = config
-        return MeshGraphNet(c.latent, c.layers, c.mlp_layers, num_fields, c.scan_layers,
-                            c.scan_unroll, c.matmul_dtype)
+        return MeshGraphNet(**network_settings(config, num_fields))
 
 
 MGN = MeshGraphNetModel("mgn", "MeshGraphNets: vertices as nodes, mesh and world edges",
