@@ -1,8 +1,8 @@
 """Evaluate a run: `python -m experiments.evaluate --run DIR [--data OTHER]` -> metrics + pictures.
 
 Full autoregressive rollouts of a split (`experiments.rollouts`: vmapped per size bucket, started
-from the first two true frames, kinematic vertices on their script), errors per SPEC §4 with the
-spread over trajectories, and the constant-velocity reference on the same frames. ms/step is timed
+from the first two true frames, kinematic vertices on their script), errors per docs/metrics.md,
+the spread over trajectories, the constant-velocity reference on the same frames. ms/step is timed
 after compilation on single-trajectory rollouts (what a user calling `Simulator.rollout` pays).
 Rollouts that went non-finite are left out of the RMSE and counted.
 
@@ -100,7 +100,7 @@ def time_rollouts(sim, variables, episodes) -> tuple[float, float]:
 
 
 def summarize(errors: rollouts.Errors, field_names) -> dict:
-    """Mean (SPEC §4) and spread over trajectories of the model and of constant velocity."""
+    """Mean (docs/metrics.md) and spread over trajectories of the model and of constant velocity."""
     good = [e for e in errors.model if e is not None]
     if good:
         summary = {**metrics.summarize(_by_field(good)), **rollouts.spread(good)}

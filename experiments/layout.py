@@ -8,7 +8,7 @@ read it here, so `train -> evaluate -> plots` imports one way.
     RUN/train_log.jsonl     one JSON object per line: train lines ("loss") and validation lines
                             ("valid_loss", "valid_rollout", "valid_rollout_baseline")
     RUN/checkpoints/STEP/   orbax checkpoints (`experiments.checkpoint`)
-    RUN/metrics.json        test-split evaluation (SPEC §5); metrics-<folder>.json for another
+    RUN/metrics.json        test-split evaluation (docs/metrics.md); metrics-<folder>.json: another
     RUN/rollouts/, plots/   the saved rollout (+ XDMF) and pictures of one test trajectory
 """
 

@@ -1,4 +1,4 @@
-"""The rollout error metric of SPEC §4 (the paper's appendix "Metric").
+"""The rollout error metric (docs/metrics.md; the paper's appendix "Metric").
 
 Per frame: RMSE over NORMAL vertices of the Euclidean distance between predicted and true values,
 sqrt(mean_v ||ŷ_v - y_v||²) (a scalar field is the 1-vector case). Dataset error: the sum over

@@ -8,8 +8,8 @@ Each run is rolled out on its own test split twice from the same checkpoint (the
 validation rollout error), once per matmul dtype; the rest of the network (parameters,
 LayerNorm, aggregations, normalisers) is float32 both times. On a CPU the bfloat16 products are
 emulated (XLA rounds the operands), so the errors are those a GPU's bfloat16 tensor cores give;
-the speed is not. Writes per run and field the RMSE-50 and RMSE-ALL (x10³, SPEC §4) of both and
-their ratio, and the mean ratio over runs.
+the speed is not. Writes per run and field the RMSE-50 and RMSE-ALL (x10³, docs/metrics.md) of
+both and their ratio, and the mean ratio over runs.
 """
 
 from __future__ import annotations

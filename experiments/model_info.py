@@ -4,7 +4,7 @@
 
 The scene is the benchmark's (`experiments.benchmark.scenes.mbd_scene`, 3 frames): a 2x12x200 mm
 bar meshed 1x3x5 mm (615 vertices, 320 hex8) over a curved kinematic die of 205 vertices / 160
-quads (1,368 facets in all), the metal-bending sizes of SPEC §6. Parameters are counted with
+quads (1,368 facets in all), the paper's metal-bending sizes. Parameters are counted with
 `jax.eval_shape` (nothing is allocated); compile time is the jit of one rollout step (features,
 contact search, model, integration) from frames 0 and 1 of the episode.
 """

@@ -1,7 +1,7 @@
 """Speed against error: table and plot of ms/step vs rollout RMSE (ALL, position) of trained runs.
 
-`python -m experiments.pareto [RUN_DIR ...]` collects `RUN/metrics.json` (SPEC §5, written by
-`make eval`) and the run's `config.json` (model width and depth) from the given run folders
+`python -m experiments.pareto [RUN_DIR ...]` collects `RUN/metrics.json` (written
+by `make eval`) and the run's `config.json` (model width and depth) from the given run folders
 (default: every `runs/*/` with a metrics.json), keeps what it used in `docs/pareto.json` (runs/ is
 not committed, so the figures can be regenerated from the committed file with
 `python -m experiments.pareto --from docs/pareto.json`), and writes `docs/pareto.md` and
@@ -80,7 +80,8 @@ def markdown(points: Sequence[dict], front: Sequence[bool], command: str) -> str
     lines = [
         "# Speed against error",
         "",
-        "Rollout RMSE over the test split (SPEC §4, x10³, position) against ms/step of the jitted",
+        "Rollout RMSE over the test split ([metrics.md](metrics.md), x10³, position) against "
+        "ms/step of the jitted",
         "rollout, for every trained run in `docs/pareto.json`. `front` marks the Pareto-optimal",
         "runs of each dataset (nothing else is both faster and more accurate). Plot: `pareto.png`.",
         "ms/step is what `make eval` measured for each run (its `metrics.json`) when it ran; runs",

@@ -145,7 +145,7 @@ def spread(per_traj: Sequence[dict[str, np.ndarray]]) -> dict:
 
 def selection_score(per_traj: Sequence) -> float:
     """The checkpoint-selection score of per-trajectory frame errors (`Errors.model`): position
-    RMSE over whole rollouts (x10³, SPEC §4 "ALL"); inf when any rollout went non-finite."""
+    RMSE over whole rollouts (x10³, docs/metrics.md "ALL"); inf if any rollout was non-finite."""
     if any(e is None for e in per_traj):
         return float("inf")
     return metrics.summarize({"pos": [e["pos"] for e in per_traj]})["rmse_all"]["pos"]

@@ -11,8 +11,8 @@ test split. Its result goes to
 (`+fit`: vertex inputs with the scripted fit, `model.scripted_fit`; `+variant`: a named set of
 config overrides, e.g. `--variant pmlp2 --overrides model.processor_mlp_layers=2`, which puts a
 hypothesis about a model to the same seeds and budget as its row), so the study grows across
-sessions even when run folders are lost: a run whose result file exists is skipped, an
-interrupted one resumes from its checkpoints. `docs/study.json` (SPEC §5)
+invocations even when run folders are lost: a run whose result file exists is skipped, an
+interrupted one resumes from its checkpoints. `docs/study.json` (docs/metrics.md)
 and `docs/study.md` (mean ± std over seeds, the constant-velocity row, a learning-curve plot)
 are rebuilt from all result files of the chosen budget every time.
 """
@@ -81,7 +81,7 @@ def learning_curve(log: Sequence[dict]) -> list[list[float]]:
 
 def result_record(run: Path, seed: int, preset: str, command: str, variant: str = "",
                   overrides: Sequence[str] = ()) -> dict:
-    """The study record of a finished run (SPEC §5 `runs` entry, plus spread and curve)."""
+    """The study record of a finished run (docs/metrics.md `runs` entry, + spread, curve)."""
     m = json.loads((run / METRICS_NAME).read_text())
     config = json.loads((run / CONFIG_NAME).read_text())
     log = read_log(run / LOG_NAME)
@@ -201,7 +201,7 @@ def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
         "vertex inputs (the scripted fit, `model.scripted_fit`), in a variant's rows its config "
         "overrides (listed under Commands). Train minutes are wall-clock on "
         f"{first['device']} (validation rollouts excluded).",
-        f"- Test split: {first['num_trajectories']} trajectories; errors x10³ per SPEC §4, "
+        f"- Test split: {first['num_trajectories']} trajectories; errors x10³ (docs/metrics.md), "
         "mean ± std over seeds (sample std). Checkpoints chosen by validation rollout error.",
         "- Timings come from whatever else the machine was running at the time: compare "
         "ms/step with docs/benchmarks.md, not across rows.",
@@ -284,7 +284,7 @@ def plot_curves(records: Sequence[dict], out: Path) -> Path | None:
 
 
 def write_report(records: Sequence[dict], docs: Path, command: str) -> None:
-    """docs/study.json (SPEC §5 schema) and docs/study.md (+ docs/study_curve.png)."""
+    """docs/study.json (schema: docs/metrics.md) and docs/study.md (+ docs/study_curve.png)."""
     keys = ("model", "dataset", "seed", "latent", "layers", "num_params", "train_steps",
             "train_minutes", "ms_per_step", "rmse_50", "rmse_all")
     study = {"runs": [{**{k: r[k] for k in keys}, "scripted_fit": r.get("scripted_fit", False),

@@ -310,7 +310,7 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
 
     def validate(state: TrainState, done: int, train_s: float) -> None:
         """One-step loss and rollout error on the validation split; the checkpoint is kept by
-        the rollout error (SPEC §3: one-step loss does not rank rollouts). Every process
+        the rollout error (one-step loss does not rank rollouts: docs/training.md). Every process
         computes it on its own replica of the state; all of them save the checkpoint."""
         mine = ip.local_replica(state, mesh)
         valid_loss = float(np.mean([valid_fn(mine, b) for b in valid_batches]))

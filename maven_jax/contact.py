@@ -1,6 +1,6 @@
 """Contact search on device: facet-facet pairs within r_F and vertex world edges within r_W.
 
-Rules (SPEC §2): a receiver is a contact-eligible element of a deformable body (a boundary facet,
+Rules: a receiver is a contact-eligible element of a deformable body (a boundary facet,
 or a vertex on one that is not OBSTACLE); a sender is any contact-eligible element of a
 *different* body (kinematic surfaces included). Deformable-deformable pairs therefore appear in
 both directions; kinematic elements only send. Self-contact is not searched.

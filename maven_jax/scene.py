@@ -72,7 +72,7 @@ def contact_capacity(topology: Topology, factor: float = 2.0, self_contact: bool
 
 def search_tables(eligible: np.ndarray, receiver: np.ndarray,
                   body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Host-side contact search tables (SPEC §2): receiver ids (eligible elements of deformable
+    """Host-side contact search tables: receiver ids (eligible elements of deformable
     bodies) and sender ids (eligible elements of a body that differs from some receiver's body;
     with one deformable body these are only the other bodies' elements), both in index order, so
     the broad phase tests [R, S] boxes instead of every element against every element."""

@@ -91,7 +91,7 @@ def test_cost_and_memory_analysis_of_a_matmul_match_the_analytic_values():
 
 @pytest.mark.parametrize("name", list(scenes.SCENES))
 def test_paper_size_scenes(name):
-    """Sizes of SPEC §6 / the paper's datasets, valid trajectories, two or more bodies."""
+    """Sizes of the paper's datasets, valid trajectories, two or more bodies."""
     scene = scenes.SCENES[name](3)
     traj = data.validate_trajectory(scene.traj, name)
     num_v = traj["mesh_pos"].shape[0]

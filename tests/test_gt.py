@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from test_simulator import (
-    DATA_SPEC,
     SMALL,
+    TINY_DATA,
     make_case,
     tiny_trajectory,
     trained_variables,
@@ -57,7 +57,7 @@ def test_edge_attention_against_a_per_receiver_loop():
 
 def test_padded_edges_change_nothing():
     """Extra edges with mask False and huge features, pointing anywhere: the same output."""
-    sim = Simulator(model_config("gt", **SMALL), DATA_SPEC)
+    sim = Simulator(model_config("gt", **SMALL), TINY_DATA)
     variables = trained_variables(sim)
     scene, sample = make_case(tiny_trajectory())
     wp = sample.world_pos

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_simulator import DATA_SPEC, SMALL, make_case, tiny_trajectory, trained_variables
+from test_simulator import SMALL, TINY_DATA, make_case, tiny_trajectory, trained_variables
 
 from maven_jax.meshgen import hex_box
 from maven_jax.models.hcmt import schedule
@@ -28,7 +28,7 @@ def test_schedule_splits_the_layers():
     with pytest.raises(ValueError, match=">= 2 layers"):
         schedule(1, 3)
     with pytest.raises(ValueError, match=">= 2 layers"):
-        Simulator(model_config("hcmt", latent=16, layers=1), DATA_SPEC)
+        Simulator(model_config("hcmt", latent=16, layers=1), TINY_DATA)
 
 
 def _inputs(sim, scene, sample, variables):
@@ -37,7 +37,7 @@ def _inputs(sim, scene, sample, variables):
 
 
 def test_coarse_inputs_follow_the_hierarchy():
-    sim = Simulator(model_config("hcmt", **SMALL), DATA_SPEC)
+    sim = Simulator(model_config("hcmt", **SMALL), TINY_DATA)
     variables = trained_variables(sim)
     scene, sample = make_case(tiny_trajectory(), hierarchy="bistride")
     (_, x), _ = _inputs(sim, scene, sample, variables)
@@ -75,7 +75,7 @@ def _bar(n: int = 16):
 def _reach(name: str, pts, scene, sample, blind: bool = False) -> float:
     """How far along the bar (z) a change of vertex 0's input changes the prediction (`blind`:
     with every coarse edge masked out)."""
-    sim = Simulator(model_config(name, latent=16, layers=2), DATA_SPEC)
+    sim = Simulator(model_config(name, latent=16, layers=2), TINY_DATA)
     variables = sim.init(jax.random.PRNGKey(0), scene, sample)
     (sc, x), _ = _inputs(sim, scene, sample, variables)
     if blind:
@@ -100,7 +100,7 @@ def test_coarse_levels_reach_farther_than_gt_at_the_same_depth():
 
 def test_padded_coarse_and_mesh_edges_change_nothing():
     """Extra edges with mask False, huge features and any end points: the same output."""
-    sim = Simulator(model_config("hcmt", **SMALL), DATA_SPEC)
+    sim = Simulator(model_config("hcmt", **SMALL), TINY_DATA)
     variables = trained_variables(sim)
     scene, sample = make_case(tiny_trajectory(), hierarchy="bistride")
     (sc, x), pairs = _inputs(sim, scene, sample, variables)

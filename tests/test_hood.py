@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_simulator import DATA_SPEC, make_case, tiny_trajectory
+from test_simulator import TINY_DATA, make_case, tiny_trajectory
 
 from maven_jax.meshgen import hex_box
 from maven_jax.models.hood import split_layers
@@ -111,8 +111,8 @@ def test_padding_rows_change_nothing():
 def test_scanned_stages_equal_unrolled_blocks():
     scene, sample = make_case(tiny_trajectory(), hierarchy="hood")
     cfg = dict(latent=16, layers=5)
-    scanned = Simulator(model_config("hood", **cfg), DATA_SPEC)
-    unrolled = Simulator(model_config("hood", **cfg, scan_layers=False), DATA_SPEC)
+    scanned = Simulator(model_config("hood", **cfg), TINY_DATA)
+    unrolled = Simulator(model_config("hood", **cfg, scan_layers=False), TINY_DATA)
     variables = scanned.init(jax.random.PRNGKey(0), scene, sample)
     params = {k: ({f"processor_{i}": jax.tree_util.tree_map(lambda x, i=i: x[i], p["processor"])
                    for i in range(jax.tree_util.tree_leaves(p)[0].shape[0])}
@@ -126,6 +126,6 @@ def test_scanned_stages_equal_unrolled_blocks():
 
 def test_a_scene_without_coarse_levels_is_refused():
     scene, sample = make_case(tiny_trajectory())
-    sim = Simulator(model_config("hood", latent=16, layers=3), DATA_SPEC)
+    sim = Simulator(model_config("hood", latent=16, layers=3), TINY_DATA)
     with pytest.raises(ValueError, match="hierarchy='hood'"):
         sim.init(jax.random.PRNGKey(0), scene, sample)

@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_simulator import (
-    DATA_SPEC,
     SMALL,
+    TINY_DATA,
     _state,
     jitted,
     make_case,
@@ -45,7 +45,7 @@ def test_element_weights_are_a_partition_of_unity(mode):
 
 def test_vertex_relabelling_permutes_the_prediction_equivariant_mode():
     """(paper mode, the default, is checked for every model in test_models.py)"""
-    sim = Simulator(model_config("maven", **SMALL, aggregator="equivariant"), DATA_SPEC)
+    sim = Simulator(model_config("maven", **SMALL, aggregator="equivariant"), TINY_DATA)
     perm, ((p0, f0, c0), (p1, f1, c1)) = relabelled_steps(sim, seed=5)
     assert c0 == c1 > 0
     np.testing.assert_allclose(p1[perm], p0, atol=2e-5)
@@ -61,7 +61,7 @@ def test_scan_equals_unrolled_layers():
 def test_ablation_switches():
     scene, sample = make_case(tiny_trajectory())
     names = ("maven", "maven_a", "maven_b", "fignet")
-    trees = {n: jax.eval_shape(Simulator(model_config(n, **SMALL), DATA_SPEC)._init,
+    trees = {n: jax.eval_shape(Simulator(model_config(n, **SMALL), TINY_DATA)._init,
                                jax.random.PRNGKey(0), scene, sample)["params"] for n in names}
     weights = {"cell_weights", "facet_weights", "cell_facet_weights"}
     assert weights <= set(trees["maven"]) and not weights & set(trees["maven_a"])
@@ -71,9 +71,9 @@ def test_ablation_switches():
     # enters through them) leaves its prediction unchanged, while MAVEN's changes
     traj = tiny_trajectory()
     other = {**traj, "mesh_pos": traj["mesh_pos"] * 1.3}
-    variables = trained_variables(Simulator(model_config("maven", **SMALL), DATA_SPEC))
+    variables = trained_variables(Simulator(model_config("maven", **SMALL), TINY_DATA))
     for name, same in (("maven_b", True), ("maven", False)):
-        sim = Simulator(model_config(name, **SMALL), DATA_SPEC)  # same parameter tree as maven
+        sim = Simulator(model_config(name, **SMALL), TINY_DATA)  # same parameter tree as maven
         preds = []
         for tr in (traj, other):
             sc, sa = make_case(tr)

@@ -1,4 +1,4 @@
-"""SPEC §4 metric against values computed by hand."""
+"""The rollout metric (docs/metrics.md) against values computed by hand."""
 
 import math
 

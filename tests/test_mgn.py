@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 from test_simulator import (
-    DATA_SPEC,
+    TINY_DATA,
     make_case,
     scanned_and_unrolled_steps,
     tiny_trajectory,
@@ -24,7 +24,7 @@ def test_scan_equals_unrolled_layers_and_world_edges_matter(name):
     scanned, variables, scene, state, nxt, (a, ia), b = scanned_and_unrolled_steps(name)
     np.testing.assert_allclose(a.pos, b.pos, atol=1e-5)
     # without world edges (radius 0) the prediction near the plate changes
-    blind = Simulator(scanned.config, DATA_SPEC.__class__(**{**DATA_SPEC.__dict__, "r_world": 0.0}))
+    blind = Simulator(scanned.config, TINY_DATA.__class__(**{**TINY_DATA.__dict__, "r_world": 0.0}))
     c, ic = jax.jit(blind.step)(variables, scene, state, nxt)
     assert int(ia.num_contacts) > 0 and int(ic.num_contacts) == 0
     assert not np.allclose(np.asarray(a.pos), np.asarray(c.pos), atol=1e-6)

@@ -13,8 +13,8 @@ import numpy as np
 import optax
 import pytest
 from test_simulator import (
-    DATA_SPEC,
     SMALL,
+    TINY_DATA,
     _batch,
     _state,
     jitted,
@@ -31,7 +31,7 @@ from maven_jax.simulator import DataSpec, Simulator, model_config
 NAMES = sorted(REGISTRY)
 
 
-def _sim(name: str, spec: DataSpec = DATA_SPEC) -> Simulator:
+def _sim(name: str, spec: DataSpec = TINY_DATA) -> Simulator:
     """The model with the scripted fit in its vertex inputs (mbd's default), so the contract
     covers that feature too; tests/test_simulator.py covers the inputs without it."""
     return Simulator(model_config(name, **SMALL, scripted_fit=True), spec)
@@ -52,7 +52,7 @@ def test_registry_entries_and_defaults():
     with pytest.raises(ValueError, match="unknown model 'nope'; known: maven, mgn"):
         get_model("nope")
     with pytest.raises(ValueError, match="unknown matmul_dtype 'fp8'; known: float32, bfloat16"):
-        Simulator(model_config("maven", matmul_dtype="fp8"), DATA_SPEC)
+        Simulator(model_config("maven", matmul_dtype="fp8"), TINY_DATA)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -115,7 +115,7 @@ def test_padding_invariance(name):
     np.testing.assert_allclose(s1.pos[:n], s2.pos[:n], atol=1e-5)
     np.testing.assert_allclose(s1.fields[:n], s2.fields[:n], atol=1e-4)
     # the noise draw depends on V, so the loss is compared without training noise
-    quiet = Simulator(sim.config, DataSpec(**{**DATA_SPEC.__dict__, "noise_std": 0.0}))
+    quiet = Simulator(sim.config, DataSpec(**{**TINY_DATA.__dict__, "noise_std": 0.0}))
     key = jax.random.PRNGKey(3)
     l1, l2 = (jitted(quiet, "loss")(variables, sc, sa, key)[0]
               for sc, sa in ((scene, sample), (scene2, sample2)))
@@ -190,7 +190,7 @@ def test_unrolling_the_layer_scan_keeps_parameters_and_outputs(name):
     scene, sample = _case(name, tiny_trajectory())
     wp = sample.world_pos
     default = _sim(name)
-    looped = Simulator(default.config._replace(scan_unroll=1), DATA_SPEC)
+    looped = Simulator(default.config._replace(scan_unroll=1), TINY_DATA)
     variables = trained_variables(default)
     shapes = lambda sim: jax.eval_shape(sim.init, jax.random.PRNGKey(0), scene, sample)
     chex.assert_trees_all_equal_shapes_and_dtypes(shapes(looped), shapes(default))
@@ -213,7 +213,7 @@ def test_bfloat16_products_reach_every_network_and_stay_close(name):
         lambda v, scene, wp, f: sim._forward(v, scene, *wp, f)[0])(
         variables, scene, wp, sample.fields[0]))
     y32 = forward(default)
-    y16 = forward(Simulator(default.config._replace(matmul_dtype="bfloat16"), DATA_SPEC))
+    y16 = forward(Simulator(default.config._replace(matmul_dtype="bfloat16"), TINY_DATA))
     assert np.all(np.isfinite(y16)) and not np.array_equal(y16, y32)
     scale = np.max(np.abs(y32))
     assert np.max(np.abs(y16 - y32)) < 0.1 * scale, (np.max(np.abs(y16 - y32)), scale)
@@ -223,9 +223,9 @@ def test_bfloat16_products_reach_every_network_and_stay_close(name):
 @pytest.mark.parametrize("name", NAMES)
 def test_overfit_one_scene(name):
     """100 Adam steps on one sample drive the one-step loss down >= 10x."""
-    spec = DataSpec(**{**DATA_SPEC.__dict__, "noise_std": 0.0})
+    spec = DataSpec(**{**TINY_DATA.__dict__, "noise_std": 0.0})
     sim = _sim(name, spec)
-    variables = trained_variables(Simulator(sim.config, DATA_SPEC))
+    variables = trained_variables(Simulator(sim.config, TINY_DATA))
     scene, sample = _case(name, tiny_trajectory())
     opt = optax.adam(3e-3)
     key = jax.random.PRNGKey(0)

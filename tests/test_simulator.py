@@ -21,7 +21,7 @@ from maven_jax.models import REGISTRY
 from maven_jax.scene import Bucket, make_scene, pad_vertices, stack_scenes
 from maven_jax.simulator import DataSpec, Sample, Simulator, State, model_config
 
-DATA_SPEC = DataSpec(fields=("stress",), input_fields=("stress",), r_facet=0.1, r_world=0.25,
+TINY_DATA = DataSpec(fields=("stress",), input_fields=("stress",), r_facet=0.1, r_world=0.25,
                 noise_std=0.01)
 SMALL = dict(latent=16, layers=2)
 
@@ -114,8 +114,8 @@ def relabelled_steps(sim: Simulator, seed: int):
 def scanned_and_unrolled_steps(name: str):
     """One step of `name` with scanned layers and with the same parameters unrolled:
     (scanned sim, variables, scene, state, next kinematic, (scanned state, info), unrolled)."""
-    scanned = Simulator(model_config(name, **SMALL), DATA_SPEC)
-    unrolled = Simulator(model_config(name, **SMALL, scan_layers=False), DATA_SPEC)
+    scanned = Simulator(model_config(name, **SMALL), TINY_DATA)
+    unrolled = Simulator(model_config(name, **SMALL, scan_layers=False), TINY_DATA)
     variables = trained_variables(scanned)
     params = unstack_layers(variables["params"], SMALL["layers"])
     scene, sample = make_case(tiny_trajectory(), hierarchy=scanned.model.hierarchy)
@@ -148,7 +148,7 @@ def test_no_stress_head_without_stress():
     traj = tiny_trajectory()
     for name in REGISTRY:
         heads = {}
-        for spec in (DATA_SPEC, DataSpec(r_facet=0.1, r_world=0.25)):
+        for spec in (TINY_DATA, DataSpec(r_facet=0.1, r_world=0.25)):
             sim = Simulator(model_config(name, **SMALL), spec)
             scene, sample = make_case(traj, fields=spec.fields, hierarchy=sim.model.hierarchy)
             v = jax.eval_shape(sim._init, jax.random.PRNGKey(0), scene, sample)
@@ -166,7 +166,7 @@ def test_scripted_fit_is_three_more_vertex_inputs():
     for name in ("maven", "mgn"):
         raw = {}
         for fit in (False, True):
-            sim = Simulator(model_config(name, **SMALL, scripted_fit=fit), DATA_SPEC)
+            sim = Simulator(model_config(name, **SMALL, scripted_fit=fit), TINY_DATA)
             scene, sample = make_case(traj, hierarchy=sim.model.hierarchy)
             wp = sample.world_pos
             raw[fit] = np.asarray(
@@ -187,8 +187,8 @@ def test_random_noise_scale_scales_the_fixed_noise():
     same noise, and different keys draw different scales; without it the noise is unchanged."""
     scene, sample = make_case(tiny_trajectory())
     clean = np.asarray(sample.world_pos)
-    fixed = Simulator(model_config("maven", **SMALL), DATA_SPEC)
-    scaled = Simulator(fixed.config, DataSpec(**{**DATA_SPEC.__dict__, "noise_random_scale": True}))
+    fixed = Simulator(model_config("maven", **SMALL), TINY_DATA)
+    scaled = Simulator(fixed.config, DataSpec(**{**TINY_DATA.__dict__, "noise_random_scale": True}))
     scales = []
     for key in range(4):
         rng = jax.random.PRNGKey(key)
@@ -218,7 +218,7 @@ def _batch(seeds=(0, 1), hierarchy: str | None = None):
 
 
 def test_update_normalizers_batch_equals_serial():
-    sim = Simulator(model_config("maven", **SMALL), DATA_SPEC)
+    sim = Simulator(model_config("maven", **SMALL), TINY_DATA)
     cases, scenes, samples = _batch()
     norm0 = trained_variables(sim)["norm"]
     keys = jax.random.split(jax.random.PRNGKey(1), 2)
@@ -231,7 +231,7 @@ def test_update_normalizers_batch_equals_serial():
 
 
 def test_rollout_semantics():
-    sim = Simulator(model_config("maven", **SMALL), DATA_SPEC)
+    sim = Simulator(model_config("maven", **SMALL), TINY_DATA)
     variables = trained_variables(sim)
     traj = tiny_trajectory()
     scene, sample = make_case(traj)

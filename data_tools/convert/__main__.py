@@ -1,7 +1,7 @@
 """`python -m data_tools.convert {deforming_plate,cavity_grasping,series,abaqus} SRC --out DIR`.
 
-Converts public datasets and solver output into the project's dataset format (SPEC §2); see
-docs/converters.md. Errors are printed as one line naming the file and the item, exit status 1.
+Converts public datasets and solver output into the project's dataset format (docs/format.md);
+see docs/converters.md. Errors are printed as one line naming the file and the item, exit status 1.
 """
 
 from __future__ import annotations

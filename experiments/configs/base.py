@@ -23,7 +23,7 @@ from data_tools.scenes import cg, dp, mbd
 from maven_jax.contact import DEFAULT_SEARCH
 from maven_jax.models import REGISTRY
 
-# Paper Table 4 (+ SPEC §3): outputs (besides Δx), inputs, radii, training noise, node types.
+# Paper Table 4: outputs (besides Δx), inputs, radii, training noise, node types.
 # The output fields are those each family's ground-truth scene makes (`data_tools.scenes`).
 DATASETS = {
     "mbd": dict(fields=mbd.OUTPUTS, input_fields=mbd.OUTPUTS, r_facet=0.3,
@@ -42,7 +42,7 @@ DATASETS = {
 # (actuator, jaws), so the fit is 0 on the deformable body.
 SCRIPTED_FIT = {"mbd": True, "dp": False, "cg": False}
 
-# Paper Table 3 (SPEC §3: MAVEN hidden 96 x 15 layers, MGN 128 x 15), from the model registry.
+# Paper Table 3 (MAVEN hidden 96 x 15 layers, MGN 128 x 15), from the model registry.
 MODELS = {name: dict(latent=m.latent, layers=m.layers) for name, m in REGISTRY.items()}
 
 # Per preset: model size as (latent divisor, layers), training budget and the generator preset

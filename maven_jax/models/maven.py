@@ -1,4 +1,4 @@
-"""MAVEN (paper §3, SPEC §3) and its variants: one flax module with switches, and the registered
+"""MAVEN (paper §3; docs/model.md) and variants: one flax module with switches, and the registered
 entries `maven`, `fignet`, `maven_a`, `maven_b`, `maven_c`.
 
 Vertices, cells and facets are nodes. Per step (once, shared by all layers): encoders of vertex,
