@@ -365,8 +365,8 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
 def init_distributed(args: argparse.Namespace) -> bool:
     """`jax.distributed.initialize` when asked (--distributed, --coordinator, --num-processes or
     --process-id): the flags given, and for those not given what JAX itself reads (a Slurm or
-    Open MPI job, JAX_COORDINATOR_ADDRESS, JAX_COORDINATOR_PORT, JAX_LOCAL_DEVICE_IDS; see the
-    README). Before anything touches a device; nothing at all when not asked. True if done."""
+    Open MPI job, JAX_COORDINATOR_ADDRESS, JAX_COORDINATOR_PORT, JAX_LOCAL_DEVICE_IDS; see
+    docs/distributed.md). Before anything touches a device; nothing when not asked. True if done."""
     asked = (args.distributed or args.coordinator is not None or args.num_processes is not None
              or args.process_id is not None)
     if asked:
@@ -405,7 +405,7 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict
                         "(one process: the flags for several are not used)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     d = p.add_argument_group(
-        "several processes (jax.distributed; README: Training on more machines)",
+        "several processes (jax.distributed; docs/distributed.md)",
         "Every process runs the same command; process 0 writes the run's files; evaluate "
         "afterwards in one process (experiments.evaluate). "
         "A flag not given is taken from the environment as JAX reads it: a Slurm job step "
