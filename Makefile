@@ -33,13 +33,14 @@ $(error make eval needs RUN=<run dir> (or DATASET=... for runs/DATASET-MODEL))
 endif
 endif
 
-.PHONY: help .venv test train data eval bench study clean-venv
+.PHONY: help .venv test test-fast train data eval bench study clean-venv
 
 help:
 	@echo "make train DATASET=<$(DATASETS)> [MODEL=name] [STEPS=N] [RUN=dir] [DATA=dir]"
 	@echo "           [PRESET=small|tiny|paper] [RESUME=1 to continue RUN from its last checkpoint]"
 	@echo "           [MINUTES=m: wall-clock training budget]"
-	@echo "make test | make data DATASET=... [DATA=dir] | make eval RUN=dir [DATA=other dataset dir]"
+	@echo "make test | make test-fast | make data DATASET=... [DATA=dir]"
+	@echo "make eval RUN=dir [DATA=other dataset dir]"
 	@echo "make bench [QUICK=1] | make study [DATASET=mbd] [STEPS=N] [SEEDS=0,1,2]"
 	@if [ -x $(PY) ]; then echo "models:"; $(PY) -m maven_jax.models; fi
 
@@ -50,8 +51,15 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -e '.[dev]'
 	touch $@
 
+# Every pytest run prints its 15 slowest tests (pyproject.toml: --durations=15).
 test: $(STAMP)
 	$(VENV)/bin/pytest -n 2 -q
+	$(VENV)/bin/ruff check .
+
+# The unit and contract tests: everything but the tests tests/conftest.py marks slow (training,
+# FEM generation, several processes).
+test-fast: $(STAMP)
+	$(VENV)/bin/pytest -n 2 -q -m "not slow"
 	$(VENV)/bin/ruff check .
 
 train: $(STAMP)

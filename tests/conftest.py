@@ -1,5 +1,10 @@
-"""Shared fixtures: a tiny valid mixed scene (hex + tet + kinematic quad and triangle) and a tiny
-dataset folder written with `maven_jax.data`."""
+"""Shared fixtures: a tiny valid mixed scene (hex + tet + kinematic quad and triangle), a tiny
+dataset folder written with `maven_jax.data`, the session's tiny end-to-end training run and the
+slow commands, and the rule that marks the slow tests.
+
+Slow by rule: a test is marked `slow` when it uses (directly or through another fixture) one of
+`SLOW_FIXTURES`: the commands that train, generate with the FEM solver or start processes.
+`make test` runs everything; `make test-fast` (`-m "not slow"`) leaves those out."""
 
 from __future__ import annotations
 
@@ -14,6 +19,22 @@ import numpy as np
 import pytest
 
 from maven_jax import data
+
+SLOW_FIXTURES = {
+    "shared": "the folder of the session's training run",
+    "reference": "the session's tiny end-to-end run: generates, trains, evaluates",
+    "train_cli": "`python -m experiments.train` in a subprocess",
+    "train_main": "`experiments.train.main` in this process",
+    "train_steps": "the pipeline's training steps (`experiments.train`), many, in this process",
+    "fem_generate": "the ground-truth FEM generator, solving for real",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark `slow` every test whose fixture closure holds one of SLOW_FIXTURES."""
+    for item in items:
+        if SLOW_FIXTURES.keys() & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
 
 UNIT_HEX = np.array(
     [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float
@@ -106,6 +127,37 @@ def run_train(args, cache, devices=1, timeout=600) -> subprocess.CompletedProces
     """`python -m experiments.train` on the tiny preset with extra `args`."""
     return subprocess.run(TRAIN_CLI + args, cwd=ROOT, env=train_env(cache, devices),
                           capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="session")
+def train_cli():
+    """`run_train`: a training subprocess on the tiny preset (slow by rule)."""
+    return run_train
+
+
+@pytest.fixture(scope="session")
+def train_main():
+    """`experiments.train.main`, training in this process (slow by rule)."""
+    from experiments import train
+
+    return train.main
+
+
+@pytest.fixture(scope="session")
+def train_steps():
+    """The `experiments.train` module, whose train steps the test runs many times (slow by
+    rule)."""
+    from experiments import train
+
+    return train
+
+
+@pytest.fixture(scope="session")
+def fem_generate():
+    """The `data_tools.generate` module, whose FEM solver the test runs (slow by rule)."""
+    import data_tools.generate as gen
+
+    return gen
 
 
 @pytest.fixture(scope="session")

@@ -24,7 +24,6 @@ def test_without_a_gpu_the_script_stops_with_one_line(tmp_path):
     assert list(tmp_path.glob("*.json")) == []
 
 
-@pytest.mark.slow
 def test_every_part_runs_and_writes_its_file(reference, tmp_path):
     docs, runs = tmp_path / "docs", tmp_path / "runs"
     docs.mkdir()

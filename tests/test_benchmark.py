@@ -28,7 +28,7 @@ def _positive(x) -> bool:
     return isinstance(x, int | float) and math.isfinite(x) and x > 0
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # times, trains and profiles a model: no slow command for the conftest rule
 def test_smoke_run_writes_every_record_field(tmp_path):
     opts = records.Options(jobs=(("mgn", "mbd"),), rollout_steps=2, repeats=1,
                          train_steps=1, fem_steps=0, latent=8, layers=2)
@@ -58,7 +58,7 @@ def test_smoke_run_writes_every_record_field(tmp_path):
     assert md.count("| mgn | mbd |") == 2  # the main table and the split table
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # five step compilations: no slow command for the conftest rule to see
 def test_step_flops_of_a_uniform_stack_are_linear_in_depth_and_exceed_the_looped_count():
     """A second method for MGN's identical layers: F(3) = F(1) + 2 (F(2) - F(1)); XLA counts the
     body of a scan's loop once, so a step whose scan loops over its layers (`scan_unroll=1`)

@@ -80,7 +80,6 @@ def two_process_run(reference, tmp_path_factory) -> Path:
     return run
 
 
-@pytest.mark.slow
 def test_two_processes_give_the_single_process_loss_curve(reference, two_process_run):
     run = two_process_run
     info = json.loads((run / layout.RUN_NAME).read_text())
@@ -96,7 +95,6 @@ def test_two_processes_give_the_single_process_loss_curve(reference, two_process
     assert config(run) == config(reference["run"])
 
 
-@pytest.mark.slow
 def test_one_process_resumes_a_two_process_run(reference, two_process_run, tmp_path):
     """Stopped after its checkpoint at step 10 (the later ones removed: what a stop there leaves;
     the log past step 10 is dropped on resume), resumed by one process: steps 11-30 follow the
@@ -115,7 +113,6 @@ def test_one_process_resumes_a_two_process_run(reference, two_process_run, tmp_p
     _assert_params(run, reference["run"])
 
 
-@pytest.mark.slow
 def test_two_processes_resume_past_a_damaged_checkpoint(reference, two_process_run, tmp_path):
     """The newest checkpoint (30) has lost its checksums: both processes skip it, process 0 alone
     moves it aside (one folder, one warning, no traceback) and both resume from 20; steps 21-30

@@ -42,11 +42,11 @@ def _dataset(root: Path, seeds=(0, 1, 2, 3, 4, 5), name: str = "tiny") -> Path:
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> dict:
+def trained(tmp_path_factory, train_main) -> dict:
     """A 4-step tiny run (checkpoints 2 and 4) on a tiny dataset; tests work on copies."""
     base = tmp_path_factory.mktemp("faults")
     ds = _dataset(base / "data")
-    train.main([*TINY, "--steps", "4", "--run", str(base / "run"), "--data", str(ds)])
+    train_main([*TINY, "--steps", "4", "--run", str(base / "run"), "--data", str(ds)])
     return {"run": base / "run", "data": ds}
 
 
@@ -73,8 +73,8 @@ def test_train_never_generates_over_shards_without_meta(tmp_path, make_trajector
         shard.name]
 
 
-@pytest.mark.slow  # trains (tiny preset): 10-30 s
-def test_damaged_latest_checkpoint_resumes_from_the_newest_intact(trained, tmp_path, capsys):
+def test_damaged_latest_checkpoint_resumes_from_the_newest_intact(trained, train_main, tmp_path,
+                                                                   capsys):
     run = _copy_run(trained, tmp_path)
     ckpts = run / "checkpoints"
     assert sorted(p.name for p in ckpts.iterdir()) == ["2", "4"]
@@ -84,7 +84,7 @@ def test_damaged_latest_checkpoint_resumes_from_the_newest_intact(trained, tmp_p
             raw[at] ^= 0x10
         path.write_bytes(bytes(raw))
     capsys.readouterr()
-    train.main([*TINY, "--steps", "4", "--run", str(run), "--data", str(trained["data"]),
+    train_main([*TINY, "--steps", "4", "--run", str(run), "--data", str(trained["data"]),
                 "--resume"])
     out = capsys.readouterr()
     warnings = [ln for ln in out.err.splitlines() if ln.startswith("warning:")]
@@ -96,11 +96,10 @@ def test_damaged_latest_checkpoint_resumes_from_the_newest_intact(trained, tmp_p
     assert steps == [1, 2, 3, 4]  # the log was cut back to step 2 and continued
 
 
-@pytest.mark.slow  # trains (tiny preset): 10-30 s
-def test_a_diverging_loss_stops_with_the_last_good_checkpoint(trained, tmp_path):
+def test_a_diverging_loss_stops_with_the_last_good_checkpoint(trained, train_main, tmp_path):
     run = tmp_path / "run"
     with pytest.raises(SystemExit) as err:  # Adam steps of 1e30: the loss is inf by step 2
-        train.main([*TINY, "--steps", "4", "--run", str(run), "--data", str(trained["data"]),
+        train_main([*TINY, "--steps", "4", "--run", str(run), "--data", str(trained["data"]),
                     "--config.train.checkpoint_every=1", "--config.train.lr_init=1e30",
                     "--config.train.lr_final=1e30"])
     msg = _one_line_error(err)
@@ -109,14 +108,13 @@ def test_a_diverging_loss_stops_with_the_last_good_checkpoint(trained, tmp_path)
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["1"]
 
 
-@pytest.mark.slow  # trains (tiny preset): 10-30 s
-def test_resume_on_another_dataset_is_refused_unless_asked(trained, tmp_path, capsys):
+def test_resume_on_another_dataset_is_refused_unless_asked(trained, train_main, tmp_path, capsys):
     run = _copy_run(trained, tmp_path)
     run_json = (run / layout.RUN_NAME).read_bytes()
     other = _dataset(tmp_path / "other", seeds=(6, 7, 8, 9, 10, 11))
     args = [*TINY, "--steps", "4", "--run", str(run), "--resume"]
     with pytest.raises(SystemExit) as err:
-        train.main([*args, "--data", str(other)])
+        train_main([*args, "--data", str(other)])
     msg = _one_line_error(err)
     assert msg == (f"error: {run} was trained on {trained['data']}; {other} holds another "
                    f"dataset (its fingerprint differs); pass --other-data to resume on it anyway")
@@ -124,9 +122,9 @@ def test_resume_on_another_dataset_is_refused_unless_asked(trained, tmp_path, ca
     moved = tmp_path / "moved"
     shutil.copytree(trained["data"], moved)
     capsys.readouterr()
-    train.main([*args, "--data", str(moved)])
+    train_main([*args, "--data", str(moved)])
     assert f"note: the dataset moved from {trained['data']} to {moved}" in capsys.readouterr().out
-    train.main([*args, "--data", str(other), "--other-data"])
+    train_main([*args, "--data", str(other), "--other-data"])
     assert json.loads((run / layout.RUN_NAME).read_text())["data"] == str(other)
 
 
@@ -215,7 +213,6 @@ def test_bad_paths_and_counts_are_one_line(trained, tmp_path, capsys):
         assert err.value.code == 2 and key in capsys.readouterr().err
 
 
-@pytest.mark.slow
 def test_evaluate_errors_are_one_line_and_a_moved_dataset_is_found(reference, tmp_path):
     """`make eval` on a missing run, a missing checkpoint step or a dataset that moved: one line
     each; given the moved folder with --data, the run's own metrics.json is written."""

@@ -12,11 +12,10 @@ from data_tools.generate import generate, main
 from maven_jax.data import Dataset, NodeType, shard_path
 
 
-@pytest.mark.slow
-def test_tiny_mbd_dataset_is_valid_physical_reproducible_and_resumable(tmp_path):
+def test_tiny_mbd_dataset_is_valid_physical_reproducible_and_resumable(tmp_path, fem_generate):
     """One tiny dataset (one setup, so xdist does not build it twice)."""
     tiny = tmp_path / "mbd"
-    generate("mbd", tiny, 2, 1, 1, seed=3, workers=1, preset="tiny")
+    fem_generate.generate("mbd", tiny, 2, 1, 1, seed=3, workers=1, preset="tiny")
     ds = Dataset(tiny)
     meta = json.loads((tiny / "meta.json").read_text())
     assert meta["source"]["seed"] == 3
@@ -49,14 +48,14 @@ def test_tiny_mbd_dataset_is_valid_physical_reproducible_and_resumable(tmp_path)
     before = np.load(path)
     stamp = os.stat(shard_path(tiny, "train", 0, 2)).st_mtime_ns
     path.unlink()
-    generate("mbd", tiny, 2, 1, 1, seed=3, workers=1, preset="tiny")
+    fem_generate.generate("mbd", tiny, 2, 1, 1, seed=3, workers=1, preset="tiny")
     after = np.load(path)
     assert sorted(before.files) == sorted(after.files)
     for key in before.files:
         np.testing.assert_array_equal(before[key], after[key])
     assert os.stat(shard_path(tiny, "train", 0, 2)).st_mtime_ns == stamp
     with pytest.raises(ValueError, match="made with"):
-        generate("mbd", tiny, 2, 1, 1, seed=4, workers=1, preset="tiny")
+        fem_generate.generate("mbd", tiny, 2, 1, 1, seed=4, workers=1, preset="tiny")
 
 
 def test_cli_rejects_unknown_family(capsys, tmp_path):
@@ -64,14 +63,12 @@ def test_cli_rejects_unknown_family(capsys, tmp_path):
     assert "known: mbd, dp, cg" in capsys.readouterr().err
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("family", ["dp", "cg"])
-def test_tet_families_touch_without_penetrating(family, tmp_path):
+def test_tet_families_touch_without_penetrating(family, tmp_path, fem_generate):
     """dp / cg tiny trajectory: the actuator or jaws move, push the body, and never sink into it."""
-    from data_tools.generate import make_trajectory
     from data_tools.scenes import cg, dp
 
-    traj, info, failures = make_trajectory(family, "tiny", 0, "train", 0, steps=6)
+    traj, info, failures = fem_generate.make_trajectory(family, "tiny", 0, "train", 0, steps=6)
     assert failures == []
     nt = traj["node_type"]
     body = nt != NodeType.OBSTACLE
@@ -189,20 +186,19 @@ def _npz_arrays(path) -> dict:
         return {k: z[k] for k in z.files}
 
 
-@pytest.mark.slow
-def test_three_shards_then_finalize_equal_the_unsharded_dataset(tmp_path, capsys):
+def test_three_shards_then_finalize_equal_the_unsharded_dataset(tmp_path, capsys, fem_generate):
     """--shard 0/3, 1/3, 2/3 + --finalize == one unsharded run, array for array; a missing part,
     other arguments and a resume of a part are handled as documented."""
     whole, parts = tmp_path / "whole", tmp_path / "parts"
-    assert main(_tiny_cli(whole)) == 0
+    assert fem_generate.main(_tiny_cli(whole)) == 0
     # every 3rd trajectory in split order (train/0, train/1, valid/0, test/0): part 0 holds
     # train/0 and test/0, part 1 train/1, part 2 valid/0
     for i in (0, 2):
-        assert main(_tiny_cli(parts, "--shard", f"{i}/3")) == 0
+        assert fem_generate.main(_tiny_cli(parts, "--shard", f"{i}/3")) == 0
     assert not (parts / "meta.json").exists()
     shard_path(parts, "test", 0, 1).unlink()  # a part killed before its last trajectory
     capsys.readouterr()
-    assert main(_tiny_cli(parts, "--finalize")) == 2
+    assert fem_generate.main(_tiny_cli(parts, "--finalize")) == 2
     assert capsys.readouterr().err == (
         f"error: {parts}: 2 of 4 trajectories missing (train/1, test/0); rerun --shard 0/3, "
         f"1/3, then --finalize\n")
@@ -210,16 +206,16 @@ def test_three_shards_then_finalize_equal_the_unsharded_dataset(tmp_path, capsys
     for extra, seed, differs in ((["--shard", "1/3"], 6, "seed 5 there, 6 now"),
                                  (["--shard", "1/4"], 5, "shards 3 there, 4 now"),
                                  (["--finalize"], 6, "seed 5 there, 6 now")):
-        assert main(_tiny_cli(parts, *extra, seed=seed)) == 2
+        assert fem_generate.main(_tiny_cli(parts, *extra, seed=seed)) == 2
         assert capsys.readouterr().err == (f"error: {parts} holds a dataset made with other "
                                            f"parameters ({differs}); use another --out\n")
-    assert main(_tiny_cli(whole, "--finalize")) == 2
+    assert fem_generate.main(_tiny_cli(whole, "--finalize")) == 2
     assert "not made with --shard" in capsys.readouterr().err
     kept = os.stat(shard_path(parts, "train", 0, 2)).st_mtime_ns
-    assert main(_tiny_cli(parts, "--shard", "0/3")) == 0  # resumes: solves test/0 only
+    assert fem_generate.main(_tiny_cli(parts, "--shard", "0/3")) == 0  # resumes: solves test/0 only
     assert os.stat(shard_path(parts, "train", 0, 2)).st_mtime_ns == kept
-    assert main(_tiny_cli(parts, "--shard", "1/3")) == 0
-    assert main(_tiny_cli(parts, "--finalize")) == 0
+    assert fem_generate.main(_tiny_cli(parts, "--shard", "1/3")) == 0
+    assert fem_generate.main(_tiny_cli(parts, "--finalize")) == 0
 
     npz = sorted(p.name for p in whole.glob("*.npz"))
     assert npz == sorted(p.name for p in parts.glob("*.npz")) and len(npz) == 4

@@ -219,7 +219,7 @@ def test_bfloat16_products_reach_every_network_and_stay_close(name):
     assert np.max(np.abs(y16 - y32)) < 0.1 * scale, (np.max(np.abs(y16 - y32)), scale)
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # 100 optimiser steps per model: no slow command for the conftest rule to see
 @pytest.mark.parametrize("name", NAMES)
 def test_overfit_one_scene(name):
     """100 Adam steps on one sample drive the one-step loss down >= 10x."""

@@ -23,7 +23,7 @@ import numpy as np
 import optax
 import pytest
 
-from experiments import factory, rollouts, train
+from experiments import factory, rollouts
 from experiments import input_pipeline as ip
 from experiments.benchmark import scenes
 from maven_jax import features
@@ -31,8 +31,6 @@ from maven_jax import scene as scene_lib
 from maven_jax.contact import facet_distance, find_facet_contacts
 from maven_jax.data import NodeType
 from maven_jax.simulator import Simulator, State, first_nonfinite, model_config
-
-pytestmark = pytest.mark.slow  # one brief training run shared by the module (~1 min)
 
 HORIZON = 8  # frames of the training trajectory
 ROLLOUT = 2 * HORIZON  # every rollout here: twice the training horizon
@@ -66,15 +64,15 @@ class Trained(NamedTuple):
 
 
 @pytest.fixture(scope="module")
-def trained() -> Trained:
+def trained(train_steps) -> Trained:
     """MAVEN 16 x 2 after normaliser warm-up and 30 Adam steps with the pipeline's train step."""
     sim, ep = _model_and_episode()
     batch = ip.make_batch([ep], np.array([[0, t] for t in range(1, HORIZON - 1)]))
     tx = optax.adam(1e-3)
     state = factory.init_state(sim, tx, batch, seed=0)
-    state = state.replace(norm=train.make_warmup_step(sim)(state.norm, batch,
+    state = state.replace(norm=train_steps.make_warmup_step(sim)(state.norm, batch,
                                                            jax.random.PRNGKey(1)))
-    step = train.make_train_step(sim, tx)
+    step = train_steps.make_train_step(sim, tx)
     losses = []
     for _ in range(TRAIN_STEPS):
         state, metrics = step(state, batch)

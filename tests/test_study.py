@@ -135,7 +135,6 @@ def test_study_refuses_a_variant_without_overrides_and_an_unknown_override(capsy
         assert message in err[-1] and "Traceback" not in err[-1]
 
 
-@pytest.mark.slow
 def test_checkpoint_is_chosen_by_validation_rollout_and_minutes_stop_training(reference,
                                                                              tmp_path):
     log = layout.read_log(reference["run"] / layout.LOG_NAME)
@@ -158,7 +157,6 @@ def test_checkpoint_is_chosen_by_validation_rollout_and_minutes_stop_training(re
     assert (run / "checkpoints" / "1").is_dir()
 
 
-@pytest.mark.slow
 def test_eval_on_another_dataset_writes_its_own_metrics(reference, tmp_path):
     other = tmp_path / "fresh"  # same family, another seed: scenes the run never saw
     generate("mbd", str(other), 0, 0, 2, seed=7, workers=1, preset="tiny")
@@ -187,7 +185,6 @@ def test_eval_on_another_dataset_writes_its_own_metrics(reference, tmp_path):
     assert lines == [f"error: {dp}: dp data ('dp-tiny'), the run was trained on mbd data"]
 
 
-@pytest.mark.slow
 def test_study_trains_each_run_once_and_writes_the_pages(reference, tmp_path):
     docs, runs = tmp_path / "docs", tmp_path / "runs"
     cmd = [sys.executable, "-m", "experiments.study", "--models", "maven", "--seeds", "0,1",

@@ -76,7 +76,6 @@ def test_learning_rate_decays_from_1e_4_to_1e_5():
     assert all(a > b for a, b in zip(sizes, sizes[1:]))
 
 
-@pytest.mark.slow
 def test_end_to_end_generates_trains_and_evaluates(reference):
     run = reference["run"]
     assert "generating mbd" in reference["out"] and "metrics:" in reference["out"]
@@ -117,7 +116,6 @@ def test_data_only_makes_the_dataset_training_would_and_trains_nothing(reference
     assert again.returncode == 0 and "generating" not in again.stdout
 
 
-@pytest.mark.slow
 def test_sigkill_then_resume_matches_uninterruptedrun_train(reference, tmp_path):
     run = tmp_path / "run"
     args = ["--run", str(run), "--data", str(reference["data"]), "--no-eval",
@@ -148,7 +146,6 @@ def test_sigkill_then_resume_matches_uninterruptedrun_train(reference, tmp_path)
     assert _train_losses(run) == pytest.approx(_train_losses(reference["run"]), rel=1e-6)
 
 
-@pytest.mark.slow
 def test_two_devices_give_the_single_device_loss_curve(reference, tmp_path):
     run = tmp_path / "run2dev"
     proc = run_train(["--run", str(run), "--data", str(reference["data"]), "--no-eval"],
@@ -166,7 +163,6 @@ def test_two_devices_give_the_single_device_loss_curve(reference, tmp_path):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=DP_PARAM_ATOL)
 
 
-@pytest.mark.slow
 def test_resume_refuses_another_config_or_a_missing_flag(reference, tmp_path):
     run = tmp_path / "copy"
     subprocess.run(["cp", "-r", str(reference["run"]), str(run)], check=True)
@@ -182,16 +178,13 @@ def test_resume_refuses_another_config_or_a_missing_flag(reference, tmp_path):
     assert proc.returncode != 0 and "pass --resume" in proc.stderr and not missing.exists()
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("dataset", ["dp", "cg"])
-def test_dp_and_cg_train_end_to_end_like_mbd(tmp_path, dataset):
+def test_dp_and_cg_train_end_to_end_like_mbd(tmp_path, dataset, train_cli):
     """`make train DATASET=dp|cg` works the same way: generate, fit the contact capacity, train,
     checkpoint, evaluate (tiny preset, 4 steps)."""
     args = ["--dataset", dataset, "--steps", "4", "--run", str(tmp_path / "run"), "--data",
             str(tmp_path / "data")]
-    proc = subprocess.run([*TRAIN_CLI[:3], "--model", "maven", "--preset", "tiny", "--quiet",
-                           *args], cwd=ROOT, env=train_env(tmp_path / "xla"), capture_output=True,
-                          text=True, timeout=900)
+    proc = train_cli(args, tmp_path / "xla", timeout=900)  # its --dataset replaces mbd
     assert proc.returncode == 0, proc.stderr[-3000:]
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["dataset"] == dataset and m["nonfinite_rollouts"] == 0
@@ -218,7 +211,6 @@ def test_ema_update_closed_form():
     assert factory.ema_update(plain, decay) is plain and factory.eval_params(plain) is c
 
 
-@pytest.mark.slow
 def test_ema_run_trains_alike_and_evaluates_the_average(reference, tmp_path):
     """`train.ema_decay` changes nothing in training (the reference loss curve), checkpoints the
     average beside the parameters, and `load_run` (evaluation) returns the average."""
