@@ -1,7 +1,7 @@
 """Evaluate a run: `python -m experiments.evaluate --run DIR [--data OTHER]` -> metrics + pictures.
 
 Full autoregressive rollouts of a split (`experiments.rollouts`: vmapped per size bucket, started
-from the first two true frames, kinematic vertices on their script), errors (`experiments.metrics`)
+from the first two true frames, kinematic vertices on their script), errors per docs/metrics.md
 with the spread over trajectories, and the model-free predictors on the same frames (constant
 velocity, the scripted fit) with the model's ratio to the better of them. ms/step is timed after
 compilation on single-trajectory rollouts (what a user calling `Simulator.rollout` pays).

@@ -12,7 +12,7 @@ read it here, so `train -> evaluate -> plots` imports one way.
                             those of the model-free predictors; "valid_score", which ranks
                             checkpoints: `rollouts.selection_score`)
     RUN/checkpoints/STEP/   orbax checkpoints (`experiments.checkpoint`)
-    RUN/metrics.json        test-split evaluation (SPEC §5); metrics-<folder>.json for another
+    RUN/metrics.json        test-split evaluation (docs/metrics.md); metrics-<folder>.json: another
     RUN/rollouts/, plots/   the saved rollout (+ XDMF) and pictures of one test trajectory
 """
 
