@@ -80,7 +80,7 @@ def run_episodes(config, split: Split, spec: DataSpec, hierarchy: str | None, li
                          limit=limit, progress=progress, capacity=cap, hierarchy=hierarchy)
 
 
-def _check_node_types(traj: dict, allowed: Sequence[str], where: str) -> None:
+def check_node_types(traj: dict, allowed: Sequence[str], where: str) -> None:
     codes = {NODE_TYPES[n] for n in allowed}
     found = set(np.unique(traj["node_type"]).tolist())
     if not found <= codes:
@@ -101,22 +101,29 @@ def load_episodes(split: Split, spec: DataSpec, node_types: Sequence[str] = tupl
     episodes = []
     for i in tqdm.trange(n, desc=f"load {split.name}", disable=not progress, leave=False):
         traj = split[i]
-        _check_node_types(traj, node_types, f"split {split.name}: trajectory {i}")
-        num_v = traj["mesh_pos"].shape[0]
-        topo = build_topology(traj["cells_tet"], traj["cells_hex"], traj["obstacle_facets"], num_v)
-        scene = make_scene(traj["mesh_pos"], traj["node_type"], topology=topo,
-                           contact_factor=contact_factor, hierarchy=hierarchy)
-        bucket = scene.bucket
-        T = traj["world_pos"].shape[0]
-        fields = (np.concatenate([traj[f] for f in spec.fields], axis=-1) if spec.fields
-                  else np.zeros((T, num_v, 0), np.float32))
-        episodes.append(Episode(
-            scene=scene,
-            world_pos=pad_vertices(traj["world_pos"], bucket.vertices, axis=1),
-            fields=pad_vertices(fields.astype(np.float32), bucket.vertices, axis=1),
-            num_vertices=num_v,
-        ))
+        check_node_types(traj, node_types, f"split {split.name}: trajectory {i}")
+        episodes.append(make_episode(traj, spec, contact_factor, hierarchy))
     return with_capacity(episodes, capacity)
+
+
+def make_episode(traj: dict, spec: DataSpec, contact_factor: float = 2.0,
+                 hierarchy: str | None = None) -> Episode:
+    """One validated trajectory dict as a padded `Episode` (no contact capacity fit: see
+    `with_capacity`). Shared by the dataset splits and `experiments.simulate`'s user scenes."""
+    num_v = traj["mesh_pos"].shape[0]
+    topo = build_topology(traj["cells_tet"], traj["cells_hex"], traj["obstacle_facets"], num_v)
+    scene = make_scene(traj["mesh_pos"], traj["node_type"], topology=topo,
+                       contact_factor=contact_factor, hierarchy=hierarchy)
+    bucket = scene.bucket
+    T = traj["world_pos"].shape[0]
+    fields = (np.concatenate([traj[f] for f in spec.fields], axis=-1) if spec.fields
+              else np.zeros((T, num_v, 0), np.float32))
+    return Episode(
+        scene=scene,
+        world_pos=pad_vertices(traj["world_pos"], bucket.vertices, axis=1),
+        fields=pad_vertices(fields.astype(np.float32), bucket.vertices, axis=1),
+        num_vertices=num_v,
+    )
 
 
 def max_contacts(episodes: Sequence[Episode], sim: Simulator, progress: bool = True,

@@ -168,7 +168,7 @@ def _predicted_fields(predicted: Any) -> dict[str, np.ndarray]:
 
 
 def export_trajectory(path: str | os.PathLike, traj: Mapping[str, Any], predicted: Any = None,
-                      dt: float = 1.0) -> Path:
+                      dt: float = 1.0, frame_data: Mapping[str, Any] | None = None) -> Path:
     """Write `traj` (a dataset trajectory) as an XDMF time series (`path`.xdmf + `path`.h5).
 
     `predicted` is a rollout of the same scene: an array [T,V,3] of positions or a dict with
@@ -176,6 +176,8 @@ def export_trajectory(path: str | os.PathLike, traj: Mapping[str, Any], predicte
     holds `displacement`, `node_type`, `stress`/`peeq` when present and, with a prediction,
     `predicted_displacement`, `pos_error` and `stress_error`/`peeq_error` where both sides have
     the field (plus `predicted_stress`/`predicted_peeq`). Frame k has time k*dt.
+    `frame_data` {name: [T] or [T,V,...]} adds point fields per frame; a [T] value (one number
+    per frame, e.g. a contact count) is written at every vertex, so ParaView plots it over time.
     """
     path = Path(path).resolve()
     if path.suffix not in (".xdmf", ".xmf"):
@@ -201,6 +203,13 @@ def export_trajectory(path: str | os.PathLike, traj: Mapping[str, Any], predicte
              ("triangle", facets[tri, :3]), ("quad", facets[~tri])]
     cells = [(name, c.reshape(len(c), -1)) for name, c in cells if len(c)]
     node_type = np.asarray(traj["node_type"], np.int32)
+    extra = {}
+    for name, value in (frame_data or {}).items():
+        value = np.asarray(value, np.float64)
+        if value.ndim == 1:
+            value = np.repeat(value[:, None], num_vertices, axis=1)
+        chex.assert_shape(value, (num_frames, num_vertices, ...))
+        extra[name] = value
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with _working_dir(path.parent), meshio.xdmf.TimeSeriesWriter(path.name) as writer:
@@ -208,6 +217,7 @@ def export_trajectory(path: str | os.PathLike, traj: Mapping[str, Any], predicte
         for k in range(num_frames):
             point_data = {"displacement": world[k] - mesh_pos, "node_type": node_type}
             point_data.update({f: v[k].astype(np.float64) for f, v in fields.items()})
+            point_data.update({f: v[k] for f, v in extra.items()})
             if pred:
                 x_pred = np.asarray(pred["world_pos"][k], np.float64)
                 point_data["predicted_displacement"] = x_pred - mesh_pos
