@@ -18,6 +18,9 @@ RESUME ?=
 QUICK ?=
 MINUTES ?=
 SEEDS ?=
+SCENE ?=
+FROM ?=
+OUT ?=
 
 # Argument checks run when the Makefile is read, so a typo fails at once (before any install).
 # Models are checked by the Python CLI against maven_jax.models.REGISTRY (one-line error).
@@ -33,7 +36,7 @@ $(error make eval needs RUN=<run dir> (or DATASET=... for runs/DATASET-MODEL))
 endif
 endif
 
-.PHONY: help .venv test train data eval bench study clean-venv
+.PHONY: help .venv test train data eval bench study simulate clean-venv
 
 help:
 	@echo "make train DATASET=<$(DATASETS)> [MODEL=name] [STEPS=N] [RUN=dir] [DATA=dir]"
@@ -41,6 +44,8 @@ help:
 	@echo "           [MINUTES=m: wall-clock training budget]"
 	@echo "make test | make data DATASET=... [DATA=dir] | make eval RUN=dir [DATA=other dataset dir]"
 	@echo "make bench [QUICK=1] | make study [DATASET=mbd] [STEPS=N] [SEEDS=0,1,2]"
+	@echo "make simulate [RUN=dir|pretrained:NAME] [SCENE=scene.json | FROM=DATA:split:k] [STEPS=N]"
+	@echo "              [OUT=dir]: a trained model on your own mesh and tool motion (docs/simulate.md)"
 	@if [ -x $(PY) ]; then echo "models:"; $(PY) -m maven_jax.models; fi
 
 .venv: $(STAMP)
@@ -71,6 +76,10 @@ eval: $(STAMP)
 study: $(STAMP)
 	$(PY) -m experiments.study $(if $(DATASET),--dataset $(DATASET)) $(if $(SEEDS),--seeds $(SEEDS)) \
 		$(if $(STEPS),--steps $(STEPS)) $(if $(DATA),--data $(DATA))
+
+simulate: $(STAMP)
+	$(PY) -m experiments.simulate $(if $(RUN),--run $(RUN)) $(if $(SCENE),--scene $(SCENE)) \
+		$(if $(FROM),--from $(FROM)) $(if $(STEPS),--steps $(STEPS)) $(if $(OUT),--out $(OUT))
 
 bench: $(STAMP)
 	$(PY) -m experiments.benchmark $(if $(QUICK),--quick)

@@ -1,0 +1,283 @@
+"""experiments.simulate: a user's own part (Gmsh .msh with physical groups, VTU with point fields,
+an Abaqus deck with node sets) and tool motion rolled out with the tiny trained run; kinematic
+vertices on their prescribed path in the XDMF; refusals in one line (units, node sets, element
+types); `--from DATA:test:0` past the stored end agrees with evaluation's rollout; a packed
+run restores to the same parameters through the verified checkpoint path."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import jax
+import meshio
+import numpy as np
+import pytest
+
+from experiments import evaluate, rollouts
+from experiments import simulate as sim_mod
+from experiments.checkpoint import CheckpointError
+from experiments.layout import RunError
+from maven_jax.data import DatasetError
+from maven_jax.meshgen import hex_box, tet_box
+from tests.conftest import ROOT, train_env
+
+LENGTH, WIDTH, THICK = 60.0, 12.0, 2.0  # mm, the tiny mbd bar
+STEPS = 6
+CLAMP_STEP = np.array([0.05, 0.0, -0.02])  # mm per step
+CLAMP_TURN = 0.2  # degrees per step about +y
+
+
+def bar():
+    """(points [V,3], hexes): 12 x 2 x 2 hex8 cells; ids of the x = 0 and x = L end vertices."""
+    pts, hexes = hex_box((12, 2, 2), (LENGTH, WIDTH, THICK))
+    return pts, hexes, np.flatnonzero(pts[:, 0] < 1e-9), np.flatnonzero(pts[:, 0] > LENGTH - 1e-9)
+
+
+def die():
+    """A flat kinematic plate 0.2 mm under the bar: 4 x 2 quads."""
+    pts, _ = hex_box((4, 2, 1), (80.0, 20.0, 1.0), (-10.0, -4.0, -1.2))
+    top = np.flatnonzero(pts[:, 2] > -0.21)
+    grid = np.arange(len(top)).reshape(5, 3)
+    quads = np.stack([grid[:-1, :-1], grid[1:, :-1], grid[1:, 1:], grid[:-1, 1:]], -1)
+    return pts[top], quads.reshape(-1, 4)
+
+
+def die_path(points, frames):
+    """[F,P,3] per-frame die positions (it sinks 0.01 mm a frame)."""
+    return points[None] - 0.01 * np.arange(frames)[:, None, None] * np.array([0, 0, 1.0])
+
+
+def clamp_path(rest, frames):
+    """[F,n,3] the clamp's rigid motion, written out independently of the code under test:
+    turn k * CLAMP_TURN degrees about +y through the rest centroid, then translate k steps."""
+    out, c = [], rest.mean(0)
+    for k in range(frames):
+        a = np.deg2rad(k * CLAMP_TURN)
+        rot = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        out.append((rest - c) @ rot.T + c + k * CLAMP_STEP)
+    return np.stack(out)
+
+
+def end_quads(pts, ids):
+    """Quads of an end face (a 3 x 3 vertex grid in y, z) as vertex ids."""
+    order = ids[np.lexsort((pts[ids, 2], pts[ids, 1]))].reshape(3, 3)
+    return np.stack([order[:-1, :-1], order[1:, :-1], order[1:, 1:], order[:-1, 1:]],
+                    -1).reshape(-1, 4)
+
+
+def write_part(folder, fmt, scale=1.0):
+    """The bar in `fmt` (msh: Gmsh 2.2 physical groups; vtu: point fields; inp: an Abaqus deck
+    with *NSET); returns the scene's handle selectors."""
+    pts, hexes, fixed, clamp = bar()
+    pts = scale * pts
+    if fmt == "msh":
+        quads = [end_quads(pts / scale, fixed), end_quads(pts / scale, clamp)]
+        mesh = meshio.Mesh(pts, [("hexahedron", hexes), ("quad", quads[0]), ("quad", quads[1])],
+                           cell_data={"gmsh:physical": [np.full(len(hexes), 1), np.full(4, 2),
+                                                        np.full(4, 3)],
+                                      "gmsh:geometrical": [np.full(len(hexes), 1),
+                                                           np.full(4, 2), np.full(4, 3)]},
+                           field_data={"BAR": np.array([1, 3]), "FIXED": np.array([2, 2]),
+                                       "CLAMP": np.array([3, 2])})
+        meshio.write(folder / "bar.msh", mesh, file_format="gmsh22", binary=False)
+        return "bar.msh", [{"set": "FIXED"}, {"set": "CLAMP"}]
+    if fmt == "vtu":
+        flags = {name: np.isin(np.arange(len(pts)), ids).astype(np.int32)
+                 for name, ids in (("fixed", fixed), ("clamp", clamp))}
+        meshio.write(folder / "bar.vtu", meshio.Mesh(pts, [("hexahedron", hexes)],
+                                                      point_data=flags))
+        return "bar.vtu", [{"field": "fixed"}, {"field": "clamp"}]
+    lines = ["*HEADING", "bar", "*NODE"]
+    lines += [f"{i + 1}, {x:.9g}, {y:.9g}, {z:.9g}" for i, (x, y, z) in enumerate(pts)]
+    lines.append("*ELEMENT, TYPE=C3D8R, ELSET=BAR")
+    lines += [f"{i + 1}, " + ", ".join(str(v + 1) for v in h) for i, h in enumerate(hexes)]
+    for name, ids in (("Fixed", fixed), ("Clamp", clamp)):
+        lines += [f"*NSET, NSET={name}", ", ".join(str(v + 1) for v in ids)]
+    lines += ["*STEP", "*STATIC", "*END STEP"]
+    (folder / "bar.inp").write_text("\n".join(lines) + "\n")
+    return "bar.inp", [{"set": "FIXED"}, {"set": "CLAMP"}]
+
+
+def write_scene(folder, fmt, unit="mm", scale=1.0):
+    """Bar + die files, the die's per-frame positions (npz) and scene.json."""
+    folder.mkdir(parents=True, exist_ok=True)
+    mesh, (fixed, clamp) = write_part(folder, fmt, scale)
+    pts, quads = die()
+    meshio.write(folder / "die.vtu", meshio.Mesh(scale * pts, [("quad", quads)]))
+    np.savez(folder / "die.npz", positions=scale * die_path(pts, STEPS + 2))
+    scene = {
+        "units": {"length": unit},
+        "part": {"mesh": mesh, "handles": [
+            {**fixed, "motion": "fixed"},
+            {**clamp, "motion": {"translation_per_step": (scale * CLAMP_STEP).tolist(),
+                                 "rotation_per_step": [0.0, CLAMP_TURN, 0.0]}}]},
+        "bodies": [{"name": "die", "mesh": "die.vtu", "motion": {"positions": "die.npz"}}],
+    }
+    (folder / "scene.json").write_text(json.dumps(scene))
+    return folder / "scene.json"
+
+
+@pytest.fixture(scope="module")
+def run(reference):
+    return sim_mod.open_run(reference["run"])
+
+
+def read_xdmf(path):
+    """(rest points, [F,V,3] positions, {field: [F,V]}) of an XDMF time series."""
+    with meshio.xdmf.TimeSeriesReader(path) as reader:
+        points, _ = reader.read_points_cells()
+        frames = [reader.read_data(k)[1] for k in range(reader.num_steps)]
+    pos = np.stack([points + f["displacement"] for f in frames])
+    return points, pos, {k: np.stack([f[k] for f in frames]) for k in frames[0]}
+
+
+@pytest.mark.parametrize("fmt", ["msh", "vtu", "inp"])
+def test_scene_files_roll_out_with_kinematics_on_their_path(run, tmp_path, fmt):
+    scene = write_scene(tmp_path / fmt, fmt)
+    inp = sim_mod.load_scene(scene, run)
+    res = sim_mod.simulate(run, inp, progress=False)
+    summary = sim_mod.write_output(tmp_path / "out", run, inp, res)
+    points, pos, fields = read_xdmf(tmp_path / "out" / "rollout.xdmf")
+    assert len(pos) == STEPS + 2 == summary["frames_written"]
+    assert summary["steps"] == STEPS and summary["first_nonfinite_step"] is None
+    assert all(np.isfinite(v).all() for v in fields.values())
+    np.testing.assert_allclose(fields["position"], pos)
+    pts, _, fixed, clamp = bar()
+    # the deformable vertices come first, in the file's order; the die after them
+    np.testing.assert_allclose(points[:len(pts)], pts, atol=1e-5)
+    np.testing.assert_allclose(pos[:, fixed], np.repeat(pts[None, fixed], STEPS + 2, 0), atol=1e-5)
+    np.testing.assert_allclose(pos[:, clamp], clamp_path(pts[clamp], STEPS + 2), atol=1e-5)
+    np.testing.assert_allclose(pos[:, len(pts):], die_path(die()[0], STEPS + 2), atol=1e-5)
+    normal = np.setdiff1d(np.arange(len(pts)), np.concatenate([fixed, clamp]))
+    assert np.abs(pos[-1, normal] - pts[normal]).max() > 1e-4  # the model moved the bar
+    np.testing.assert_array_equal(fields["step_contacts"][2:, 0], res.num_contacts)
+    assert {"stress", "peeq"} <= set(fields)
+    assert any("initial stress, peeq = 0" in n for n in summary["notes"])
+
+
+def test_scene_in_metres_is_converted_and_gives_the_same_rollout(run, tmp_path):
+    mm = sim_mod.load_scene(write_scene(tmp_path / "mm", "inp"), run)
+    m = sim_mod.load_scene(write_scene(tmp_path / "m", "inp", "m", 1e-3), run)
+    assert m.length_factor == pytest.approx(1e3)
+    assert any("converted from m to the run's mm" in n for n in m.notes)
+    np.testing.assert_allclose(m.state.pos, mm.state.pos, rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(m.kinematic_positions, mm.kinematic_positions, atol=1e-5)
+    res = sim_mod.simulate(run, m, progress=False)
+    sim_mod.write_output(tmp_path / "out", run, m, res)
+    ref = sim_mod.simulate(run, mm, progress=False)
+    _, pos, _ = read_xdmf(tmp_path / "out" / "rollout.xdmf")
+    np.testing.assert_allclose(pos[2:], 1e-3 * ref.pos, atol=1e-8)  # written back in metres
+
+
+def one_line_refusal(run, scene, match):
+    with pytest.raises(DatasetError) as e:
+        sim_mod.load_scene(scene, run)
+    text = str(e.value)
+    assert "\n" not in text and str(scene) in text and match in text, text
+    return text
+
+
+def test_metres_labelled_mm_unknown_units_missing_set_and_tets_are_refused(run, tmp_path):
+    wrong = write_scene(tmp_path / "wrong", "inp", "mm", 1e-3)  # metre coordinates, said mm
+    text = one_line_refusal(run, wrong, "bounding-box diagonal")
+    assert "check units.length" in text
+    one_line_refusal(run, write_scene(tmp_path / "odd", "vtu", "furlong"), "units.length")
+    missing = write_scene(tmp_path / "missing", "inp")
+    scene = json.loads(missing.read_text())
+    scene["part"]["handles"][1]["set"] = "CLAMPS"
+    missing.write_text(json.dumps(scene))
+    assert "node set CLAMPS not found (have: BAR, Clamp, Fixed)" in one_line_refusal(
+        run, missing, "part.handles[1].set")
+    # a mixed tet4 + hex8 part: read, then refused, the run having seen hex8 only
+    mixed = write_scene(tmp_path / "mixed", "vtu")
+    pts, hexes, _, _ = bar()
+    tpts, tets = tet_box((1, 1, 1), (5.0, 5.0, 2.0), (0.0, 20.0, 0.0))
+    meshio.write(mixed.parent / "bar.vtu", meshio.Mesh(
+        np.concatenate([pts, tpts]), [("hexahedron", hexes), ("tetra", tets + len(pts))],
+        point_data={k: np.concatenate([v, np.zeros(len(tpts), np.int32)]) for k, v in
+                    meshio.read(tmp_path / "odd" / "bar.vtu").point_data.items()}))
+    one_line_refusal(run, mixed, "6 tet4 cells; the run was trained on hex8 only")
+
+
+def test_keyframes_interpolate_translation_and_rotation():
+    motion = sim_mod.parse_motion({"keyframes": [
+        {"frame": 0}, {"frame": 4, "translation": [4.0, 0, 0], "rotation": [0, 0, 90.0]}],
+        "center": [0, 0, 0]}, "scene.json", "m", ROOT, 1)
+    pos = sim_mod.motion_positions(motion, np.array([[1.0, 0, 0]]), 7, "extrapolate")
+    half = np.sqrt(0.5)
+    np.testing.assert_allclose(pos[2, 0], [2 + half, half, 0], atol=1e-12)  # 45 deg, 2 mm
+    np.testing.assert_allclose(pos[4, 0], [4, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(pos[6, 0] - pos[5, 0], pos[4, 0] - pos[3, 0], atol=1e-12)
+    held = sim_mod.motion_positions(motion, np.array([[1.0, 0, 0]]), 7, "hold")
+    np.testing.assert_allclose(held[6], held[4])
+
+
+def test_from_dataset_runs_twice_the_stored_length_and_agrees_with_evaluation(
+        run, reference, tmp_path):
+    ds = run.dataset
+    stored = ds.split("test")[0]["world_pos"].shape[0]
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.simulate", "--run", str(reference["run"]),
+         "--from", f"{reference['data']}:test:0", "--steps", str(2 * stored),
+         "--kinematics", "extrapolate", "--out", str(tmp_path / "out"), "--quiet"],
+        cwd=ROOT, env=train_env(reference["cache"]), capture_output=True, text=True,
+        timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "extrapolate" in proc.stdout
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["steps"] == 2 * stored and summary["first_nonfinite_step"] is None
+    assert summary["kinematics"] == "extrapolate"
+    _, pos, fields = read_xdmf(tmp_path / "out" / "rollout.xdmf")
+    assert len(pos) == 2 * stored + 2 and np.isfinite(pos).all()
+    episodes = evaluate.evaluated_episodes(run.config, ds, run.spec, run.sim, progress=False)
+    out = rollouts.run_rollouts(run.sim, run.variables, episodes)[0]
+    n = episodes[0].num_vertices
+    np.testing.assert_allclose(pos[2:stored], out.pos[:, :n], atol=2e-4)
+    np.testing.assert_allclose(fields["stress"][2:stored], out.fields[:, :n, 0], rtol=1e-4,
+                               atol=2e-3)
+    # past the end the script keeps its last velocity
+    kin = np.asarray(episodes[0].scene.node_type[:n]) != 0
+    true = ds.split("test")[0]["world_pos"]
+    step = true[-1, kin] - true[-2, kin]
+    np.testing.assert_allclose(pos[stored + 3, kin], true[-1, kin] + 4 * step, atol=1e-4)
+
+
+def test_missing_node_set_is_one_line_from_the_command_line(reference, tmp_path):
+    scene = write_scene(tmp_path / "s", "inp")
+    text = json.loads(scene.read_text())
+    text["part"]["handles"][0]["set"] = "BASE"
+    scene.write_text(json.dumps(text))
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.simulate", "--run", str(reference["run"]),
+         "--scene", str(scene), "--quiet"], cwd=ROOT, env=train_env(reference["cache"]),
+        capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 1
+    assert proc.stderr.strip().splitlines() == [
+        f"error: {scene}: part.handles[0].set: node set BASE not found (have: BAR, Clamp, "
+        f"Fixed)"]
+
+
+def test_packed_run_restores_the_same_parameters_and_is_verified(run, reference, tmp_path,
+                                                                 monkeypatch):
+    out = sim_mod.pack_run(reference["run"], "tiny", dest=tmp_path)
+    size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    assert size < 5 << 20
+    assert [p.name for p in (out / "checkpoints").iterdir()] == [str(run.step)]
+    monkeypatch.setattr(sim_mod, "PRETRAINED_DIR", tmp_path)
+    packed = sim_mod.open_run("pretrained:tiny")
+    assert packed.step == run.step
+    assert {k: packed.stats[k] for k in run.stats} == run.stats
+    same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(a, b)), run.variables,
+                                  packed.variables)
+    assert jax.tree_util.tree_all(same)
+    with pytest.raises(RunError, match=r"^pretrained:nope: no shipped model of that name "
+                                       r"\(shipped: tiny\)"):
+        sim_mod.open_run("pretrained:nope")
+    state = sorted((out / "checkpoints" / str(run.step) / "state").rglob("d/*"))[0]
+    raw = bytearray(state.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    state.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match="damaged"):
+        sim_mod.open_run("pretrained:tiny")
