@@ -622,7 +622,8 @@ def simulate(run: Run, inp: SceneInput, progress: bool = True) -> Result:
     size = -(-steps // min(CHUNKS, steps))
     kin = np.concatenate([kin, np.repeat(kin[-1:], size * -(-steps // size) - steps, axis=0)])
     rollout = run.rollout
-    variables, scene, state = jax.device_put((run.variables, inp.scene, inp.state))
+    variables, scene = jax.device_put((run.variables, inp.scene))
+    state = inp.state  # host arrays for every piece: one argument kind, one compilation
     t0 = time.perf_counter()
     jax.block_until_ready(rollout(variables, scene, state, kin[:size]))
     compile_s = time.perf_counter() - t0
@@ -630,10 +631,11 @@ def simulate(run: Run, inp: SceneInput, progress: bool = True) -> Result:
     t0 = time.perf_counter()
     with tqdm.tqdm(total=steps, desc="rollout", unit="step", disable=not progress) as bar:
         for start in range(0, len(kin), size):
-            traj, info = rollout(variables, scene, state, kin[start:start + size])
+            traj, info = jax.device_get(rollout(variables, scene, state,
+                                                kin[start:start + size]))
             prev = traj.pos[-2] if size > 1 else state.pos
             state = State(prev_pos=prev, pos=traj.pos[-1], fields=traj.fields[-1])
-            parts.append(jax.device_get((traj, info)))
+            parts.append((traj, info))
             bar.update(min(size, steps - start))
     run_s = time.perf_counter() - t0
     n = inp.trajectory["mesh_pos"].shape[0]
