@@ -69,20 +69,22 @@ def test_batched_rollouts_equal_single_rollouts(setup):
         np.testing.assert_allclose(out.fields, np.asarray(traj.fields), rtol=1e-5, atol=1e-4)
 
 
-def test_zero_acceleration_correction_is_constant_velocity(setup):
-    """With the acceleration target an all-zero network output (zeroed position head, identity
-    normaliser) integrates to exactly the constant-velocity reference."""
+@pytest.mark.parametrize("target, reference", [("acceleration", rollouts.constant_velocity),
+                                               ("fit", rollouts.scripted_fit)])
+def test_a_zero_correction_is_the_model_free_predictor_it_corrects(setup, target, reference):
+    """With the acceleration (fit) target an all-zero network output (zeroed position head,
+    identity normaliser) integrates to exactly constant velocity (the scripted fit)."""
     _, eps, _ = setup
-    spec = scenes.data_spec("mbd")
-    sim = Simulator(model_config("maven", latent=8, layers=1, target="acceleration"), spec)
+    sim = Simulator(model_config("maven", latent=8, layers=1, target=target),
+                    scenes.data_spec("mbd"))
     ep = eps[0]
     variables = sim.init(jax.random.PRNGKey(1), ep.scene, ip.sample_at(ep, 1))
     head = variables["params"]["decoder"]["pos_head"]
     variables["params"]["decoder"]["pos_head"] = jax.tree_util.tree_map(np.zeros_like, head)
     out = rollouts.run_rollouts(sim, variables, [ep])[0]
-    cv, _ = rollouts.constant_velocity(ep, ep.num_frames - 2)
+    expected, _ = reference(ep, ep.num_frames - 2)
     normal = rollouts.normal_mask(ep.scene)
-    np.testing.assert_allclose(out.pos[:, normal], cv[:, normal], atol=2e-5)
+    np.testing.assert_allclose(out.pos[:, normal], expected[:, normal], atol=2e-5)
 
 
 def test_unknown_target_is_refused():
@@ -152,22 +154,6 @@ def test_scripted_fit_is_exact_on_affine_motion_and_still_without_motion(setup):
     normal = rollouts.normal_mask(ep.scene)
     np.testing.assert_allclose(pos[:, normal], np.repeat(still.world_pos[1:2, normal], n, 0),
                                atol=1e-6)
-
-
-def test_zero_fit_correction_is_the_scripted_fit(setup):
-    """With the fit target an all-zero network output (zeroed position head, identity
-    normaliser) integrates to exactly the scripted-fit predictor."""
-    _, eps, _ = setup
-    sim = Simulator(model_config("maven", latent=8, layers=1, target="fit"),
-                    scenes.data_spec("mbd"))
-    ep = eps[0]
-    variables = sim.init(jax.random.PRNGKey(1), ep.scene, ip.sample_at(ep, 1))
-    head = variables["params"]["decoder"]["pos_head"]
-    variables["params"]["decoder"]["pos_head"] = jax.tree_util.tree_map(np.zeros_like, head)
-    out = rollouts.run_rollouts(sim, variables, [ep])[0]
-    fit, _ = rollouts.scripted_fit(ep, ep.num_frames - 2)
-    normal = rollouts.normal_mask(ep.scene)
-    np.testing.assert_allclose(out.pos[:, normal], fit[:, normal], atol=2e-5)
 
 
 def test_pushforward_rolls_the_model_over_the_earlier_frames(setup):
