@@ -219,7 +219,10 @@ def markdown(records: Sequence[dict], command: str, plot: str | None) -> str:
         "overrides (listed under Commands). Train minutes are wall-clock on "
         f"{first['device']} (validation rollouts excluded).",
         f"- Test split: {first['num_trajectories']} trajectories; errors x10³ (docs/metrics.md), "
-        "mean ± std over seeds (sample std). Checkpoints chosen by validation rollout error.",
+        "mean ± std over seeds (sample std). Checkpoints chosen by the validation score "
+        "(docs/metrics.md: the worse horizon's ratio to the better model-free predictor) in "
+        "runs whose file has a `score_curve`, by the whole-rollout validation error in older "
+        "ones.",
         "- Timings come from whatever else the machine was running at the time: compare "
         "ms/step with docs/benchmarks.md, not across rows.",
         "",
