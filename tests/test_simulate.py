@@ -14,6 +14,7 @@ import jax
 import meshio
 import numpy as np
 import pytest
+from conftest import ROOT, train_env
 
 from experiments import evaluate, rollouts
 from experiments import simulate as sim_mod
@@ -21,7 +22,6 @@ from experiments.checkpoint import CheckpointError
 from experiments.layout import RunError
 from maven_jax.data import DatasetError
 from maven_jax.meshgen import hex_box, tet_box
-from tests.conftest import ROOT, train_env
 
 LENGTH, WIDTH, THICK = 60.0, 12.0, 2.0  # mm, the tiny mbd bar
 STEPS = 6
