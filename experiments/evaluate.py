@@ -163,10 +163,11 @@ def summarize(errors: rollouts.Errors, field_names) -> dict:
         names = ("pos", *field_names)
         summary = {k: dict.fromkeys(names) for k in ("rmse_50", "rmse_all")}
     summary.update(summarize_model_free(errors.model_free))
-    for key in ("rmse_50", "rmse_all"):
-        summary[f"ratio_{key}"] = {f: None if summary[key].get(f) is None
-                                   else summary[key][f] / max(v, 1e-12)
-                                   for f, v in summary[f"best_model_free_{key}"].items()}
+    for horizon in ("50", "all"):
+        key = f"rmse_{horizon}"
+        summary[f"ratio_{horizon}"] = {f: None if summary[key].get(f) is None
+                                       else summary[key][f] / max(v, 1e-12)
+                                       for f, v in summary[f"best_model_free_{key}"].items()}
     summary["first_frame_pos"] = [  # error of the first predicted frame (the one-step floor)
         None if e is None else metrics.SCALE * float(e["pos"][0]) for e in errors.model]
     summary["per_trajectory"] = [
