@@ -138,9 +138,10 @@ def test_end_to_end_generates_trains_and_evaluates(reference):
         assert m[f"ratio_{h}"] == pytest.approx({f: m[f"rmse_{h}"][f] / best[f] for f in best})
     free = evaluate.evaluate_model_free(reference["data"], progress=False)  # without the run
     assert free["num_trajectories"] == len(test)
-    assert {k: v for k, v in free.items() if "rmse" in k} == pytest.approx(
-        {k: v for k, v in m.items() if k.startswith(("baseline_rmse", "scripted_fit_rmse",
-                                                     "best_model_free"))})
+    keys = [k for k in m if k.startswith(("baseline_rmse", "scripted_fit_rmse", "best_model_free"))]
+    assert sorted(k for k in free if "rmse" in k) == sorted(keys)
+    for k in keys:
+        assert free[k] == pytest.approx(m[k]), k
     losses = _train_losses(run)
     assert sorted(losses) == list(range(1, 31)) and all(map(math.isfinite, losses.values()))
     assert sorted(int(p.name) for p in (run / "checkpoints").iterdir()) == [10, 20, 30]
