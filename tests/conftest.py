@@ -11,8 +11,10 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +32,25 @@ SLOW_FIXTURES = {
     "train_steps": "the pipeline's training steps (`experiments.train`), many, in this process",
     "fem_generate": "the ground-truth FEM generator, solving for real",
 }
+
+
+def pytest_configure(config):
+    """One compilation cache per test session, in a fresh folder: the xdist workers (started
+    after this, with this environment), this process and the commands the tests start reuse
+    each other's compiled programs instead of compiling the same model again."""
+    if not hasattr(config, "workerinput"):
+        config.compile_cache = tempfile.mkdtemp(prefix="maven_jax_tests_")
+        os.environ.update(JAX_COMPILATION_CACHE_DIR=config.compile_cache,
+                          JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+
+
+def pytest_unconfigure(config):
+    if hasattr(config, "compile_cache"):
+        shutil.rmtree(config.compile_cache, ignore_errors=True)
 
 
 def pytest_collection_modifyitems(config, items):
