@@ -83,15 +83,15 @@ eval: $(STAMP)
 		$(if $(MODEL),--model $(MODEL)) $(if $(DATA),--data $(DATA))
 
 study: $(STAMP)
-	$(PY) -m experiments.study $(if $(DATASET),--dataset $(DATASET)) $(if $(SEEDS),--seeds $(SEEDS)) \
-		$(if $(STEPS),--steps $(STEPS)) $(if $(DATA),--data $(DATA))
+	$(PY) -m experiments.research.study $(if $(DATASET),--dataset $(DATASET)) \
+		$(if $(SEEDS),--seeds $(SEEDS)) $(if $(STEPS),--steps $(STEPS)) $(if $(DATA),--data $(DATA))
 
 simulate: $(STAMP)
 	$(PY) -m experiments.simulate $(if $(RUN),--run $(RUN)) $(if $(SCENE),--scene $(SCENE)) \
 		$(if $(FROM),--from $(FROM)) $(if $(STEPS),--steps $(STEPS)) $(if $(OUT),--out $(OUT))
 
 bench: $(STAMP)
-	$(PY) -m experiments.benchmark $(if $(QUICK),--quick)
+	$(PY) -m experiments.research.benchmark $(if $(QUICK),--quick)
 
 clean-venv:
 	rm -rf $(VENV)

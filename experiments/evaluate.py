@@ -29,9 +29,9 @@ import tqdm
 
 from experiments import input_pipeline as ip
 from experiments import metrics, plots, rollouts
-from experiments.benchmark.timing import device_name
 from experiments.checkpoint import CheckpointError, ConfigMismatch
 from experiments.configs import DEFAULTS, dataset_family, get_config, known
+from experiments.device import device_name
 from experiments.layout import (
     CHECKPOINT_DIR,
     LOG_NAME,

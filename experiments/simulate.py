@@ -36,8 +36,8 @@ from data_tools.convert.common import build_scene, fail
 from data_tools.convert.inp import read_deck
 from experiments import input_pipeline as ip
 from experiments import rollouts
-from experiments.benchmark.timing import device_name
 from experiments.checkpoint import CheckpointError, ConfigMismatch
+from experiments.device import device_name
 from experiments.evaluate import check_compatible
 from experiments.layout import (
     CHECKPOINT_DIR,

@@ -3,8 +3,8 @@
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import bench_batching
-from experiments.benchmark import scenes
+from experiments.research import bench_batching
+from experiments.research.benchmark import scenes
 from maven_jax import scene as scene_lib
 from maven_jax.contact import find_facet_contacts
 

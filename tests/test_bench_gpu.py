@@ -1,4 +1,4 @@
-"""experiments/bench_gpu.sh: refuses a machine without a GPU in one line, and with
+"""experiments/research/bench_gpu.sh: refuses a machine without a GPU in one line, and with
 REQUIRE_GPU=0 every part runs at the tiny preset on the CPU and writes its file."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import sys
 import pytest
 from conftest import ROOT, train_env
 
-SCRIPT = ROOT / "experiments" / "bench_gpu.sh"
+SCRIPT = ROOT / "experiments" / "research" / "bench_gpu.sh"
 
 
 def test_without_a_gpu_the_script_stops_with_one_line(tmp_path):

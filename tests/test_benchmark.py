@@ -12,10 +12,12 @@ import numpy as np
 import pytest
 
 from experiments import input_pipeline as ip
-from experiments import pareto, rollouts
-from experiments.benchmark import __main__ as cli
-from experiments.benchmark import records, report, scenes, timing
+from experiments import rollouts
 from experiments.configs import DATASETS, get_config
+from experiments.device import device_name
+from experiments.research import pareto
+from experiments.research.benchmark import __main__ as cli
+from experiments.research.benchmark import records, report, scenes, timing
 from maven_jax import data
 from maven_jax.mesh import build_topology
 from maven_jax.models import REGISTRY
@@ -126,7 +128,7 @@ def test_quick_times_every_model_of_the_papers_table_at_paper_size_on_mbd():
 
 
 def test_device_name_names_the_backend_and_counts_several_devices():
-    name, n = timing.device_name(), len(jax.local_devices())
+    name, n = device_name(), len(jax.local_devices())
     assert name.startswith("CPU ") == (jax.default_backend() == "cpu")
     assert (f", {n} devices)" in name) == (n > 1)
 

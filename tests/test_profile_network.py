@@ -5,7 +5,7 @@ import re
 import jax
 import jax.numpy as jnp
 
-from experiments import profile_network as prof
+from experiments.research import profile_network as prof
 
 
 def test_a_traced_matmul_is_a_dot_op_with_its_source():

@@ -13,7 +13,7 @@ from conftest import lstsq_scripted_fit
 
 from experiments import input_pipeline as ip
 from experiments import metrics, rollouts
-from experiments.benchmark import scenes
+from experiments.research.benchmark import scenes
 from maven_jax import scene as scene_lib
 from maven_jax.simulator import Simulator, model_config
 

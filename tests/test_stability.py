@@ -2,8 +2,8 @@
 degenerate elements, contact edge cases, float32 vs float64, extreme-input gradients.
 
 One small MAVEN (latent 16, 2 layers) is trained briefly on a miniature MBD-like scene (a hex
-bar over a moving die, `experiments.benchmark.scenes.mbd_scene`) with the pipeline's own train
-step; every test reuses it. Scenes keep one bucket where possible so the rollout compiles
+bar over a moving die, `experiments.research.benchmark.scenes.mbd_scene`) with the pipeline's
+own train step; every test reuses it. Scenes keep one bucket where possible so the rollout compiles
 once. docs/stability.md states what the suite found.
 """
 
@@ -25,7 +25,7 @@ import pytest
 
 from experiments import factory, rollouts
 from experiments import input_pipeline as ip
-from experiments.benchmark import scenes
+from experiments.research.benchmark import scenes
 from maven_jax import features
 from maven_jax import scene as scene_lib
 from maven_jax.contact import facet_distance, find_facet_contacts

@@ -1,6 +1,6 @@
 """Choosing checkpoints by validation rollout, the wall-clock budget, evaluation on another
-dataset folder, and the seeded study (`experiments.study`), on the tiny generated dataset of
-`tests/test_train.py`'s reference run."""
+dataset folder, and the seeded study (`experiments.research.study`), on the tiny generated
+dataset of `tests/test_train.py`'s reference run."""
 
 from __future__ import annotations
 
@@ -15,8 +15,9 @@ import pytest
 from conftest import ROOT, run_train, train_env
 
 from data_tools.generate import generate
-from experiments import layout, study
+from experiments import layout
 from experiments.checkpoint import Checkpointer
+from experiments.research import study
 
 
 def _record(model: str, seed: int, pos50: float, pos_all: float) -> dict:
@@ -35,7 +36,7 @@ def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
                  scripted_fit_rmse_all={"pos": 800.0}, scripted_fit_rmse_50_std={"pos": 3.0},
                  scripted_fit_rmse_all_std={"pos": 8.0})
     records = [fit, _record("mgn", 0, 80.0, 500.0), _record("maven", 0, 40.0, 100.0), newer]
-    study.write_report(records, tmp_path, "python -m experiments.study ...")
+    study.write_report(records, tmp_path, "python -m experiments.research.study ...")
     page = (tmp_path / "study.md").read_text()
     rows = [line.split(" | ")[0] for line in page.splitlines() if line.startswith("| m")][1:]
     assert rows == ["| maven", "| maven+fit", "| mgn"]  # registry order, without the fit first
@@ -80,12 +81,12 @@ def test_paired_comparison_over_seeds_and_trajectories(tmp_path):
     assert (wins, n) == (2, 3)
     assert ratio == pytest.approx((0.5 * 4.0 * 0.25) ** (1 / 3))
     assert study.paired(maven, [rec("mgn", 5, [1.0, 1.0])]) is None
-    study.write_report(maven + mgn, tmp_path, "python -m experiments.study ...")
+    study.write_report(maven + mgn, tmp_path, "python -m experiments.research.study ...")
     page = (tmp_path / "study.md").read_text()
     assert f"- mgn: lower in 2 of 3 pairs, ratio {ratio:.2f}" in page
     assert "maven+fit against" not in page  # no fit rows, no second comparison
     fits = [dict(r, model=r["model"], scripted_fit=True) for r in maven[:1] + mgn[:1]]
-    study.write_report(maven + mgn + fits, tmp_path, "python -m experiments.study ...")
+    study.write_report(maven + mgn + fits, tmp_path, "python -m experiments.research.study ...")
     page = (tmp_path / "study.md").read_text()
     with_fit = page[page.index("maven+fit against each model with the fit"):]
     assert "- mgn+fit: lower in 1 of 2 pairs, ratio 1.41" in with_fit  # (100, 200), (400, 100)
@@ -104,7 +105,7 @@ def test_a_variant_is_a_row_of_its_own_after_its_base_row(tmp_path):
     assert study.run_name("mbd", "maven", "small", 1000, 0, True, "pmlp2") == \
         "mbd-maven+fit+pmlp2-small-1000-s0"
     assert list(study.by_model(records)) == ["maven+fit", "maven+fit+pmlp2", "mgn+fit"]
-    study.write_report(records, tmp_path, "python -m experiments.study ...")
+    study.write_report(records, tmp_path, "python -m experiments.research.study ...")
     page = (tmp_path / "study.md").read_text()
     with_fit = page[page.index("maven+fit against each model with the fit"):]
     assert "- maven+fit+pmlp2: lower in 1 of 2 pairs, ratio 1.41" in with_fit  # √(200/50 · 200/400)
@@ -202,8 +203,8 @@ def test_eval_on_another_dataset_writes_its_own_metrics(reference, tmp_path):
 
 def test_study_trains_each_run_once_and_writes_the_pages(reference, tmp_path):
     docs, runs = tmp_path / "docs", tmp_path / "runs"
-    cmd = [sys.executable, "-m", "experiments.study", "--models", "maven", "--seeds", "0,1",
-           "--preset", "tiny", "--steps", "3", "--data", str(reference["data"]),
+    cmd = [sys.executable, "-m", "experiments.research.study", "--models", "maven",
+           "--seeds", "0,1", "--preset", "tiny", "--steps", "3", "--data", str(reference["data"]),
            "--runs", str(runs), "--docs", str(docs)]
     env = train_env(reference["cache"])
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)

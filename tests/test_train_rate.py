@@ -1,4 +1,4 @@
-"""experiments.train_rate: the rate read from a run's log and the timed command."""
+"""experiments.research.train_rate: the rate read from a run's log and the timed command."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from experiments import train_rate
 from experiments.layout import LOG_NAME
+from experiments.research import train_rate
 
 
 def _log(run, lines):

@@ -16,13 +16,13 @@
 # (not in pyproject.toml: the project's default install is CPU-only). The script stops with a
 # one-line message when jax does not see a GPU.
 #
-# Usage: experiments/bench_gpu.sh [extra benchmark flags], env PY=python MODELS=... SCENES=...
-#        PARTS=1,2,3 TRAIN_STEPS=200 LONG_STEPS=3000 LONG_MINUTES=6
-#        PRESET=paper DATA=data/mbd DOCS=docs RUNS=runs
+# Usage: experiments/research/bench_gpu.sh [extra benchmark flags],
+#        env PY=python MODELS=... SCENES=... PARTS=1,2,3 TRAIN_STEPS=200 LONG_STEPS=3000
+#        LONG_MINUTES=6 PRESET=paper DATA=data/mbd DOCS=docs RUNS=runs
 # REQUIRE_GPU=0 runs it on whatever jax sees: tests/test_bench_gpu.py runs every part at the
 # tiny preset on the CPU that way, so the commands are known to work before a GPU is lent.
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 PY=${PY:-.venv/bin/python}
 [ -x "$PY" ] || PY=python3
 PARTS=${PARTS:-1,2,3}
@@ -38,7 +38,7 @@ print("device:", jax.devices()[0].device_kind)' "${REQUIRE_GPU:-1}"
 part() { [[ ",$PARTS," == *",$1,"* ]]; }
 
 if part 1; then
-  timeout "${BENCH_TIMEOUT:-300}" "$PY" -m experiments.benchmark --quick --fem-steps 0 \
+  timeout "${BENCH_TIMEOUT:-300}" "$PY" -m experiments.research.benchmark --quick --fem-steps 0 \
     --models "${MODELS:-maven,mgn}" --scenes "${SCENES:-mbd,dp,cg}" \
     --out-json "$DOCS/benchmarks_gpu.json" --out-md "$DOCS/benchmarks_gpu.md" "$@"
 fi
@@ -47,8 +47,8 @@ if part 2 || part 3; then
     --workers "$(nproc)"
 fi
 if part 2; then
-  timeout "${RATE_TIMEOUT:-300}" "$PY" -m experiments.train_rate --preset "$PRESET" --pairs 1 \
-    --steps "${TRAIN_STEPS:-200}" --before model.matmul_dtype=float32 \
+  timeout "${RATE_TIMEOUT:-300}" "$PY" -m experiments.research.train_rate --preset "$PRESET" \
+    --pairs 1 --steps "${TRAIN_STEPS:-200}" --before model.matmul_dtype=float32 \
     --after model.matmul_dtype=bfloat16 --data "$DATA" --runs "$RUNS/gpu_rate" \
     --out "$DOCS/train_rate_gpu.json"
 fi

@@ -1,8 +1,8 @@
 """Where the network's time goes: a `jax.profiler` trace of MAVEN's (or MGN's) jitted network on
 a benchmark scene, summed per fused XLA op.
 
-    python -m experiments.profile_network [--model maven] [--scene mbd] [--calls 5] [--top 20]
-                                          [--train B]
+    python -m experiments.research.profile_network [--model maven] [--scene mbd] [--calls 5]
+                                                   [--top 20] [--train B]
 
 Prints the ms per call of the `--top` fused ops (with the HLO op they belong to, from the
 compiled module's metadata) and the share of the dot fusions (`ynn_fusion`, `dot`) in the sum.
@@ -29,7 +29,7 @@ import optax
 
 from experiments import factory, train
 from experiments import input_pipeline as ip
-from experiments.benchmark import records, scenes, timing
+from experiments.research.benchmark import records, scenes, timing
 
 _DOT = re.compile(r"^(ynn_fusion|dot)(\.\d+)?$")
 _RUNTIME = ("ThunkExecutor", "$", "Pjit", "Slinky", "CommonPjRt", "ParseArguments", "Handle",

@@ -20,20 +20,26 @@ from tqdm import tqdm
 
 from experiments import factory, rollouts, train
 from experiments import input_pipeline as ip
-from experiments.benchmark import report
-from experiments.benchmark.scenes import SCENES, BenchScene, data_spec, episode, init_variables
-from experiments.benchmark.timing import (
+from experiments.configs import SCRIPTED_FIT, TARGET, get_config
+from experiments.device import device_name
+from experiments.research.benchmark import report
+from experiments.research.benchmark.scenes import (
+    SCENES,
+    BenchScene,
+    data_spec,
+    episode,
+    init_variables,
+)
+from experiments.research.benchmark.timing import (
     LIMIT_PROBE,
     MATMUL_SHAPES,
     compile_fn,
-    device_name,
     matmul_probe,
     matmul_throughput,
     paired_times,
     split_ms,
     step_flops,
 )
-from experiments.configs import SCRIPTED_FIT, TARGET, get_config
 from maven_jax.models import REGISTRY, get_model
 from maven_jax.simulator import Simulator, model_config
 

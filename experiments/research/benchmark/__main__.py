@@ -1,4 +1,5 @@
-"""`python -m experiments.benchmark [--quick]` (`make bench [QUICK=1]`): the command line."""
+"""`python -m experiments.research.benchmark [--quick]` (`make bench [QUICK=1]`): the command
+line."""
 
 from __future__ import annotations
 
@@ -9,8 +10,8 @@ from pathlib import Path
 
 import jax
 
-from experiments.benchmark.records import Options, parse_model, run
-from experiments.benchmark.scenes import SCENES
+from experiments.research.benchmark.records import Options, parse_model, run
+from experiments.research.benchmark.scenes import SCENES
 from maven_jax.models import REGISTRY
 
 # --quick: every paper-size model on mbd, the small preset and the Pareto front's MAVEN on mbd,
@@ -22,7 +23,7 @@ QUICK = dict(rollout_steps=5, repeats=5, train_steps=1,
 
 
 def parse_args(argv: Sequence[str] | None = None) -> tuple[Options, argparse.Namespace]:
-    p = argparse.ArgumentParser(prog="python -m experiments.benchmark",
+    p = argparse.ArgumentParser(prog="python -m experiments.research.benchmark",
                                 description="Speed benchmark of the learned simulators.")
     p.add_argument("--quick", action="store_true",
                    help="short repeats on the jobs " + ", ".join(f"{m} on {s}"
@@ -63,7 +64,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     opts, a = parse_args(argv)
     jax.config.update("jax_enable_compilation_cache", False)  # cold compiles: honest compile_s
-    command = " ".join(["python -m experiments.benchmark", *argv])
+    command = " ".join(["python -m experiments.research.benchmark", *argv])
     result = run(opts, a.out_json, a.out_md, command)
     print(f"wrote {a.out_json} and {a.out_md}")
     return result

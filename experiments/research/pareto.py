@@ -1,10 +1,10 @@
 """Speed against error: table and plot of ms/step vs rollout RMSE (ALL, position) of trained runs.
 
-`python -m experiments.pareto [RUN_DIR ...]` collects `RUN/metrics.json` (written
+`python -m experiments.research.pareto [RUN_DIR ...]` collects `RUN/metrics.json` (written
 by `make eval`) and the run's `config.json` (model width and depth) from the given run folders
 (default: every `runs/*/` with a metrics.json), keeps what it used in `docs/pareto.json` (runs/ is
 not committed, so the figures can be regenerated from the committed file with
-`python -m experiments.pareto --from docs/pareto.json`), and writes `docs/pareto.md` and
+`python -m experiments.research.pareto --from docs/pareto.json`), and writes `docs/pareto.md` and
 `docs/pareto.png`. A point is on the Pareto front when no other run of the same dataset is at
 least as fast and at least as accurate, and strictly better in one of the two.
 """
@@ -164,7 +164,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
         command = json.loads(args.source.read_text())["command"]
     else:
         points = [load_point(r) for r in (args.runs or find_runs())]
-        command = "python -m experiments.pareto " + " ".join(str(r) for r in args.runs)
+        command = "python -m experiments.research.pareto " + " ".join(str(r) for r in args.runs)
     paths = write_outputs(points, args.out, command.strip())
     print("\n".join(f"{k}: {v}" for k, v in paths.items()))
     return paths

@@ -69,10 +69,12 @@ def gpu_lines(result: dict) -> list[str]:
     if result["backend"] == "cpu":
         aim = (f"; the target there is <= {_f(t['maven_mbd_gpu_ms_target'], 'g')} ms/step"
                if t else "")
-        return ["**GPU:** this run is on the CPU. `experiments/bench_gpu.sh` runs the same",
+        return ["**GPU:** this run is on the CPU. `experiments/research/bench_gpu.sh` runs the "
+                "same",
                 "benchmark on a GPU machine in one short call and writes",
                 f"`docs/benchmarks_gpu.{{json,md}}`; {paper}{aim}."]
-    lines = [f"**GPU:** measured on {result['device']} (`experiments/bench_gpu.sh`); {paper}."]
+    lines = [f"**GPU:** measured on {result['device']} (`experiments/research/bench_gpu.sh`); "
+             f"{paper}."]
     if t:
         ms, aim = t["maven_mbd_ms_per_step"], t["maven_mbd_gpu_ms_target"]
         lines.append(f"MAVEN on mbd: {_f(ms)} ms/step (target <= {_f(aim, 'g')}: "
@@ -182,9 +184,10 @@ def markdown(result: dict) -> str:
         lines.append(f"- `{name}`: {desc}; FEM: {_f(fem['s_per_step'], '.3f')} s/step "
                      f"({fem['note']}).")
     lines += ["", "Scenes are `maven_jax.meshgen` boxes at the sizes of the paper's datasets "
-              "(`experiments/benchmark/scenes.py`, `SCENES`); the FEM figure is the generator's "
-              "own scene of the same family. Numerical stability (tests/test_stability.py): "
-              "`docs/stability.md`.", "", "## How the figures are measured", "",
+              "(`experiments/research/benchmark/scenes.py`, `SCENES`); the FEM figure is the "
+              "generator's own scene of the same family. Numerical stability "
+              "(tests/test_stability.py): `docs/stability.md`.", "",
+              "## How the figures are measured", "",
               *[f"- {m}" for m in METHOD]]
     return "\n".join(lines) + "\n"
 

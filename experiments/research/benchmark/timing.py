@@ -1,13 +1,9 @@
-"""Timing and counting on this machine: the device's name, compile with XLA's FLOPs and memory,
-synchronised medians, the dense-matmul probe, a step's FLOPs, a step split into its parts.
-
-No training code here (`experiments.evaluate` reads `device_name`, and training imports
-evaluation)."""
+"""Timing and counting on this machine: compile with XLA's FLOPs and memory, synchronised
+medians, the dense-matmul probe, a step's FLOPs, a step split into its parts (the device's name
+is the pipeline's `experiments.device`)."""
 
 from __future__ import annotations
 
-import os
-import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -24,26 +20,6 @@ from maven_jax.simulator import Simulator
 MATMUL_SHAPES = {"layer_4096x384x96": (4096, 384, 96), "layer_2000x192x96": (2000, 192, 96),
                  "square_8192x1024x1024": (8192, 1024, 1024)}
 LIMIT_PROBE = "square_8192x1024x1024"
-
-
-def device_name() -> str:
-    """The accelerator's name, or the CPU model and usable core count on a CPU backend, with
-    the number of local devices when there are several (e.g. 'NVIDIA H100 80GB HBM3 (gpu)',
-    'CPU Intel(R) Xeon(R) Processor, 2 cores (jax cpu, 2 devices)')."""
-    devices = jax.local_devices()
-    dev = devices[0]
-    if dev.platform != "cpu":
-        name = f"{dev.device_kind} ({dev.platform}"
-    else:
-        model = platform.processor() or platform.machine()
-        try:
-            with open("/proc/cpuinfo") as f:
-                model = next((ln.split(":", 1)[1].strip() for ln in f
-                              if ln.startswith("model name")), model)
-        except OSError:
-            pass
-        name = f"CPU {model}, {len(os.sched_getaffinity(0))} cores (jax cpu"
-    return name + (f", {len(devices)} devices)" if len(devices) > 1 else ")")
 
 
 class Compiled(NamedTuple):

@@ -2,7 +2,8 @@
 
 The network's products in float32 and in bfloat16 (`model.matmul_dtype`), both against the truth.
 
-    python -m experiments.mixed_precision --runs RUN[,RUN...] [--out docs/mixed_precision.json]
+    python -m experiments.research.mixed_precision --runs RUN[,RUN...]
+        [--out docs/mixed_precision.json]
 
 Each run is rolled out on its own test split twice from the same checkpoint (the best by
 validation rollout error), once per matmul dtype; the rest of the network (parameters,

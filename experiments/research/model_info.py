@@ -1,12 +1,12 @@
 """Parameter counts and compile/step times of every model on an MBD-size scene.
 
-    python -m experiments.model_info [--models maven,mgn] [--layers 15] [--unrolled]
+    python -m experiments.research.model_info [--models maven,mgn] [--layers 15] [--unrolled]
 
-The scene is the benchmark's (`experiments.benchmark.scenes.mbd_scene`, 3 frames): a 2x12x200 mm
-bar meshed 1x3x5 mm (615 vertices, 320 hex8) over a curved kinematic die of 205 vertices / 160
-quads (1,368 facets in all), the paper's metal-bending sizes. Parameters are counted with
-`jax.eval_shape` (nothing is allocated); compile time is the jit of one rollout step (features,
-contact search, model, integration) from frames 0 and 1 of the episode.
+The scene is the benchmark's (`experiments.research.benchmark.scenes.mbd_scene`, 3 frames): a
+2x12x200 mm bar meshed 1x3x5 mm (615 vertices, 320 hex8) over a curved kinematic die of 205
+vertices / 160 quads (1,368 facets in all), the paper's metal-bending sizes. Parameters are
+counted with `jax.eval_shape` (nothing is allocated); compile time is the jit of one rollout step
+(features, contact search, model, integration) from frames 0 and 1 of the episode.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from experiments import input_pipeline as ip
 from experiments import rollouts
-from experiments.benchmark import scenes
+from experiments.research.benchmark import scenes
 from maven_jax.models import REGISTRY, get_model
 from maven_jax.simulator import Simulator, model_config
 

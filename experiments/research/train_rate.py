@@ -2,7 +2,7 @@
 
 Both run alternately on one machine; steps/s are read from each run's log.
 
-    python -m experiments.train_rate --before model.scan_unroll=1 [--after ...] [--pairs 3]
+    python -m experiments.research.train_rate --before model.scan_unroll=1 [--after ...] [--pairs 3]
         [--steps 60] [--dataset mbd] [--model maven] [--preset small] [--data data/mbd]
         [--runs runs/train_rate]
         [--out docs/train_rate.json]
@@ -54,7 +54,7 @@ def run_rate(run: Path) -> float:
 def device() -> str:
     """The device the runs trained on, asked of a child process: this one leaves the
     accelerator to the runs (a GPU backend here would take their memory)."""
-    code = "from experiments.benchmark.timing import device_name; print(device_name())"
+    code = "from experiments.device import device_name; print(device_name())"
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           check=True).stdout.strip()
 

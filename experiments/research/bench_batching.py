@@ -1,6 +1,6 @@
 """Batching choice of the training step: vmap over padded scenes vs one concatenated graph.
 
-    python -m experiments.bench_batching [--model maven@48x4] [--copies 8] [--steps 7]
+    python -m experiments.research.bench_batching [--model maven@48x4] [--copies 8] [--steps 7]
 
 Times the pipeline's jitted training step (`benchmark.records.train_rate`) on `copies` vmapped
 windows of the MBD-size benchmark scene, and on one window of a single scene that concatenates
@@ -15,7 +15,7 @@ import argparse
 import numpy as np
 
 from experiments import input_pipeline as ip
-from experiments.benchmark import records, scenes
+from experiments.research.benchmark import records, scenes
 from maven_jax.simulator import Simulator
 
 SPACING = 1000.0  # mm between copies: far beyond r_F and r_W
