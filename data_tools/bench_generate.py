@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from data_tools.generate import FAMILIES, family_module, generate, trajectory_seed
+from data_tools.families import FAMILIES
+from data_tools.generate import family_module, generate, trajectory_seed
 
 
 def _spec(family: str, preset: str = "small", seed: int = 0):

@@ -27,19 +27,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from data_tools.families import DEFAULT_SPLITS, FAMILIES, OUTPUTS, SPLITS, UNITS
 from maven_jax.cache import enable_compilation_cache
 
-FAMILIES = ("mbd", "dp", "cg")
-SPLITS = ("train", "valid", "test")
-# (train, valid, test) trajectories per preset; small: >= 10 test trajectories so that a test
-# error is more than noise (docs/training.md), ~6,600 load steps (docs/generator.md: timings).
-DEFAULT_SPLITS = {"tiny": (2, 1, 1), "small": (48, 6, 12), "paper": (800, 100, 100)}
 MAX_ATTEMPTS = 5
-UNITS = {
-    "mbd": {"length": "mm", "stress": "MPa", "time": "load step"},
-    "dp": {"length": "m", "stress": "Pa", "time": "load step"},
-    "cg": {"length": "m", "stress": "Pa", "time": "load step"},
-}
 _RUN_FILE = "generate.json"
 _RUN_KEYS = ("family", "preset", "seed", "splits", "steps", "shards")
 
@@ -353,7 +344,7 @@ def _write_dataset_meta(out: Path, mod, run: dict, record: dict) -> None:
             write_shard(out, split, 0, 1, [], element_types=mod.ELEMENT_TYPES)
     infos = [record["infos"][f"{s}/{i}"] for s, i in _trajectory_keys(sizes)]  # split order
     stored = ["mesh_pos", "world_pos", "node_type", "cells_tet", "cells_hex", "obstacle_facets"]
-    stored += list(mod.OUTPUTS)
+    stored += list(OUTPUTS[family])
     meta = {
         "format_version": 1,
         "name": f"{family}-{preset}",

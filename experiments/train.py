@@ -39,7 +39,7 @@ import numpy as np
 import optax
 import tqdm
 
-from data_tools.generate import UNITS, check_out_folder, generate
+from data_tools.families import UNITS
 from experiments import evaluate, rollouts
 from experiments import input_pipeline as ip
 from experiments.checkpoint import Checkpointer, CheckpointError, ConfigMismatch
@@ -137,9 +137,12 @@ def _scalars(metrics: dict) -> dict:
 
 def ensure_dataset(config: ml_collections.ConfigDict, data_dir: Path) -> None:
     """Generate the config's dataset into `data_dir` with the ground-truth generator if absent:
-    only into a missing or empty folder, or one the generator started (else DatasetError)."""
+    only into a missing or empty folder, or one the generator started (else DatasetError).
+    The generator is imported here, so that training on existing data never loads the solver."""
     if (data_dir / META_NAME).exists():
         return
+    from data_tools.generate import check_out_folder, generate
+
     check_out_folder(data_dir)
 
     g = config.generate

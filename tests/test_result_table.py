@@ -7,7 +7,7 @@ import re
 
 from experiments.evaluate import format_table
 
-DP_UNITS = {"length": "m", "stress": "Pa", "time": "load step"}  # data_tools.generate.UNITS
+DP_UNITS = {"length": "m", "stress": "Pa", "time": "load step"}  # data_tools.families.UNITS
 
 
 def row(model, pos, stress, pos_std=None, stress_std=None, dataset="dp-small"):

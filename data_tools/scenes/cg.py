@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from data_tools.families import OUTPUTS
 from data_tools.fem.materials import neo_hookean
 from data_tools.fem.solver import Options, Problem, RigidBody
 from data_tools.scenes.common import SceneSpec, box_surface
@@ -29,7 +30,6 @@ PRESETS = {
     "paper": {"vertices": 1000, "frames": (75, 125)},
     "tiny": {"vertices": 150, "frames": (10, 10)},
 }
-OUTPUTS = ()
 ELEMENT_TYPES = ("tet4",)
 POISSON = (-0.5, 0.0, 0.45)
 GAP = 0.001
@@ -105,6 +105,6 @@ def build(params: dict) -> SceneSpec:
         obstacle_facets=facets,
         key=f"cg-{params['mesh_seed']}",
         params=params,
-        outputs=OUTPUTS,
+        outputs=OUTPUTS["cg"],
         options=Options(rtol=1e-4),
     )

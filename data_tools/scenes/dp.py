@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from data_tools.families import OUTPUTS
 from data_tools.fem.materials import neo_hookean
 from data_tools.fem.solver import Options, Problem, RigidBody
 from data_tools.scenes.common import SceneSpec, capsule_surface
@@ -23,7 +24,6 @@ PRESETS = {
     "paper": {"vertices": 1000, "frames": (75, 125)},
     "tiny": {"vertices": 60, "frames": (10, 10)},
 }
-OUTPUTS = ("stress",)
 ELEMENT_TYPES = ("tet4",)
 GAP = 0.001
 
@@ -92,6 +92,6 @@ def build(params: dict) -> SceneSpec:
         obstacle_facets=facets,
         key=f"dp-{params['mesh_seed']}",
         params=params,
-        outputs=OUTPUTS,
+        outputs=OUTPUTS["dp"],
         options=Options(rtol=1e-4),
     )

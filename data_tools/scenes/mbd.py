@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from data_tools.families import OUTPUTS
 from data_tools.fem.materials import aluminium_profile
 from data_tools.fem.meshes import box_hex
 from data_tools.fem.solver import Options, Problem, RigidBody
@@ -143,9 +144,8 @@ def build(params: dict) -> SceneSpec:
         obstacle_facets=quads,
         key=f"mbd-{params['preset']}",
         params=params,
-        outputs=OUTPUTS,
+        outputs=OUTPUTS["mbd"],
         options=Options(rtol=1e-4, reuse=0.0),
     )
 
-OUTPUTS = ("stress", "peeq")
 ELEMENT_TYPES = ("hex8",)

@@ -70,7 +70,8 @@ def render_trajectory(traj: dict, path, title: str, field: str = "stress", frame
 
 
 def main(argv=None) -> int:
-    from data_tools.generate import UNITS, family_module, trajectory_seed
+    from data_tools.families import UNITS
+    from data_tools.generate import family_module, trajectory_seed
     from data_tools.scenes.common import simulate
 
     p = argparse.ArgumentParser(prog="python -m data_tools.scenes.render")

@@ -18,19 +18,18 @@ import ast
 
 import ml_collections
 
-from data_tools.generate import DEFAULT_SPLITS
-from data_tools.scenes import cg, dp, mbd
+from data_tools.families import DEFAULT_SPLITS, OUTPUTS, SPLITS
 from maven_jax.contact import DEFAULT_SEARCH
 from maven_jax.models import REGISTRY
 
 # Paper Table 4: outputs (besides Δx), inputs, radii, training noise, node types.
-# The output fields are those each family's ground-truth scene makes (`data_tools.scenes`).
+# The output fields are those each family's ground-truth scene stores (`data_tools.families`).
 DATASETS = {
-    "mbd": dict(fields=mbd.OUTPUTS, input_fields=mbd.OUTPUTS, r_facet=0.3,
+    "mbd": dict(fields=OUTPUTS["mbd"], input_fields=OUTPUTS["mbd"], r_facet=0.3,
                 r_world=1.0, noise_std=0.01, node_types=("NORMAL", "OBSTACLE", "HANDLE")),
-    "dp": dict(fields=dp.OUTPUTS, input_fields=dp.OUTPUTS, r_facet=0.01, r_world=0.03,
+    "dp": dict(fields=OUTPUTS["dp"], input_fields=OUTPUTS["dp"], r_facet=0.01, r_world=0.03,
                noise_std=0.003, node_types=("NORMAL", "OBSTACLE", "HANDLE")),
-    "cg": dict(fields=cg.OUTPUTS, input_fields=cg.OUTPUTS, r_facet=0.05, r_world=0.1,
+    "cg": dict(fields=OUTPUTS["cg"], input_fields=OUTPUTS["cg"], r_facet=0.05, r_world=0.1,
                noise_std=0.01, node_types=("NORMAL", "OBSTACLE", "HANDLE")),  # base on the table
 }
 
@@ -52,7 +51,7 @@ TARGET = {name: "fit" if fit else "velocity" for name, fit in SCRIPTED_FIT.items
 MODELS = {name: dict(latent=m.latent, layers=m.layers) for name, m in REGISTRY.items()}
 
 # Per preset: model size as (latent divisor, layers), training budget and the generator preset
-# of its dataset (split sizes: `data_tools.generate.DEFAULT_SPLITS`). Learning rate: Adam,
+# of its dataset (split sizes: `data_tools.families.DEFAULT_SPLITS`). Learning rate: Adam,
 # exponential decay lr[0] -> lr[1] over the run (paper: 1e-4 -> 1e-5 over 1M steps). The
 # `small` preset (MAVEN 32 x 3, 1,000 steps at 1e-3 -> 1e-4) is what the measurements in
 # docs/training.md chose for two CPU cores: the checkpoint is picked by validation rollout error.
@@ -146,7 +145,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "plot_trajectory": 0,
             "plot_frames": 4,
         },
-        "generate": dict(zip(("train", "valid", "test"), DEFAULT_SPLITS[p["gen"]]),
+        "generate": dict(zip(SPLITS, DEFAULT_SPLITS[p["gen"]]),
                          preset=p["gen"], seed=0, workers=2),
     })
 
