@@ -281,3 +281,22 @@ def test_packed_run_restores_the_same_parameters_and_is_verified(run, reference,
     state.write_bytes(bytes(raw))
     with pytest.raises(CheckpointError, match="damaged"):
         sim_mod.open_run("pretrained:tiny")
+
+
+@pytest.mark.parametrize("name", sim_mod.shipped_models())
+def test_every_shipped_model_restores_verified_with_its_own_metrics(name):
+    """Each shipped model loads through the verified checkpoint path, is the run its metrics
+    file describes (model, checkpoint, test split), carries both model-free rows, and is listed
+    in README and docs/simulate.md."""
+    run = sim_mod.open_run(sim_mod.PRETRAINED + name)
+    metrics = json.loads((run.path / "metrics.json").read_text())
+    assert metrics["model"] == run.config.model.name and metrics["split"] == "test"
+    assert metrics["checkpoint_step"] == run.step and metrics["num_trajectories"] >= 10
+    for prefix in ("", "baseline_", "scripted_fit_"):
+        assert all(np.isfinite(v) for v in metrics[prefix + "rmse_50"].values())
+    best = {f: min(metrics["baseline_rmse_all"][f], metrics["scripted_fit_rmse_all"][f])
+            for f in metrics["rmse_all"]}
+    assert metrics["best_model_free_rmse_all"] == pytest.approx(best)
+    assert run.sim.num_params(run.variables) == metrics["num_params"]
+    for doc in ("README.md", "docs/simulate.md"):
+        assert f"pretrained:{name}" in (ROOT / doc).read_text(), doc
