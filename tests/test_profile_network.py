@@ -4,6 +4,7 @@ import re
 
 import jax
 import jax.numpy as jnp
+import pytest
 
 from experiments.research import profile_network as prof
 
@@ -14,6 +15,10 @@ def test_a_traced_matmul_is_a_dot_op_with_its_source():
     total = prof.op_times(f, args, calls=2)
     dots = [op for op in total if prof._DOT.match(op)]
     assert dots and all(total[op] > 0 for op in dots)
+    kinds, count = prof.by_kind(total)
+    assert kinds["dot"] + kinds["ynn_fusion"] == pytest.approx(sum(total[op] for op in dots))
+    assert sum(kinds.values()) == pytest.approx(sum(total.values()))
+    assert sum(count.values()) == len(total)
     sources = prof.op_sources(f.lower(*args).compile().as_text())
     assert any(s.startswith("f32[256,96] ") and "dot_general" in s
                for op, s in sources.items() if op in dots)
@@ -31,4 +36,4 @@ def test_training_step_parts_add_up(capsys):
     assert set(parts) <= set(ms), out
     assert ms["network gradient"] > ms["network forward"] > 0
     assert ms["whole training step"] > ms["network forward"]
-    assert "ms of op (thread) time per call" in out
+    assert "ms of op (thread) time per call" in out and "by op kind (" in out

@@ -5,7 +5,8 @@ a benchmark scene, summed per fused XLA op.
                                                    [--top 20] [--train B]
 
 Prints the ms per call of the `--top` fused ops (with the HLO op they belong to, from the
-compiled module's metadata) and the share of the dot fusions (`ynn_fusion`, `dot`) in the sum.
+compiled module's metadata) and the share of the dot fusions (`ynn_fusion`, `dot`) in the sum,
+then the `--top` op kinds (an op's name without its numeric suffix) with time, share and count.
 Times are thread time: ops of the two cores overlap, so shares are the meaningful figure.
 With `--train B` it profiles the network's gradient over a batch of B windows instead of one
 forward call, after the median ms of the training step's parts (features and contact search,
@@ -51,6 +52,17 @@ def op_times(fn, args, calls: int) -> collections.Counter:
         if e.get("ph") == "X" and not e["name"].startswith(_RUNTIME):
             total[e["name"]] += e.get("dur", 0) / calls
     return total
+
+
+def by_kind(total: collections.Counter) -> tuple[collections.Counter, collections.Counter]:
+    """(microseconds, op count) per op kind: an op's name without its numeric suffix
+    (`ynn_fusion.380` and `ynn_fusion` are both `ynn_fusion`)."""
+    us, count = collections.Counter(), collections.Counter()
+    for op, t in total.items():
+        kind = re.sub(r"[._]?\d+$", "", op)
+        us[kind] += t
+        count[kind] += 1
+    return us, count
 
 
 def op_sources(hlo_text: str) -> dict[str, str]:
@@ -122,6 +134,11 @@ def main(argv=None) -> None:
           f"call, {100 * dots / sum(total.values()):.0f} % in dot fusions")
     for op, us in total.most_common(a.top):
         print(f"{us / 1e3:8.2f} ms  {op:<32} {sources.get(op, '')[:80]}")
+    kinds, count = by_kind(total)
+    print(f"by op kind ({len(total)} ops):")
+    for kind, us in kinds.most_common(a.top):
+        print(f"{us / 1e3:8.1f} ms  {100 * us / sum(total.values()):4.0f} %  {count[kind]:5d} ops  "
+              f"{kind}")
 
 
 if __name__ == "__main__":
