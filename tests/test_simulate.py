@@ -292,11 +292,12 @@ def test_every_shipped_model_restores_verified_with_its_own_metrics(name):
     metrics = json.loads((run.path / "metrics.json").read_text())
     assert metrics["model"] == run.config.model.name and metrics["split"] == "test"
     assert metrics["checkpoint_step"] == run.step and metrics["num_trajectories"] >= 10
-    for prefix in ("", "baseline_", "scripted_fit_"):
-        assert all(np.isfinite(v) for v in metrics[prefix + "rmse_50"].values())
-    best = {f: min(metrics["baseline_rmse_all"][f], metrics["scripted_fit_rmse_all"][f])
-            for f in metrics["rmse_all"]}
-    assert metrics["best_model_free_rmse_all"] == pytest.approx(best)
+    for key in ("rmse_50", "rmse_all"):
+        for prefix in ("", "baseline_", "scripted_fit_"):
+            assert all(np.isfinite(v) for v in metrics[prefix + key].values())
+        best = {f: min(metrics["baseline_" + key][f], metrics["scripted_fit_" + key][f])
+                for f in metrics[key]}
+        assert metrics["best_model_free_" + key] == pytest.approx(best)
     assert run.sim.num_params(run.variables) == metrics["num_params"]
     for doc in ("README.md", "docs/simulate.md"):
         assert f"pretrained:{name}" in (ROOT / doc).read_text(), doc
