@@ -59,13 +59,13 @@ $(STAMP): pyproject.toml
 
 # Every pytest run prints its 15 slowest tests (pyproject.toml: --durations=15).
 test: $(STAMP)
-	$(VENV)/bin/pytest -n 2 -q
+	$(VENV)/bin/pytest -n 2 --dist loadgroup -q
 	$(VENV)/bin/ruff check .
 
 # The unit and contract tests: everything but the tests tests/conftest.py marks slow (training,
 # FEM generation, several processes).
 test-fast: $(STAMP)
-	$(VENV)/bin/pytest -n 2 -q -m "not slow"
+	$(VENV)/bin/pytest -n 2 --dist loadgroup -q -m "not slow"
 	$(VENV)/bin/ruff check .
 
 train: $(STAMP)

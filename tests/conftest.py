@@ -31,21 +31,34 @@ SLOW_FIXTURES = {
     "train_main": "`experiments.train.main` in this process",
     "train_steps": "the pipeline's training steps (`experiments.train`), many, in this process",
     "fem_generate": "the ground-truth FEM generator, solving for real",
+    "profile_training_step": "`profile_network --train`: a training step of a paper-size scene",
 }
+
+
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
 
 
 def pytest_configure(config):
     """One compilation cache per test session, in a fresh folder: the xdist workers (started
     after this, with this environment), this process and the commands the tests start reuse
-    each other's compiled programs instead of compiling the same model again."""
+    each other's compiled programs instead of compiling the same model again.
+
+    The tests compile for compile time, not run time (`TEST_XLA_FLAGS`,
+    `jax_disable_most_optimizations`: LLVM at -O0, no expensive passes, XLA's older loop
+    emitter for fusions). The programs compute the same values and compile in about half the
+    time; the tests' programs are small, so running them less optimised costs little. Speed is
+    measured by the scripts of docs/, never here."""
     if not hasattr(config, "workerinput"):
         config.compile_cache = tempfile.mkdtemp(prefix="maven_jax_tests_")
         os.environ.update(JAX_COMPILATION_CACHE_DIR=config.compile_cache,
-                          JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+                          JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                          JAX_DISABLE_MOST_OPTIMIZATIONS="1",
+                          XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip())
     import jax
 
     jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    jax.config.update("jax_disable_most_optimizations", True)
 
 
 def pytest_unconfigure(config):
@@ -54,10 +67,17 @@ def pytest_unconfigure(config):
 
 
 def pytest_collection_modifyitems(config, items):
-    """Mark `slow` every test whose fixture closure holds one of SLOW_FIXTURES."""
+    """Mark `slow` every test whose fixture closure holds one of SLOW_FIXTURES, and put the
+    tests parametrised by a registered model (`name`) in one xdist group per model: under
+    `--dist loadgroup` one worker runs them all and traces and compiles that model once."""
+    from maven_jax.models import REGISTRY
+
     for item in items:
         if SLOW_FIXTURES.keys() & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
+        name = getattr(getattr(item, "callspec", None), "params", {}).get("name")
+        if name in REGISTRY:
+            item.add_marker(pytest.mark.xdist_group(name))
 
 UNIT_HEX = np.array(
     [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float
@@ -167,7 +187,7 @@ def train_env(cache: Path, devices: int = 1) -> dict:
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache), PYTHONUNBUFFERED="1",
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PLATFORMS="cpu")
     if devices > 1:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        env["XLA_FLAGS"] = f"{TEST_XLA_FLAGS} --xla_force_host_platform_device_count={devices}"
     return env
 
 
@@ -198,6 +218,14 @@ def train_steps():
     from experiments import train
 
     return train
+
+
+@pytest.fixture(scope="session")
+def profile_training_step():
+    """`experiments.research.profile_network.main`, given `--train B` (slow by rule)."""
+    from experiments.research import profile_network
+
+    return profile_network.main
 
 
 @pytest.fixture(scope="session")

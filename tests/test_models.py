@@ -75,7 +75,8 @@ def test_network_outputs_jitted_and_not(name):
     scene, sample = _case(name, tiny_trajectory())
     variables = trained_variables(sim)
     wp = sample.world_pos
-    args, pairs = sim.network_inputs(variables, scene, wp[0], wp[1], wp[2], sample.fields[0])
+    args, pairs = jitted(sim, "network_inputs")(variables, scene, wp[0], wp[1], wp[2],
+                                                 sample.fields[0])
     assert int(pairs.count) > 0
     apply = lambda p, a: sim.network.apply({"params": p}, *a)
     plain = apply(variables["params"], args)

@@ -24,16 +24,15 @@ def test_a_traced_matmul_is_a_dot_op_with_its_source():
                for op, s in sources.items() if op in dots)
 
 
-def test_training_step_parts_add_up(capsys):
-    """`--train B`: every part of the training step is timed, the gradient costs more than the
-    forward pass it differentiates, and the whole step more than the network's forward."""
-    prof.main(["--model", "maven@8x1", "--train", "2", "--calls", "2", "--top", "3"])
+def test_training_step_parts_are_each_timed(profile_training_step, capsys):
+    """`--train B`: every part of the training step is timed (no timing is compared: the
+    figures belong to docs/perf_findings.md), then the gradient's ops by kind."""
+    profile_training_step(["--model", "maven@8x1", "--train", "2", "--calls", "2", "--top", "3"])
     out = capsys.readouterr().out
     ms = {m.group(2): float(m.group(1))
           for m in re.finditer(r"^ *([\d.]+) ms  ([a-z +]+)$", out, re.MULTILINE)}
     parts = ("features + contact search", "network forward", "network gradient", "loss",
              "loss value and gradient", "whole training step")
     assert set(parts) <= set(ms), out
-    assert ms["network gradient"] > ms["network forward"] > 0
-    assert ms["whole training step"] > ms["network forward"]
+    assert all(ms[p] > 0 for p in parts), ms
     assert "ms of op (thread) time per call" in out and "by op kind (" in out
