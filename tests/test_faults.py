@@ -153,7 +153,6 @@ def _dies_in_step(n: int):
     return make_dying
 
 
-@pytest.mark.slow  # trains (tiny preset): 4 + 3 + 2 steps
 def test_a_finished_run_trains_on_to_a_larger_total_and_resumes_exactly(trained, tmp_path,
                                                                          monkeypatch, capsys):
     """The 4-step run continued with `--resume --steps 8`: the log holds steps 1-8 once each and
