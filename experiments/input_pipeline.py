@@ -34,7 +34,9 @@ from maven_jax.scene import (
     Scene,
     bucket_size,
     make_scene,
+    merge_buckets,
     pad_vertices,
+    scene_from_trajectory,
     stack_scenes,
 )
 from maven_jax.simulator import DataSpec, Sample, Simulator
@@ -73,11 +75,12 @@ def data_spec(config, dataset_fields: Sequence[str] | None = None) -> DataSpec:
 
 def run_episodes(config, split: Split, spec: DataSpec, hierarchy: str | None, limit: int = 0,
                  progress: bool = True, capacity: int | None = None) -> list[Episode]:
-    """`load_episodes` with a run config's node types and contact settings (`capacity` None:
-    the config's `data.contact_capacity`)."""
+    """`load_episodes` with a run config's node types, contact settings (`capacity` None: the
+    config's `data.contact_capacity`) and bucket limit (`data.max_buckets`)."""
     cap = config.data.contact_capacity if capacity is None else capacity
     return load_episodes(split, spec, config.data.node_types, config.data.contact_factor,
-                         limit=limit, progress=progress, capacity=cap, hierarchy=hierarchy)
+                         limit=limit, progress=progress, capacity=cap, hierarchy=hierarchy,
+                         max_buckets=config.data.max_buckets)
 
 
 def check_node_types(traj: dict, allowed: Sequence[str], where: str) -> None:
@@ -92,17 +95,29 @@ def check_node_types(traj: dict, allowed: Sequence[str], where: str) -> None:
 
 def load_episodes(split: Split, spec: DataSpec, node_types: Sequence[str] = tuple(NODE_TYPES),
                   contact_factor: float = 2.0, limit: int = 0, progress: bool = True,
-                  capacity: int = 0, hierarchy: str | None = None) -> list[Episode]:
+                  capacity: int = 0, hierarchy: str | None = None,
+                  max_buckets: int = 0) -> list[Episode]:
     """Load (up to `limit`, 0 = all) trajectories of a split as padded `Episode`s; `capacity` > 0
     sets the contact pair slots of every scene that can touch (`fit_capacity`), else they are
     `contact_factor` x its deformable contact facets; `hierarchy` is the model's
-    `Model.hierarchy` (the coarse levels its scenes carry, None: none)."""
+    `Model.hierarchy` (the coarse levels its scenes carry, None: none). `max_buckets` > 0 pads
+    the scenes to at most that many buckets (`maven_jax.scene.merge_buckets`): each bucket
+    compiles its own training step and rollout."""
     n = len(split) if limit <= 0 else min(limit, len(split))
-    episodes = []
+    episodes, statics = [], []
     for i in tqdm.trange(n, desc=f"load {split.name}", disable=not progress, leave=False):
         traj = split[i]
         check_node_types(traj, node_types, f"split {split.name}: trajectory {i}")
         episodes.append(make_episode(traj, spec, contact_factor, hierarchy))
+        statics.append({k: traj[k] for k in ("mesh_pos", "node_type", "cells_tet", "cells_hex",
+                                             "obstacle_facets")})
+    merged = merge_buckets([ep.scene.bucket for ep in episodes], max_buckets)
+    episodes = [ep if b == ep.scene.bucket else ep._replace(
+                    scene=scene_from_trajectory(static, b, contact_factor=contact_factor,
+                                                hierarchy=hierarchy),
+                    world_pos=pad_vertices(ep.world_pos, b.vertices, axis=1),
+                    fields=pad_vertices(ep.fields, b.vertices, axis=1))
+                for ep, static, b in zip(episodes, statics, merged)]
     return with_capacity(episodes, capacity)
 
 

@@ -54,6 +54,36 @@ def bucket_size(n: int, minimum: int = 8) -> int:
         k += 1
 
 
+def merge_buckets(buckets, max_count: int) -> list[Bucket]:
+    """The bucket each of `buckets` is padded to when a split may compile at most `max_count`
+    shapes (0: no limit, every scene keeps its own). Distinct buckets are ordered by size (the
+    sum of their counts, a proxy for a step's work) and cut into at most `max_count` runs whose
+    merged bucket (the elementwise max of its members, still on the `bucket_size` grid) is
+    chosen to minimise the total padded size over all scenes (dynamic programming)."""
+    buckets = list(buckets)
+    counts: dict[Bucket, int] = {}
+    for b in buckets:
+        counts[b] = counts.get(b, 0) + 1
+    if max_count <= 0 or len(counts) <= max_count:
+        return buckets
+    order = sorted(counts, key=lambda b: (sum(b), b))
+    n = len(order)
+    merged = {(i, j): Bucket(*np.max(np.array(order[i:j]), axis=0).tolist())
+              for i in range(n) for j in range(i + 1, n + 1)}
+    cost = {(i, j): sum(merged[i, j]) * sum(counts[b] for b in order[i:j]) for i, j in merged}
+    # best[k][j]: least padded size of order[:j] in k runs, with the start of its last run
+    best = [{0: (0, 0)}]
+    for k in range(1, max_count + 1):
+        best.append({j: min((best[k - 1][i][0] + cost[i, j], i) for i in best[k - 1] if i < j)
+                     for j in range(k, n + 1)})
+    target, j, k = {}, n, max_count  # more runs never cost more
+    while j:
+        i = best[k][j][1]
+        target.update({b: merged[i, j] for b in order[i:j]})
+        j, k = i, k - 1
+    return [target[b] for b in buckets]
+
+
 def can_touch(topology: Topology, self_contact: bool = False) -> bool:
     """True when the scene has two contact-eligible facets of different bodies (or self-contact)."""
     bodies = np.unique(topology.facet_body[topology.facet_contact])

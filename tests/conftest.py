@@ -3,7 +3,9 @@ dataset folder written with `maven_jax.data`, the session's tiny end-to-end trai
 slow commands, and the rule that marks the slow tests.
 
 Slow by rule: a test is marked `slow` when it uses (directly or through another fixture) one of
-`SLOW_FIXTURES`: the commands that train, generate with the FEM solver or start processes.
+`SLOW_FIXTURES`: the commands that train, generate with the FEM solver or start processes; and
+when it is parametrised by a registered model that is not the first of its network class
+(`network_class_representatives`: the variants run the same network code with other flags).
 `make test` runs everything; `make test-fast` (`-m "not slow"`) leaves those out."""
 
 from __future__ import annotations
@@ -66,18 +68,34 @@ def pytest_unconfigure(config):
         shutil.rmtree(config.compile_cache, ignore_errors=True)
 
 
+def network_class_representatives() -> list[str]:
+    """The first registered model of each network class; the others are its variants (the
+    same network class, other flags)."""
+    from maven_jax.models import REGISTRY
+    from maven_jax.simulator import model_config
+
+    first = {}
+    for name, m in REGISTRY.items():
+        first.setdefault(type(m.network(model_config(name), 1)), name)
+    return sorted(first.values())
+
+
 def pytest_collection_modifyitems(config, items):
-    """Mark `slow` every test whose fixture closure holds one of SLOW_FIXTURES, and put the
+    """Mark `slow` every test whose fixture closure holds one of SLOW_FIXTURES or that is
+    parametrised by a variant model (not in `network_class_representatives`), and put the
     tests parametrised by a registered model (`name`) in one xdist group per model: under
     `--dist loadgroup` one worker runs them all and traces and compiles that model once."""
     from maven_jax.models import REGISTRY
 
+    representatives = network_class_representatives()
     for item in items:
         if SLOW_FIXTURES.keys() & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
         name = getattr(getattr(item, "callspec", None), "params", {}).get("name")
         if name in REGISTRY:
             item.add_marker(pytest.mark.xdist_group(name))
+            if name not in representatives:
+                item.add_marker(pytest.mark.slow)
 
 UNIT_HEX = np.array(
     [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float

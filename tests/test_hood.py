@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_simulator import TINY_DATA, make_case, tiny_trajectory
+from test_simulator import TINY_DATA, jitted, make_case, tiny_trajectory
 
 from maven_jax.meshgen import hex_box
 from maven_jax.models.hood import split_layers
@@ -42,8 +42,9 @@ def _forward(name, scene, prev, pos, layers=5):
     v = scene.node_type.shape[0]
     fields = jnp.zeros((v, 0))
     wp = jnp.stack([prev, pos, pos])
-    variables = sim.init(jax.random.PRNGKey(0), scene, Sample(wp, jnp.zeros((2, v, 0))))
-    out, _ = jax.jit(sim._forward)(variables, scene, prev, pos, pos, fields)
+    variables = jitted(sim, "_init")(jax.random.PRNGKey(0), scene,
+                                     Sample(wp, jnp.zeros((2, v, 0))))
+    out, _ = jitted(sim, "_forward")(variables, scene, prev, pos, pos, fields)
     return np.asarray(out)
 
 

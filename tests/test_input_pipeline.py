@@ -75,6 +75,22 @@ def test_episodes_equal_stored_trajectories(two_bucket_dataset):
         ip.sample_at(episodes[0], episodes[0].num_frames - 1)
 
 
+def test_a_bucket_limit_pads_scenes_to_a_shared_bucket(two_bucket_dataset):
+    spec, apart = _episodes(two_bucket_dataset)
+    merged = ip.load_episodes(two_bucket_dataset.split("train"), spec, progress=False,
+                              max_buckets=1)
+    bucket = scene_lib.Bucket(*np.max([ep.scene.bucket for ep in apart], axis=0).tolist())
+    assert {ep.scene.bucket for ep in merged} == {bucket}
+    for ep, own, traj in zip(merged, apart, two_bucket_dataset.split("train")):
+        np.testing.assert_array_equal(ep.world_pos[:, :own.world_pos.shape[1]], own.world_pos)
+        np.testing.assert_array_equal(ep.fields[:, :own.fields.shape[1]], own.fields)
+        assert not ep.world_pos[:, own.world_pos.shape[1]:].any()
+        want = scene_lib.scene_from_trajectory(traj, bucket)
+        jax.tree_util.tree_map(np.testing.assert_array_equal, ep.scene, want)
+    batch = ip.BatchSampler(merged, batch_size=8, seed=3).batch(0)  # any windows stack
+    assert batch.scene.node_type.shape == (8, bucket.vertices)
+
+
 def test_batches_share_a_bucket_and_are_reproducible(two_bucket_dataset):
     _, episodes = _episodes(two_bucket_dataset)
     split = two_bucket_dataset.split("train")

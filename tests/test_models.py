@@ -1,8 +1,9 @@
 """The model contract, for every registered model (`maven_jax.models.REGISTRY`): a new entry gets
 these tests without editing this file (with the scripted fit among the vertex inputs). Network
-outputs (jitted = not jitted), vertex relabelling
-permutes the prediction, translation and padding invariance, the contact search the model names
-is traced only when the scene can touch, finite gradients, and overfitting one scene."""
+outputs (jitted = not jitted, per network class), vertex relabelling permutes the prediction,
+translation and padding invariance, the contact search the model names is traced only when the
+scene can touch, finite gradients, and overfitting one scene. The fast tier runs the contract
+for the first model of each network class; conftest marks the variants' tests slow."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from conftest import network_class_representatives
 from test_simulator import (
     SMALL,
     TINY_DATA,
@@ -68,9 +70,8 @@ def test_network_gets_each_setting_by_its_name(name):
         assert (net.processor_mlp_layers, net.aggregator) == (4, "equivariant")
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_network_outputs_jitted_and_not(name):
-    """One call signature for every model: network(scene, inputs) -> normalised (Δx, Δfields)."""
+def _network_outputs(name: str, jit: bool):
+    """(network outputs, vertex slots V): the network on the inputs of one step."""
     sim = _sim(name)
     scene, sample = _case(name, tiny_trajectory())
     variables = trained_variables(sim)
@@ -79,13 +80,24 @@ def test_network_outputs_jitted_and_not(name):
                                                  sample.fields[0])
     assert int(pairs.count) > 0
     apply = lambda p, a: sim.network.apply({"params": p}, *a)
-    plain = apply(variables["params"], args)
-    jit = jax.jit(apply)(variables["params"], args)
-    v = scene.node_type.shape[0]
-    chex.assert_shape(list(plain), [(v, 3), (v, 1)])
-    chex.assert_type(list(plain), [jnp.float32, jnp.float32])
-    chex.assert_tree_all_finite(plain)
-    chex.assert_trees_all_close(plain, jit, atol=1e-5, rtol=1e-5)
+    return (jax.jit(apply) if jit else apply)(variables["params"], args), scene.node_type.shape[0]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_network_outputs(name):
+    """One call signature for every model: network(scene, inputs) -> normalised (Δx, Δfields)."""
+    out, v = _network_outputs(name, jit=True)
+    chex.assert_shape(list(out), [(v, 3), (v, 1)])
+    chex.assert_type(list(out), [jnp.float32, jnp.float32])
+    chex.assert_tree_all_finite(out)
+
+
+@pytest.mark.parametrize("name", network_class_representatives())
+def test_network_outputs_jitted_and_not(name):
+    """Each network class computes the same outputs op by op as compiled (its variants differ
+    by flags on the same code; op by op costs hundreds of small compiles per network)."""
+    chex.assert_trees_all_close(_network_outputs(name, jit=False), _network_outputs(name, jit=True),
+                                atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -168,22 +180,14 @@ def test_gradients_finite_on_a_batch(name):
     def batch_loss(v):
         return jnp.mean(jax.vmap(sim.loss, in_axes=(None, 0, 0, 0))(v, scenes, samples, keys)[0])
 
-    loss, grads = jax.jit(jax.value_and_grad(batch_loss))(variables)
-    assert np.isfinite(float(loss))
-    for leaf in jax.tree_util.tree_leaves(grads):
-        assert bool(jnp.all(jnp.isfinite(leaf)))
-    assert float(optax.global_norm(grads["params"])) > 0
+    loss, grads = jax.device_get(jax.jit(jax.value_and_grad(batch_loss))(variables))
+    assert np.isfinite(loss)  # checked on the host: op by op each check would compile
+    leaves = jax.tree_util.tree_leaves(grads["params"])
+    assert all(np.isfinite(leaf).all() for leaf in leaves)
+    assert sum(float(np.square(leaf).sum()) for leaf in leaves) > 0
 
 
-def _one_per_network_class() -> list[str]:
-    """The first registered model of each network class (its variants stack layers alike)."""
-    first = {}
-    for name, m in REGISTRY.items():
-        first.setdefault(type(m.network(model_config(name), 1)), name)
-    return sorted(first.values())
-
-
-@pytest.mark.parametrize("name", _one_per_network_class())
+@pytest.mark.parametrize("name", network_class_representatives())
 def test_unrolling_the_layer_scan_keeps_parameters_and_outputs(name):
     """`scan_unroll` 1 (a loop over the layers) and 0 (no loop, the default) are one model: the
     same parameter tree and, on the same parameters, the same network outputs (so the same
@@ -202,7 +206,7 @@ def test_unrolling_the_layer_scan_keeps_parameters_and_outputs(name):
     assert float(jnp.max(jnp.abs(y0))) > 0
 
 
-@pytest.mark.parametrize("name", _one_per_network_class())
+@pytest.mark.parametrize("name", network_class_representatives())
 def test_bfloat16_products_reach_every_network_and_stay_close(name):
     """`matmul_dtype="bfloat16"` changes the outputs of every network class (its layers are
     traced in it) by about bfloat16's rounding, on the same float32 parameters."""

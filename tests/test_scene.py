@@ -1,5 +1,7 @@
 """Size buckets, padded scene conventions, batching and the jraph export."""
 
+import itertools
+
 import jraph
 import numpy as np
 import pytest
@@ -16,6 +18,50 @@ def test_bucket_size_rule():
         assert m // 2**k in (4, 5, 6, 7) and m % 2**k == 0
     sizes = {scene.bucket_size(n) for n in range(513, 1025)}
     assert len(sizes) == 4  # a few shapes per octave
+
+
+def _random_buckets(rng, distinct: int, scenes: int) -> list:
+    """`scenes` draws from `distinct` random buckets on the `bucket_size` grid."""
+    grid = [scene.bucket_size(n) for n in range(8, 400, 9)]
+    pool = [scene.Bucket(*rng.choice(grid, len(scene.Bucket._fields)).tolist())
+            for _ in range(distinct)]
+    return [pool[i] for i in rng.integers(0, distinct, scenes)]
+
+
+def _padded_size(buckets) -> int:
+    return sum(map(sum, buckets))
+
+
+@pytest.mark.parametrize("distinct,limit", [(7, 3), (6, 1), (5, 2), (4, 4), (3, 0)])
+def test_merge_buckets_is_the_least_padding_of_its_runs(distinct, limit):
+    rng = np.random.default_rng(distinct)
+    own = _random_buckets(rng, distinct, 20)
+    merged = scene.merge_buckets(own, limit)
+    if not limit or len(set(own)) <= limit:
+        assert merged == own
+        return
+    assert len(set(merged)) <= limit
+    for a, m in zip(own, merged):
+        assert all(x <= y for x, y in zip(a, m))  # every scene fits its merged bucket
+        assert all(scene.bucket_size(y) == y for y in m)  # still on the grid
+    assert {m for a, m in zip(own, merged) if a == own[0]} == {merged[0]}  # one per own bucket
+    # a second method: every way to cut the size-ordered buckets into `limit` runs
+    order = sorted(set(own), key=lambda b: (sum(b), b))
+    best = None
+    for cuts in itertools.combinations(range(1, len(order)), limit - 1):
+        runs = [order[i:j] for i, j in zip((0, *cuts), (*cuts, len(order)))]
+        to = {b: scene.Bucket(*np.max(run, axis=0).tolist()) for run in runs for b in run}
+        size = _padded_size(to[b] for b in own)
+        best = size if best is None else min(best, size)
+    assert _padded_size(merged) == best
+
+
+def test_merge_buckets_by_hand():
+    small, mid, big = (scene.Bucket(v, v, v, v, 0, 0) for v in (16, 20, 64))
+    # 10 small, 1 mid and 1 big scene in two buckets: padding the small ones to mid (10 x 4 rows
+    # per count) costs less than padding mid to big (44 rows per count)
+    assert scene.merge_buckets([small] * 10 + [mid, big], 2) == [mid] * 11 + [big]
+    assert scene.merge_buckets([small, mid, big], 1) == [big] * 3
 
 
 def _bar_with_plate():

@@ -13,6 +13,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from maven_jax import features
 from maven_jax.data import NodeType
@@ -144,19 +145,18 @@ def _state(sample: Sample) -> State:
     return State(sample.world_pos[0], sample.world_pos[1], sample.fields[0])
 
 
-def test_no_stress_head_without_stress():
+@pytest.mark.parametrize("name", sorted(REGISTRY))
+def test_no_stress_head_without_stress(name):
     traj = tiny_trajectory()
-    for name in REGISTRY:
-        heads = {}
-        for spec in (TINY_DATA, DataSpec(r_facet=0.1, r_world=0.25)):
-            sim = Simulator(model_config(name, **SMALL), spec)
-            scene, sample = make_case(traj, fields=spec.fields, hierarchy=sim.model.hierarchy)
-            v = jax.eval_shape(sim._init, jax.random.PRNGKey(0), scene, sample)
-            heads[spec.fields] = set(v["params"]["decoder"])
-            traj_out, _ = jax.eval_shape(sim.rollout, v, scene, _state(sample),
-                                         sample.world_pos[1:])
-            assert traj_out.fields.shape == (2, scene.node_type.shape[0], len(spec.fields))
-        assert heads[("stress",)] == {"pos_head", "field_head"} and heads[()] == {"pos_head"}
+    heads = {}
+    for spec in (TINY_DATA, DataSpec(r_facet=0.1, r_world=0.25)):
+        sim = Simulator(model_config(name, **SMALL), spec)
+        scene, sample = make_case(traj, fields=spec.fields, hierarchy=sim.model.hierarchy)
+        v = jax.eval_shape(sim._init, jax.random.PRNGKey(0), scene, sample)
+        heads[spec.fields] = set(v["params"]["decoder"])
+        traj_out, _ = jax.eval_shape(sim.rollout, v, scene, _state(sample), sample.world_pos[1:])
+        assert traj_out.fields.shape == (2, scene.node_type.shape[0], len(spec.fields))
+    assert heads[("stress",)] == {"pos_head", "field_head"} and heads[()] == {"pos_head"}
 
 
 def test_scripted_fit_is_three_more_vertex_inputs():

@@ -19,6 +19,9 @@ from experiments import layout
 from experiments.checkpoint import Checkpointer
 from experiments.research import study
 
+STUDIES = {"mbd": {"command": "python -m experiments.research.study ...", "preset": "small",
+                   "steps": 10}}
+
 
 def _record(model: str, seed: int, pos50: float, pos_all: float) -> dict:
     return {"model": model, "dataset": "mbd", "seed": seed, "preset": "small", "latent": 32,
@@ -36,9 +39,10 @@ def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
                  scripted_fit_rmse_all={"pos": 800.0}, scripted_fit_rmse_50_std={"pos": 3.0},
                  scripted_fit_rmse_all_std={"pos": 8.0})
     records = [fit, _record("mgn", 0, 80.0, 500.0), _record("maven", 0, 40.0, 100.0), newer]
-    study.write_report(records, tmp_path, "python -m experiments.research.study ...")
+    study.write_report(records, tmp_path, STUDIES)
     page = (tmp_path / "study.md").read_text()
-    rows = [line.split(" | ")[0] for line in page.splitlines() if line.startswith("| m")][1:]
+    family = page[page.index("## mbd"):]
+    rows = [line.split(" | ")[0] for line in family.splitlines() if line.startswith("| m")][1:]
     assert rows == ["| maven", "| maven+fit", "| mgn"]  # registry order, without the fit first
     assert "| maven | 2 | 32 x 3 | 1,000 | 5.0 ± 0.0 | 1.5 ± 0.7 | 50.0 ± 14.1 | 200.0 ± 141.4 |" \
         in page
@@ -54,7 +58,8 @@ def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
     assert "- maven: 50 steps 1.67, whole rollout 0.50 (does not earn its keep)" in page
     assert "- maven+fit: 50 steps 0.67, whole rollout 0.15 (earns its keep)" in page
     saved = json.loads((tmp_path / "study.json").read_text())
-    assert set(saved) == {"runs", "constant_velocity", "model_free", "command"}
+    assert set(saved) == {"runs", "constant_velocity", "model_free", "studies"}
+    assert saved["studies"] == STUDIES
     cv = {"rmse_50": {"pos": 100.0}, "rmse_all": {"pos": 400.0}}
     assert saved["constant_velocity"] == {"mbd": cv}
     assert saved["model_free"] == {"mbd": {"constant_velocity": cv, "scripted_fit": {
@@ -65,6 +70,40 @@ def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
         "train_minutes", "ms_per_step", "rmse_50", "rmse_all", "scripted_fit", "variant"}
     assert [r["scripted_fit"] for r in saved["runs"]] == [True, False, False, False]
     assert (tmp_path / "study_curve.png").stat().st_size > 0
+
+
+def test_families_side_by_side_take_the_best_validated_row_with_three_seeds(tmp_path):
+    """The Table 1 layout: per model and family the row with >= 3 seeds and the lowest mean
+    validation score (not the lowest test error), the model-free rows, the paper's numbers."""
+    def rec(dataset, model, seed, pos50, score, variant="", fields=None):
+        r = dict(_record(model, seed, pos50, 2 * pos50), dataset=dataset, variant=variant,
+                 overrides=[f"data.noise_std={variant}"] if variant else [],
+                 score_curve=[[10, score + 1.0], [20, score]],
+                 scripted_fit_rmse_50={"pos": 90.0}, scripted_fit_rmse_all={"pos": 300.0})
+        for key in ("rmse_50", "rmse_all", "baseline_rmse_50", "baseline_rmse_all",
+                    "scripted_fit_rmse_50", "scripted_fit_rmse_all"):
+            r[key] = {**r[key], **(fields or {})}
+        return r
+    records = ([rec("dp", "maven", s, 10.0 + s, 0.5, "n1", {"stress": 7.0}) for s in range(3)]
+               + [rec("dp", "maven", s, 1.0, 0.9, "n2", {"stress": 1.0}) for s in range(3)]
+               + [rec("dp", "maven", 0, 0.1, 0.1, "n3", {"stress": 1.0})]  # one seed only
+               + [rec("mbd", "mgn", s, 30.0 + 2 * s, 0.7) for s in range(3)]
+               + [dict(rec("mbd", "maven", s, 5.0, 0.1), score_curve=None) for s in range(3)])
+    studies = {"mbd": STUDIES["mbd"], "dp": dict(STUDIES["mbd"], steps=20)}
+    chosen = study.table1_rows(records)
+    assert {m: {d: row for d, (row, _) in f.items()} for m, f in chosen.items()} == {
+        "mgn": {"mbd": "mgn"}, "maven": {"dp": "maven+n1"}}  # n2 tests better, n1 validates
+    study.write_report(records, tmp_path, studies)
+    page = (tmp_path / "study.md").read_text()
+    table = page[page.index("| model | rollout | cg pos | dp pos | dp stress | mbd pos"):]
+    assert "| maven | 50 |  | 11.0 ± 1.0 | 7.0 ± 0.0 |  |  |  |" in table
+    assert "| mgn | ALL |  |  |  | 64.0 ± 4.0 |  |  |" in table
+    assert "| constant velocity | 50 |  | 100.0 | 7.0 | 100.0 |  |  |" in table
+    assert "| scripted fit alone | ALL |  | 300.0 | 7.0 | 300.0 |  |  |" in table
+    assert "| paper: maven | 50 | 5.21 ± 0.0056 | 13.78 ± 0.17 | 21,657,348 ± 170,228 | " in table
+    assert "Rows chosen: mgn: mbd `mgn`; maven: dp `maven+n1`." in page
+    assert page.index("## mbd: 10 training steps") < page.index("## dp: 10 training steps")
+    assert json.loads((tmp_path / "study.json").read_text())["studies"] == studies
 
 
 def test_paired_comparison_over_seeds_and_trajectories(tmp_path):
@@ -81,12 +120,12 @@ def test_paired_comparison_over_seeds_and_trajectories(tmp_path):
     assert (wins, n) == (2, 3)
     assert ratio == pytest.approx((0.5 * 4.0 * 0.25) ** (1 / 3))
     assert study.paired(maven, [rec("mgn", 5, [1.0, 1.0])]) is None
-    study.write_report(maven + mgn, tmp_path, "python -m experiments.research.study ...")
+    study.write_report(maven + mgn, tmp_path, STUDIES)
     page = (tmp_path / "study.md").read_text()
     assert f"- mgn: lower in 2 of 3 pairs, ratio {ratio:.2f}" in page
     assert "maven+fit against" not in page  # no fit rows, no second comparison
     fits = [dict(r, model=r["model"], scripted_fit=True) for r in maven[:1] + mgn[:1]]
-    study.write_report(maven + mgn + fits, tmp_path, "python -m experiments.research.study ...")
+    study.write_report(maven + mgn + fits, tmp_path, STUDIES)
     page = (tmp_path / "study.md").read_text()
     with_fit = page[page.index("maven+fit against each model with the fit"):]
     assert "- mgn+fit: lower in 1 of 2 pairs, ratio 1.41" in with_fit  # (100, 200), (400, 100)
@@ -105,7 +144,7 @@ def test_a_variant_is_a_row_of_its_own_after_its_base_row(tmp_path):
     assert study.run_name("mbd", "maven", "small", 1000, 0, True, "pmlp2") == \
         "mbd-maven+fit+pmlp2-small-1000-s0"
     assert list(study.by_model(records)) == ["maven+fit", "maven+fit+pmlp2", "mgn+fit"]
-    study.write_report(records, tmp_path, "python -m experiments.research.study ...")
+    study.write_report(records, tmp_path, STUDIES)
     page = (tmp_path / "study.md").read_text()
     with_fit = page[page.index("maven+fit against each model with the fit"):]
     assert "- maven+fit+pmlp2: lower in 1 of 2 pairs, ratio 1.41" in with_fit  # √(200/50 · 200/400)

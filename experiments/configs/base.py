@@ -47,11 +47,22 @@ SCRIPTED_FIT = {"mbd": True, "dp": False, "cg": False}
 # would otherwise bury the correction (measured in docs/training.md).
 TARGET = {name: "fit" if fit else "velocity" for name, fit in SCRIPTED_FIT.items()}
 
+# Padding buckets per split (`maven_jax.scene.merge_buckets`): each compiles its own training
+# step and rollout. Generated dp scenes fall into 12 buckets on the training split; merged into
+# 3 they pad 3 % more than apart (docs/training.md).
+MAX_BUCKETS = 3
+
 # Paper Table 3 (MAVEN hidden 96 x 15 layers, MGN 128 x 15), from the model registry.
 MODELS = {name: dict(latent=m.latent, layers=m.layers) for name, m in REGISTRY.items()}
 
-# Per preset: model size as (latent divisor, layers), training budget and the generator preset
-# of its dataset (split sizes: `data_tools.families.DEFAULT_SPLITS`). Learning rate: Adam,
+# The `small` preset's training steps per dataset: a dp or cg scene has 1,000-1,300 vertices
+# and 6,000-10,000 facets (mbd: 820 and 1,368), so a step costs several mbd steps; on dp the
+# validation score was at its best by step 100 (docs/training.md).
+SMALL_STEPS = {"mbd": 1000, "dp": 400, "cg": 400}
+
+# Per preset: model size as (latent divisor, layers), training budget (steps, or steps per
+# dataset) and the generator preset of its dataset (split sizes:
+# `data_tools.families.DEFAULT_SPLITS`). Learning rate: Adam,
 # exponential decay lr[0] -> lr[1] over the run (paper: 1e-4 -> 1e-5 over 1M steps). The
 # `small` preset (MAVEN 32 x 3, 1,000 steps at 1e-3 -> 1e-4) is what the measurements in
 # docs/training.md chose for two CPU cores: the checkpoint is picked by validation rollout error.
@@ -59,7 +70,7 @@ PRESETS = {
     "paper": dict(latent_div=1, layers=15, steps=1_000_000, lr=(1e-4, 1e-5), norm_warmup=1000,
                   checkpoint_every=10_000, log_every=100, valid_batches=16, gen="paper",
                   matmul_dtype="bfloat16"),
-    "small": dict(latent_div=3, layers=3, steps=1000, lr=(1e-3, 1e-4), norm_warmup=20,
+    "small": dict(latent_div=3, layers=3, steps=SMALL_STEPS, lr=(1e-3, 1e-4), norm_warmup=20,
                   checkpoint_every=100, log_every=10, valid_batches=4, gen="small",
                   matmul_dtype="float32"),
     "tiny": dict(latent_div=6, layers=2, steps=30, lr=(1e-4, 1e-5), norm_warmup=2,
@@ -120,9 +131,9 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "contact": DEFAULT_SEARCH._asdict(),
         },
         "data": dict(spec, noise_history=0.0, noise_random_scale=False, contact_factor=2.0,
-                     contact_capacity=0),
+                     contact_capacity=0, max_buckets=MAX_BUCKETS),
         "train": {
-            "steps": p["steps"],
+            "steps": p["steps"][dataset] if isinstance(p["steps"], dict) else p["steps"],
             "batch_size": 8,
             "lr_init": p["lr"][0],
             "lr_final": p["lr"][1],
@@ -154,7 +165,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
 # existed was trained with: `config_from_dict` and the checkpoint check read an absent key so.
 ADDED_KEYS = {"model.scripted_fit": False, "model.scan_unroll": 1,
               "model.matmul_dtype": "float32", "model.processor_mlp_layers": 1,
-              "train.steps_changes": ()}
+              "train.steps_changes": (), "data.max_buckets": 0}
 
 # Keys that may change between a checkpoint and a resumed run: those that do not affect the
 # result, and the total `train.steps` (`--resume --steps N`, N at least the checkpoint's step)
