@@ -11,6 +11,7 @@ import numpy as np
 from test_simulator import (
     SMALL,
     TINY_DATA,
+    jitted,
     make_case,
     tiny_trajectory,
     trained_variables,
@@ -61,7 +62,8 @@ def test_padded_edges_change_nothing():
     variables = trained_variables(sim)
     scene, sample = make_case(tiny_trajectory())
     wp = sample.world_pos
-    (sc, x), pairs = sim.network_inputs(variables, scene, wp[0], wp[1], wp[2], sample.fields[0])
+    (sc, x), pairs = jitted(sim, "network_inputs")(variables, scene, wp[0], wp[1], wp[2],
+                                                   sample.fields[0])
     assert int(pairs.count) > 0
     rng = np.random.default_rng(1)
     v = scene.node_type.shape[0]

@@ -8,7 +8,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_simulator import SMALL, TINY_DATA, make_case, tiny_trajectory, trained_variables
+from test_simulator import (
+    SMALL,
+    TINY_DATA,
+    jitted,
+    make_case,
+    tiny_trajectory,
+    trained_variables,
+)
 
 from maven_jax.meshgen import hex_box
 from maven_jax.models.hcmt import schedule
@@ -33,7 +40,7 @@ def test_schedule_splits_the_layers():
 
 def _inputs(sim, scene, sample, variables):
     wp = sample.world_pos
-    return sim.network_inputs(variables, scene, wp[0], wp[1], wp[2], sample.fields[0])
+    return jitted(sim, "network_inputs")(variables, scene, wp[0], wp[1], wp[2], sample.fields[0])
 
 
 def test_coarse_inputs_follow_the_hierarchy():

@@ -33,8 +33,8 @@ def test_scan_equals_unrolled_layers_and_world_edges_matter(name):
 def test_model_c_vertex_geometry_is_the_incident_average():
     traj = tiny_trajectory()
     scene, sample = make_case(traj)
-    cell, facet = feat.element_features(scene, sample.world_pos[1])
-    got = np.asarray(feat.vertex_geometry(scene, cell, facet))
+    cell, facet = jax.jit(feat.element_features)(scene, sample.world_pos[1])
+    got = np.asarray(jax.jit(feat.vertex_geometry)(scene, cell, facet))
     cells, cmask = np.asarray(scene.cells), np.asarray(scene.cell_vmask & scene.cell_mask[:, None])
     facets = np.asarray(scene.facets)
     fmask = np.asarray(scene.facet_vmask & scene.facet_mask[:, None])

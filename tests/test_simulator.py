@@ -170,10 +170,10 @@ def test_scripted_fit_is_three_more_vertex_inputs():
             scene, sample = make_case(traj, hierarchy=sim.model.hierarchy)
             wp = sample.world_pos
             raw[fit] = np.asarray(
-                sim._raw(scene, wp[0], wp[1], wp[2], sample.fields[0])[1]["vertex"][0])
-        expected = features.scripted_fit(scene, wp[1], wp[2])
-        k = features.vertex_features(scene, wp[0], wp[1],
-                                     sim._input_fields(sample.fields[0])).shape[-1]
+                jitted(sim, "_raw")(scene, wp[0], wp[1], wp[2], sample.fields[0])[1]["vertex"][0])
+        expected = jax.jit(features.scripted_fit)(scene, wp[1], wp[2])
+        k = jax.eval_shape(features.vertex_features, scene, wp[0], wp[1],
+                           sim._input_fields(sample.fields[0])).shape[-1]
         block = np.arange(k, k + 3)  # right after the paper's vertex features
         assert raw[True].shape[-1] == raw[False].shape[-1] + 3
         np.testing.assert_array_equal(np.delete(raw[True], block, axis=1), raw[False])
