@@ -22,15 +22,19 @@ from data_tools.families import DEFAULT_SPLITS, OUTPUTS, SPLITS
 from maven_jax.contact import DEFAULT_SEARCH
 from maven_jax.models import REGISTRY
 
-# Paper Table 4: outputs (besides Δx), inputs, radii, training noise, node types.
-# The output fields are those each family's ground-truth scene stores (`data_tools.families`).
+# Paper Table 4: outputs (besides Δx), inputs, radii, node types. The output fields are those
+# each family's ground-truth scene stores (`data_tools.families`). The training noise is not
+# the paper's (mbd 0.1 mm, dp 3 mm, cg 10 mm) but of the order of the generated data's median
+# per-step motion of its NORMAL vertices (`python -m data_tools.inspect`: mbd 0.018 mm, dp
+# 0.118 mm, cg 0.051 mm): the paper's is 6-200x that motion, and the noise the network learns
+# to undo then buries the motion it should predict (measured in docs/training.md).
 DATASETS = {
     "mbd": dict(fields=OUTPUTS["mbd"], input_fields=OUTPUTS["mbd"], r_facet=0.3,
                 r_world=1.0, noise_std=0.01, node_types=("NORMAL", "OBSTACLE", "HANDLE")),
     "dp": dict(fields=OUTPUTS["dp"], input_fields=OUTPUTS["dp"], r_facet=0.01, r_world=0.03,
-               noise_std=0.003, node_types=("NORMAL", "OBSTACLE", "HANDLE")),
+               noise_std=1e-4, node_types=("NORMAL", "OBSTACLE", "HANDLE")),
     "cg": dict(fields=OUTPUTS["cg"], input_fields=OUTPUTS["cg"], r_facet=0.05, r_world=0.1,
-               noise_std=0.01, node_types=("NORMAL", "OBSTACLE", "HANDLE")),  # base on the table
+               noise_std=5e-5, node_types=("NORMAL", "OBSTACLE", "HANDLE")),  # base on the table
 }
 
 # Whether the vertex inputs carry each body's affine fit of its scripted motion
@@ -41,10 +45,7 @@ DATASETS = {
 # (actuator, jaws), so the fit is 0 on the deformable body.
 SCRIPTED_FIT = {"mbd": True, "dp": False, "cg": False}
 # Where the fit is on, the network also predicts the correction to it (`model.target` "fit": a
-# zero correction is the model-free scripted-fit predictor), and the training noise is of the
-# order of the data's median per-step motion (`data_tools.inspect`: 0.018 mm on mbd, so
-# 0.01 mm, not the paper's 0.1 mm), since with that target the noise the network learns to undo
-# would otherwise bury the correction (measured in docs/training.md).
+# zero correction is the model-free scripted-fit predictor; measured in docs/training.md).
 TARGET = {name: "fit" if fit else "velocity" for name, fit in SCRIPTED_FIT.items()}
 
 # Padding buckets per split (`maven_jax.scene.merge_buckets`): each compiles its own training
