@@ -96,11 +96,12 @@ def test_families_side_by_side_take_the_best_validated_row_with_three_seeds(tmp_
     study.write_report(records, tmp_path, studies)
     page = (tmp_path / "study.md").read_text()
     table = page[page.index("| model | rollout | cg pos | dp pos | dp stress | mbd pos"):]
-    assert "| maven | 50 |  | 11.0 ± 1.0 | 7.0 ± 0.0 |  |  |  |" in table
+    assert "| maven | 50 |  | 11.0 ± 1.0 | 7.00 ± 0.00 |  |  |  |" in table
     assert "| mgn | ALL |  |  |  | 64.0 ± 4.0 |  |  |" in table
-    assert "| constant velocity | 50 |  | 100.0 | 7.0 | 100.0 |  |  |" in table
-    assert "| scripted fit alone | ALL |  | 300.0 | 7.0 | 300.0 |  |  |" in table
-    assert "| paper: maven | 50 | 5.21 ± 0.0056 | 13.78 ± 0.17 | 21,657,348 ± 170,228 | " in table
+    assert "| constant velocity | 50 |  | 100 | 7.00 | 100 |  |  |" in table
+    assert "| scripted fit alone | ALL |  | 300 | 7.00 | 300 |  |  |" in table
+    assert ("| paper: maven | 50 | 5.21 ± 0.0056 | 13.78 ± 0.17 | 21,657,348 ± 170,228 | "
+            "276.73 ± 44.46 | ") in table
     assert "Rows chosen: mgn: mbd `mgn`; maven: dp `maven+n1`." in page
     assert page.index("## mbd: 10 training steps") < page.index("## dp: 10 training steps")
     assert json.loads((tmp_path / "study.json").read_text())["studies"] == studies

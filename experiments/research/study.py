@@ -375,9 +375,16 @@ def table1_rows(records: Sequence[dict]) -> dict[str, dict[str, tuple[str, list[
 
 
 def _paper_cell(mean: float, std: float) -> str:
-    """A paper value as the paper prints it (std to two significant digits below 1)."""
-    spec = lambda v: ",.0f" if v >= 1000 else ".2f" if v >= 1 else ".2g"
+    """A paper value with the digits the paper prints (thousands grouped)."""
+    spec = lambda v: ",.0f" if v >= 1000 else "g"
     return f"{mean:{spec(mean)}} ± {std:{spec(std)}}"
+
+
+def _sig(values: Sequence[float]) -> str:
+    """'mean ± std' over seeds at about 3 significant digits of the mean (bare for one seed)."""
+    m, s = mean_std(values)
+    spec = ",.0f" if abs(m) >= 100 else ".1f" if abs(m) >= 10 else ".2f" if abs(m) >= 1 else ".3f"
+    return f"{m:{spec}} ± {s:{spec}}" if len(values) > 1 else f"{m:{spec}}"
 
 
 def table1_section(records: Sequence[dict]) -> list[str]:
@@ -406,11 +413,11 @@ def table1_section(records: Sequence[dict]) -> list[str]:
             cells = []
             for d, f in TABLE1_COLUMNS:
                 rs = families.get(d, (None, []))[1]
-                cells.append(_pm([r[key][f] for r in rs]) if rs and f in rs[0][key] else "")
+                cells.append(_sig([r[key][f] for r in rs]) if rs and f in rs[0][key] else "")
             lines.append(f"| {model} | {horizon} | " + " | ".join(cells) + " |")
     for predictor in FREE_LABELS:
         for key, horizon in (("rmse_50", "50"), ("rmse_all", "ALL")):
-            cells = [f"{free[d][predictor][key][f]:,.1f}"
+            cells = [_sig([free[d][predictor][key][f]])
                      if predictor in free.get(d, {}) and f in free[d][predictor][key] else ""
                      for d, f in TABLE1_COLUMNS]
             lines.append(f"| {FREE_LABELS[predictor]} | {horizon} | " + " | ".join(cells) + " |")
