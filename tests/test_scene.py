@@ -37,9 +37,10 @@ def test_merge_buckets_is_the_least_padding_of_its_runs(distinct, limit):
     rng = np.random.default_rng(distinct)
     own = _random_buckets(rng, distinct, 20)
     merged = scene.merge_buckets(own, limit)
-    if not limit or len(set(own)) <= limit:
+    if not 0 < limit < distinct:
         assert merged == own
         return
+    assert len(set(own)) > limit  # the draws reach more buckets than the limit: a real merge
     assert len(set(merged)) <= limit
     for a, m in zip(own, merged):
         assert all(x <= y for x, y in zip(a, m))  # every scene fits its merged bucket

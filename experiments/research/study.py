@@ -361,17 +361,15 @@ def table1_rows(records: Sequence[dict]) -> dict[str, dict[str, tuple[str, list[
     """{model: {family: (row, its records)}}: per model of the paper's Table 1 and family, the
     study row with at least 3 seeds and the lowest mean validation score (rows are chosen on
     the validation split, never on the test split the table shows)."""
-    out: dict[str, dict[str, tuple[str, list[dict]]]] = {}
+    best: dict[tuple[str, str], tuple[float, str, list[dict]]] = {}
     for dataset in sorted({r["dataset"] for r in records}):
-        groups = by_model([r for r in records if r["dataset"] == dataset])
-        for row, rs in groups.items():
-            model, score = rs[0]["model"], validation_score(rs)
-            if model not in PAPER_TABLE1 or len(rs) < 3 or score is None:
-                continue
-            held = out.setdefault(model, {}).get(dataset)
-            if held is None or score < validation_score(held[1]):
-                out[model][dataset] = (row, rs)
-    return {m: out[m] for m in PAPER_TABLE1 if m in out}
+        for row, rs in by_model([r for r in records if r["dataset"] == dataset]).items():
+            key, score = (rs[0]["model"], dataset), validation_score(rs)
+            if key[0] in PAPER_TABLE1 and len(rs) >= 3 and score is not None and (
+                    key not in best or score < best[key][0]):
+                best[key] = (score, row, rs)
+    return {m: {d: (row, rs) for (model, d), (_, row, rs) in best.items() if model == m}
+            for m in PAPER_TABLE1 if any(model == m for model, _ in best)}
 
 
 def _paper_cell(mean: float, std: float) -> str:
