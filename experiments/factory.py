@@ -112,3 +112,13 @@ def init_state(sim: Simulator, tx: optax.GradientTransformation, batch: ip.Batch
     """Fresh parameters, normalisers and optimiser state from the run seed."""
     variables = jax.jit(sim.init)(run_keys(seed)[0], *first_example(batch))
     return train_state(tx, variables, seed, ema)
+
+
+def abstract_state(sim: Simulator, tx: optax.GradientTransformation, batch: ip.Batch,
+                   seed: int, ema: bool = False) -> TrainState:
+    """The shapes and dtypes of `init_state` on the first local device, traced but not compiled
+    nor run: what a checkpoint restore fills (evaluation, `experiments.simulate`)."""
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    shapes = jax.eval_shape(lambda: init_state(sim, tx, batch, seed, ema))
+    return jax.tree_util.tree_map(
+        lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=device), shapes)

@@ -170,7 +170,8 @@ def load_run(run_dir: Path, step: int | None = None, data_dir: Path | None = Non
     template_eps = ip.run_episodes(config, ds.split("train"), spec, sim.model.hierarchy,
                                    limit=1, progress=False)
     template = ip.make_batch(template_eps, np.array([[0, 1]]))
-    state = ckpt.restore(step, factory.init_state(sim, factory.make_optimizer(config), template,
-                                                  config.train.seed, config.train.ema_decay > 0))
+    state = ckpt.restore(step, factory.abstract_state(sim, factory.make_optimizer(config),
+                                                      template, config.train.seed,
+                                                      config.train.ema_decay > 0))
     ckpt.close()
     return config, ds, spec, sim, {"params": factory.eval_params(state), "norm": state.norm}, step

@@ -1,4 +1,5 @@
-"""Device-side element geometry (jnp): volumes, areas, perimeters, centroids, normals, ordering.
+"""Element geometry: volumes, areas, perimeters, centroids, normals, ordering (jnp, device side;
+the volumes also take host numpy arrays, for readers and converters).
 
 All functions take element-gathered positions, work on any leading batch shape, are jit/vmap
 friendly and return finite values for degenerate or inverted elements. Padded vertex slots of an
@@ -33,9 +34,19 @@ def safe_norm(v: jnp.ndarray, axis: int = -1, keepdims: bool = False) -> jnp.nda
     return jnp.where(sq > _TINY, jnp.sqrt(jnp.maximum(sq, _TINY)), 0.0)
 
 
+def host_cast(x):
+    """A host numpy array in the dtype jax would compute it in (float32 unless x64 is on), so that
+    host and device volumes agree; a jax array or tracer unchanged."""
+    if isinstance(x, np.ndarray):
+        return x.astype(jax.dtypes.canonicalize_dtype(x.dtype), copy=False)
+    return x
+
+
 def cross(a: jnp.ndarray, b: jnp.ndarray, axis: int = -1) -> jnp.ndarray:
     """Cross product of the size-3 `axis`, written out (cheaper than jnp.cross on CPU for small
     trailing dims); `axis=0` for component-first arrays ([3, ...], see `maven_jax.contact`)."""
+    if isinstance(a, np.ndarray):
+        return np.cross(a, b, axis=axis)
     a0, a1, a2 = (jax.lax.index_in_dim(a, i, axis, keepdims=False) for i in range(3))
     b0, b1, b2 = (jax.lax.index_in_dim(b, i, axis, keepdims=False) for i in range(3))
     return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=axis)
@@ -43,11 +54,13 @@ def cross(a: jnp.ndarray, b: jnp.ndarray, axis: int = -1) -> jnp.ndarray:
 
 def det3(a: jnp.ndarray, b: jnp.ndarray, c: jnp.ndarray) -> jnp.ndarray:
     """Determinant of the 3x3 matrix with columns a, b, c (= a . (b x c))."""
-    return jnp.sum(a * cross(b, c), axis=-1)
+    return (a * cross(b, c)).sum(axis=-1)
 
 
 def tet_volume(x: jnp.ndarray) -> jnp.ndarray:
-    """Signed volume of tets, x [...,4,3]; positive for VTK order."""
+    """Signed volume of tets, x [...,4,3]; positive for VTK order. A host array is computed with
+    numpy (`host_cast`), so that readers and converters check volumes without compiling."""
+    x = host_cast(x)
     return (
         det3(x[..., 1, :] - x[..., 0, :], x[..., 2, :] - x[..., 0, :], x[..., 3, :] - x[..., 0, :])
         / 6.0
@@ -69,10 +82,13 @@ _HEX_DN = _hex_shape_gradients()
 
 
 def hex_volume(x: jnp.ndarray) -> jnp.ndarray:
-    """Signed volume of trilinear hexes, x [...,8,3] in VTK order; exact (2x2x2 Gauss of det J)."""
-    jac = jnp.einsum("gak,...ai->...gik", _HEX_DN.astype(x.dtype), x)  # [...,8,3(i),3(k)]
+    """Signed volume of trilinear hexes, x [...,8,3] in VTK order; exact (2x2x2 Gauss of det J).
+    A host array is computed with numpy (`host_cast`)."""
+    x = host_cast(x)
+    xp = np if isinstance(x, np.ndarray) else jnp
+    jac = xp.einsum("gak,...ai->...gik", _HEX_DN.astype(x.dtype), x)  # [...,8,3(i),3(k)]
     det = det3(jac[..., :, 0], jac[..., :, 1], jac[..., :, 2])
-    return jnp.sum(det, axis=-1) / 8.0
+    return det.sum(axis=-1) / 8.0
 
 
 def facet_vector_area(x: jnp.ndarray) -> jnp.ndarray:

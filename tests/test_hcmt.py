@@ -13,6 +13,7 @@ from test_simulator import (
     TINY_DATA,
     jitted,
     make_case,
+    random_variables,
     tiny_trajectory,
     trained_variables,
 )
@@ -83,7 +84,7 @@ def _reach(name: str, pts, scene, sample, blind: bool = False) -> float:
     """How far along the bar (z) a change of vertex 0's input changes the prediction (`blind`:
     with every coarse edge masked out)."""
     sim = Simulator(model_config(name, latent=16, layers=2), TINY_DATA)
-    variables = sim.init(jax.random.PRNGKey(0), scene, sample)
+    variables = random_variables(sim, scene, sample)
     (sc, x), _ = _inputs(sim, scene, sample, variables)
     if blind:
         x = x._replace(coarse=x.coarse._replace(mask=jnp.zeros_like(x.coarse.mask)))

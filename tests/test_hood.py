@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_simulator import TINY_DATA, jitted, make_case, tiny_trajectory
+from test_simulator import TINY_DATA, jitted, make_case, random_variables, tiny_trajectory
 
 from maven_jax.meshgen import hex_box
 from maven_jax.models.hood import split_layers
@@ -42,8 +42,7 @@ def _forward(name, scene, prev, pos, layers=5):
     v = scene.node_type.shape[0]
     fields = jnp.zeros((v, 0))
     wp = jnp.stack([prev, pos, pos])
-    variables = jitted(sim, "_init")(jax.random.PRNGKey(0), scene,
-                                     Sample(wp, jnp.zeros((2, v, 0))))
+    variables = random_variables(sim, scene, Sample(wp, jnp.zeros((2, v, 0))))
     out, _ = jitted(sim, "_forward")(variables, scene, prev, pos, pos, fields)
     return np.asarray(out)
 
@@ -114,7 +113,7 @@ def test_scanned_stages_equal_unrolled_blocks():
     cfg = dict(latent=16, layers=5)
     scanned = Simulator(model_config("hood", **cfg), TINY_DATA)
     unrolled = Simulator(model_config("hood", **cfg, scan_layers=False), TINY_DATA)
-    variables = scanned.init(jax.random.PRNGKey(0), scene, sample)
+    variables = random_variables(scanned, scene, sample)
     params = {k: ({f"processor_{i}": jax.tree_util.tree_map(lambda x, i=i: x[i], p["processor"])
                    for i in range(jax.tree_util.tree_leaves(p)[0].shape[0])}
                   if k.startswith("stage") else p) for k, p in variables["params"].items()}

@@ -32,7 +32,7 @@ def test_gmsh_box_with_physical_groups(tmp_path):
     assert len(mesh["mesh_pos"]) == len(node_tags)
     assert len(mesh["cells_tet"]) == len(tet_tags) and len(mesh["cells_hex"]) == 0
     vol = np.asarray(tet_volume(mesh["mesh_pos"][mesh["cells_tet"]]))
-    assert vol.sum() == pytest.approx(1.0, rel=1e-9)  # the box volume 2 x 1 x 0.5
+    assert vol.sum() == pytest.approx(1.0, rel=1e-6)  # the box volume 2 x 1 x 0.5, in float32
     assert np.all(vol > 0)
     np.testing.assert_array_equal(mesh["cell_sets"]["plate"]["cells_tet"],
                                   np.arange(len(tet_tags)))

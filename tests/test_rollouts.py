@@ -10,6 +10,7 @@ import jax
 import numpy as np
 import pytest
 from conftest import lstsq_scripted_fit
+from test_simulator import random_variables
 
 from experiments import input_pipeline as ip
 from experiments import metrics, rollouts
@@ -33,7 +34,7 @@ def setup():
     traj = scenes.mbd_scene(10, (1, 2, 4), (2.0, 6.0, 20.0)).traj
     sim = Simulator(model_config("maven", latent=8, layers=1), spec)
     eps = [_episode(traj, spec), _episode(traj, spec, frames=7)]  # two horizons, one bucket
-    variables = sim.init(jax.random.PRNGKey(0), eps[0].scene, ip.sample_at(eps[0], 1))
+    variables = random_variables(sim, eps[0].scene, ip.sample_at(eps[0], 1))
     return sim, eps, variables
 
 
@@ -78,7 +79,7 @@ def test_a_zero_correction_is_the_model_free_predictor_it_corrects(setup, target
     sim = Simulator(model_config("maven", latent=8, layers=1, target=target),
                     scenes.data_spec("mbd"))
     ep = eps[0]
-    variables = sim.init(jax.random.PRNGKey(1), ep.scene, ip.sample_at(ep, 1))
+    variables = random_variables(sim, ep.scene, ip.sample_at(ep, 1), seed=1)
     head = variables["params"]["decoder"]["pos_head"]
     variables["params"]["decoder"]["pos_head"] = jax.tree_util.tree_map(np.zeros_like, head)
     out = rollouts.run_rollouts(sim, variables, [ep])[0]
@@ -166,7 +167,7 @@ def test_pushforward_rolls_the_model_over_the_earlier_frames(setup):
     ep = eps[0]
     steps = np.arange(ep.num_frames, dtype=np.float32)[:, None, None]
     ep = ep._replace(world_pos=ep.world_pos[:1] + steps * np.float32(0.01))
-    variables = sim.init(jax.random.PRNGKey(1), ep.scene, ip.sample_at(ep, 1))
+    variables = random_variables(sim, ep.scene, ip.sample_at(ep, 1), seed=1)
     head = variables["params"]["decoder"]["pos_head"]
     variables["params"]["decoder"]["pos_head"] = jax.tree_util.tree_map(np.zeros_like, head)
     plain = ip.sample_at(ep, 5)

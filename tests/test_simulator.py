@@ -126,13 +126,38 @@ def scanned_and_unrolled_steps(name: str):
     return scanned, variables, scene, state, nxt, a, b
 
 
+def random_variables(sim: Simulator, scene, sample, seed: int = 0) -> dict:
+    """{"params", "norm"} in the tree, shapes and dtypes of `Simulator.init`, drawn on the host:
+    every kernel normal / sqrt(fan-in) (flax's default scale), biases normal x 0.1 (no unit
+    starts exactly at its kink), LayerNorm scales 1,
+    empty normalisers. The tests need parameters of the model's structure, not its initialiser,
+    whose random draws cost seconds of compiling per model (tests/test_nn.py tests `init`)."""
+    rng = np.random.default_rng(seed)
+    shapes = jax.eval_shape(sim._init, jax.random.PRNGKey(seed), scene, sample)
+
+    def draw(path, leaf):
+        name = path[-1].key
+        if name == "kernel":
+            return (rng.standard_normal(leaf.shape) / np.sqrt(leaf.shape[-2])).astype(leaf.dtype)
+        if name in ("bias", "in_bias"):
+            return (0.1 * rng.standard_normal(leaf.shape)).astype(leaf.dtype)
+        if name == "scale":
+            return np.ones(leaf.shape, leaf.dtype)
+        raise ValueError(f"random_variables: no rule for parameter {jax.tree_util.keystr(path)}")
+
+    params = jax.tree_util.tree_map_with_path(draw, shapes["params"])
+    norm = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shapes["norm"])
+    return {"params": params, "norm": norm}
+
+
 @functools.cache
 def trained_variables(sim: Simulator, seed: int = 0):
-    """init + normaliser statistics accumulated over `tiny_trajectory(seed)` with noise."""
+    """Parameters (`random_variables`) + normaliser statistics accumulated over
+    `tiny_trajectory(seed)` with noise."""
     traj = tiny_trajectory(seed)
     h = sim.model.hierarchy
     scene, sample = make_case(traj, hierarchy=h)
-    variables = sim.init(jax.random.PRNGKey(seed), scene, sample)
+    variables = random_variables(sim, scene, sample, seed)
     norm = variables["norm"]
     for t in range(1, traj["world_pos"].shape[0] - 1):
         for k in range(2):

@@ -19,7 +19,7 @@ from experiments import layout
 from experiments.checkpoint import Checkpointer
 from experiments.research import study
 
-STUDIES = {"mbd": {"command": "python -m experiments.research.study ...", "preset": "small",
+STUDIES = {"mbd": {"commands": ["python -m experiments.research.study ..."], "preset": "small",
                    "steps": 10}}
 
 
@@ -174,6 +174,17 @@ def test_a_variant_name_keeps_its_overrides(tmp_path):
                                          "model.latent=40; give the new overrides a new"):
         study.run_one(*args, ["model.latent=40"])
     assert not (tmp_path / "runs").exists()  # nothing was trained
+
+
+def test_a_family_keeps_every_command_that_trained_at_its_budget():
+    """Each invocation that trained adds its command once; `--report-only` adds none; a new
+    budget (preset or steps) starts the list again."""
+    base = {"commands": ["study A"], "preset": "small", "steps": 400}
+    assert study.study_commands(base, "study B", "small", 400) == ["study A", "study B"]
+    assert study.study_commands(base, "study A", "small", 400) == ["study A"]
+    assert study.study_commands(base, None, "small", 400) == ["study A"]
+    assert study.study_commands(base, "study B", "small", 1000) == ["study B"]
+    assert study.study_commands({}, None, "small", 400) == []
 
 
 def test_study_refuses_a_variant_without_overrides_and_an_unknown_override(capsys):
