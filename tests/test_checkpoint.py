@@ -309,3 +309,30 @@ def test_a_checkpoint_from_before_checksums_still_restores(tmp_path):
         manager.wait_until_finished()
     with Checkpointer(tmp_path, {"x": 1}) as ck:
         _assert_trees_equal(ck.restore(3, _state(0)), _state(3))
+
+
+def test_a_run_state_restores_into_its_abstract_shapes(tmp_path):
+    """`factory.abstract_state` (what `load_run` restores into: init traced, neither compiled nor
+    run) describes the state a run saves: a real `TrainState` (with its moving average) comes
+    back equal."""
+    from test_simulator import SMALL, TINY_DATA, make_case, random_variables, tiny_trajectory
+
+    from experiments import factory
+    from experiments import input_pipeline as ip
+    from maven_jax.scene import stack_scenes
+    from maven_jax.simulator import Simulator, model_config
+
+    config = get_config("mbd", "maven", "tiny")
+    sim = Simulator(model_config("maven", **SMALL), TINY_DATA)
+    scene, sample = make_case(tiny_trajectory())
+    batch = ip.Batch(stack_scenes([scene]), jax.tree_util.tree_map(lambda x: x[None], sample))
+    tx = factory.make_optimizer(config)
+    state = factory.train_state(tx, random_variables(sim, scene, sample, seed=3), seed=5, ema=True)
+    abstract = factory.abstract_state(sim, tx, batch, seed=5, ema=True)
+    device = jax.local_devices()[0]
+    for leaf in jax.tree_util.tree_leaves(abstract):
+        assert isinstance(leaf, jax.ShapeDtypeStruct) and leaf.sharding.device_set == {device}
+    with Checkpointer(tmp_path, config.to_dict()) as ck:
+        ck.save(4, state, valid_score=1.0)
+    with Checkpointer(tmp_path, config.to_dict()) as ck:
+        _assert_trees_equal(ck.restore(4, abstract), state)
