@@ -34,12 +34,12 @@ def safe_norm(v: jnp.ndarray, axis: int = -1, keepdims: bool = False) -> jnp.nda
     return jnp.where(sq > _TINY, jnp.sqrt(jnp.maximum(sq, _TINY)), 0.0)
 
 
-def host_cast(x):
-    """A host numpy array in the dtype jax would compute it in (float32 unless x64 is on), so that
-    host and device volumes agree; a jax array or tracer unchanged."""
+def _namespace(x):
+    """(x, numpy) for a host array, cast to the dtype jax would compute it in (float32 unless x64
+    is on) so that host and device volumes agree; (x, jnp) for a jax array or tracer."""
     if isinstance(x, np.ndarray):
-        return x.astype(jax.dtypes.canonicalize_dtype(x.dtype), copy=False)
-    return x
+        return x.astype(jax.dtypes.canonicalize_dtype(x.dtype), copy=False), np
+    return x, jnp
 
 
 def cross(a: jnp.ndarray, b: jnp.ndarray, axis: int = -1) -> jnp.ndarray:
@@ -59,8 +59,8 @@ def det3(a: jnp.ndarray, b: jnp.ndarray, c: jnp.ndarray) -> jnp.ndarray:
 
 def tet_volume(x: jnp.ndarray) -> jnp.ndarray:
     """Signed volume of tets, x [...,4,3]; positive for VTK order. A host array is computed with
-    numpy (`host_cast`), so that readers and converters check volumes without compiling."""
-    x = host_cast(x)
+    numpy (`_namespace`), so that readers and converters check volumes without compiling."""
+    x, _ = _namespace(x)
     return (
         det3(x[..., 1, :] - x[..., 0, :], x[..., 2, :] - x[..., 0, :], x[..., 3, :] - x[..., 0, :])
         / 6.0
@@ -83,9 +83,8 @@ _HEX_DN = _hex_shape_gradients()
 
 def hex_volume(x: jnp.ndarray) -> jnp.ndarray:
     """Signed volume of trilinear hexes, x [...,8,3] in VTK order; exact (2x2x2 Gauss of det J).
-    A host array is computed with numpy (`host_cast`)."""
-    x = host_cast(x)
-    xp = np if isinstance(x, np.ndarray) else jnp
+    A host array is computed with numpy (`_namespace`)."""
+    x, xp = _namespace(x)
     jac = xp.einsum("gak,...ai->...gik", _HEX_DN.astype(x.dtype), x)  # [...,8,3(i),3(k)]
     det = det3(jac[..., :, 0], jac[..., :, 1], jac[..., :, 2])
     return det.sum(axis=-1) / 8.0

@@ -62,6 +62,21 @@ class TestVolumes(chex.TestCase):
         np.testing.assert_allclose(vol, ConvexHull(corners).volume, rtol=1e-5)
 
 
+def test_host_arrays_get_the_device_volumes_without_compiling():
+    """A float64 numpy array (a reader's or converter's) is computed with numpy in float32, as
+    jax would: the same signed volumes as the jitted device path, on jittered, inverted and
+    nearly flat cells, as a numpy array."""
+    rng = np.random.default_rng(4)
+    hexes = UNIT_HEX + 0.2 * rng.standard_normal((50, 8, 3))
+    hexes[:5] = hexes[:5, [0, 3, 2, 1, 4, 7, 6, 5]]  # inverted
+    hexes[5:10, 4:] = hexes[5:10, :4] + [0.0, 0.0, 1e-4]  # nearly flat
+    for volume, cells in ((geometry.hex_volume, hexes), (geometry.tet_volume, hexes[:, :4])):
+        host = volume(cells)
+        assert isinstance(host, np.ndarray) and host.dtype == np.float32
+        np.testing.assert_allclose(host, jax.jit(volume)(jnp.asarray(cells)), rtol=1e-5,
+                                   atol=1e-7)
+
+
 def test_trilinear_hex_with_warped_faces_matches_fine_subdivision():
     rng = np.random.default_rng(0)
     corners = UNIT_HEX + 0.25 * rng.standard_normal((8, 3))

@@ -129,9 +129,9 @@ def scanned_and_unrolled_steps(name: str):
 def random_variables(sim: Simulator, scene, sample, seed: int = 0) -> dict:
     """{"params", "norm"} in the tree, shapes and dtypes of `Simulator.init`, drawn on the host:
     every kernel normal / sqrt(fan-in) (flax's default scale), biases normal x 0.1 (no unit
-    starts exactly at its kink), LayerNorm scales 1,
-    empty normalisers. The tests need parameters of the model's structure, not its initialiser,
-    whose random draws cost seconds of compiling per model (tests/test_nn.py tests `init`)."""
+    starts exactly at its kink), LayerNorm scales 1, empty normalisers. The tests need parameters
+    of the model's structure, not its initialiser, whose random draws cost seconds of compiling
+    per model (tests/test_nn.py tests `init`)."""
     rng = np.random.default_rng(seed)
     shapes = jax.eval_shape(sim._init, jax.random.PRNGKey(seed), scene, sample)
 
