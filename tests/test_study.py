@@ -187,6 +187,13 @@ def test_a_family_keeps_every_command_that_trained_at_its_budget():
     assert study.study_commands({}, None, "small", 400) == []
 
 
+def test_a_study_file_with_one_command_per_family_reads_as_a_list(tmp_path):
+    old = {"runs": [], "studies": {"mbd": {"command": "study A", "preset": "small", "steps": 10}}}
+    (tmp_path / "study.json").write_text(json.dumps(old))
+    assert study.recorded_studies(tmp_path) == {
+        "mbd": {"commands": ["study A"], "preset": "small", "steps": 10}}
+
+
 def test_study_refuses_a_variant_without_overrides_and_an_unknown_override(capsys):
     for argv, message in [(["--variant", "x"], "--variant NAME and --overrides"),
                           (["--variant", "fit", "--overrides", "model.layers=2"], "not 'fit'"),

@@ -459,9 +459,14 @@ def write_report(records: Sequence[dict], docs: Path, studies: dict[str, dict]) 
 
 
 def recorded_studies(docs: Path) -> dict[str, dict]:
-    """The `studies` of an existing docs/study.json (none: {})."""
+    """The `studies` of an existing docs/study.json (none: {}); a file written before the list of
+    commands holds its one `command` as that list."""
     path = docs / "study.json"
-    return json.loads(path.read_text()).get("studies", {}) if path.exists() else {}
+    studies = json.loads(path.read_text()).get("studies", {}) if path.exists() else {}
+    for study in studies.values():
+        if "command" in study:
+            study["commands"] = [study.pop("command")]
+    return studies
 
 
 def study_commands(recorded: dict, command: str | None, preset: str, steps: int) -> list[str]:
