@@ -1,10 +1,11 @@
 """Train a learned simulator: `python -m experiments.train --dataset mbd --model maven --run DIR`.
 
 Generates the dataset with the ground-truth generator when `--data` is missing or empty, trains
-(one jitted step: value_and_grad of the batch-mean of a vmapped per-scene loss, Adam with an
-exponential decay lr_init -> lr_final over the run, donated state), checkpoints, then evaluates
-on the test split and draws the pictures. Data parallel over all devices: the batch axis is
-sharded over a 1-D device mesh, the state replicated; XLA inserts the gradient all-reduce.
+(one jitted step: value_and_grad of the batch-mean of a vmapped per-scene loss, taken
+`train.microbatch` scenes at a time, Adam with an exponential decay lr_init -> lr_final over the
+run, donated state), checkpoints, then evaluates on the test split and draws the pictures. Data
+parallel over all devices: the batch axis is sharded over a 1-D device mesh, the state
+replicated; XLA inserts the gradient all-reduce.
 
 Several processes (machines) train one run with `jax.distributed` when asked (`--distributed`,
 `--coordinator`, `--num-processes`, `--process-id`; `init_distributed`): the mesh spans every
@@ -92,14 +93,69 @@ def _batch_loss(sim: Simulator, params, norm, batch: ip.Batch, rng):
     return jnp.mean(losses), jax.tree_util.tree_map(jnp.mean, aux)
 
 
-def make_train_step(sim: Simulator, tx: optax.GradientTransformation, ema_decay: float = 0.0):
+def microbatched_value_and_grad(fn, params, batch, microbatch: int = 0):
+    """((value, aux), gradient) of `fn(params, batch) -> (value, aux)`, where `value` is a sum
+    over the leading (scene) axis of `batch` and `aux` has that axis first, taken `microbatch`
+    scenes at a time.
+
+    0 (or the batch size) differentiates the whole batch at once. Otherwise a `lax.scan` over
+    B / microbatch chunks sums the chunks' values and gradients and concatenates their aux: the
+    same result up to float round-off, with one chunk's activations live at a time instead of
+    the whole batch's, which on a CPU keeps the reverse pass in cache (docs/perf_findings.md).
+    Chunk j holds scenes j, j + B/m, ...: with the batch axis sharded over devices in contiguous
+    blocks, every chunk still spans all of them."""
+    size = jax.tree_util.tree_leaves(batch)[0].shape[0]
+    grad_fn = jax.value_and_grad(fn, has_aux=True)
+    if not microbatch or microbatch >= size:
+        return grad_fn(params, batch)
+    if size % microbatch:
+        raise ValueError(f"train.microbatch {microbatch} does not divide the batch of {size}")
+    count = size // microbatch
+    chunks = jax.tree_util.tree_map(
+        lambda x: jnp.swapaxes(x.reshape(microbatch, count, *x.shape[1:]), 0, 1), batch)
+
+    def body(total, chunk):
+        (value, aux), grads = grad_fn(params, chunk)
+        return jax.tree_util.tree_map(jnp.add, total, (value, grads)), aux
+
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, (jax.eval_shape(fn, params, batch)[0],
+                                                    params))
+    (value, grads), aux = jax.lax.scan(body, zeros, chunks)
+    # aux [count, microbatch, ...] back to the batch's scene order
+    aux = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1).reshape(size, *x.shape[2:]),
+                                 aux)
+    return (value, aux), grads
+
+
+def _batch_value_and_grad(sim: Simulator, params, norm, batch: ip.Batch, rng,
+                          microbatch: int = 0):
+    """((loss, aux), gradient) of `_batch_loss` (the same per-scene noise keys), taken
+    `microbatch` scenes at a time (`microbatched_value_and_grad`)."""
+    size = batch.sample.world_pos.shape[0]
+    keys = jax.random.split(rng, size)
+
+    def summed(p, chunk):
+        losses, aux = jax.vmap(lambda scene, sample, key: sim.loss(
+            {"params": p, "norm": norm}, scene, sample, key))(*chunk)
+        return jnp.sum(losses), aux
+
+    (loss, aux), grads = microbatched_value_and_grad(
+        summed, params, (batch.scene, batch.sample, keys), microbatch)
+    mean = lambda x: x / size
+    return ((mean(loss), jax.tree_util.tree_map(jnp.mean, aux)),
+            jax.tree_util.tree_map(mean, grads))
+
+
+def make_train_step(sim: Simulator, tx: optax.GradientTransformation, ema_decay: float = 0.0,
+                    microbatch: int = 0):
     """Jitted (state, batch) -> (state, metrics); the input state's buffers are donated. The
-    parameters' moving average (`ema_decay`) follows each update when the state keeps one."""
+    gradient is taken `microbatch` scenes at a time (`_batch_value_and_grad`); the parameters'
+    moving average (`ema_decay`) follows each update when the state keeps one."""
 
     def step(state: TrainState, batch: ip.Batch):
         rng = jax.random.fold_in(state.rng, state.step)
-        (loss, aux), grads = jax.value_and_grad(
-            lambda p: _batch_loss(sim, p, state.norm, batch, rng), has_aux=True)(state.params)
+        (loss, aux), grads = _batch_value_and_grad(sim, state.params, state.norm, batch, rng,
+                                                   microbatch)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), "aux": aux}
@@ -319,7 +375,7 @@ def train(config: ml_collections.ConfigDict, run_dir: str | Path, data_dir: str 
     start = int(state.step)
     log = JsonlLog(run_dir / LOG_NAME, keep_until=start if latest is not None else None,
                    writer=primary)
-    step_fn = make_train_step(trainer.sim, trainer.tx, t.ema_decay)
+    step_fn = make_train_step(trainer.sim, trainer.tx, t.ema_decay, t.microbatch)
     valid_sim = make_simulator(config, dataclasses.replace(trainer.spec, noise_std=0.0))
     valid_fn = make_valid_loss(valid_sim)
     mesh = ip.local_sharding(trainer.sharding)  # validation: each process alone, same result
@@ -486,6 +542,10 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, ml_collections.ConfigDict
             p.error(f"train.{key} must be at least 1, got {config.train[key]}")
     if not 0.0 <= config.train.ema_decay < 1.0:
         p.error(f"train.ema_decay must be in [0, 1), got {config.train.ema_decay}")
+    if config.train.microbatch < 0 or (config.train.microbatch
+                                       and config.train.batch_size % config.train.microbatch):
+        p.error(f"train.microbatch must be 0 or divide train.batch_size "
+                f"({config.train.batch_size}), got {config.train.microbatch}")
     args.run = Path(args.run or default_run_dir(args.dataset, args.model))
     args.data = Path(args.data or default_data_dir(args.dataset))
     return args, config

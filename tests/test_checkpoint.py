@@ -112,15 +112,15 @@ def test_config_mismatch_is_refused_by_name(tmp_path):
 def test_a_config_written_before_a_key_existed_reads_it_as_it_was_trained():
     """A run or checkpoint config from before `ADDED_KEYS` existed: no scripted fit (although
     mbd's default now has it), the looped scan, float32 products, 1-hidden-layer processor MLPs,
-    every scene in its own padding bucket."""
+    every scene in its own padding bucket, the whole batch's gradient at once."""
     old = get_config("mbd", "maven", "tiny").to_dict()
     for key in ADDED_KEYS:
         group, leaf = key.split(".")
         del old[group][leaf]
     config = config_from_dict(old)
     assert (config.model.scripted_fit, config.model.scan_unroll, config.model.matmul_dtype,
-            config.model.processor_mlp_layers, config.data.max_buckets) == (
-        False, 1, "float32", 1, 0)
+            config.model.processor_mlp_layers, config.data.max_buckets,
+            config.train.microbatch) == (False, 1, "float32", 1, 0, 0)
     assert get_config("mbd", "maven", "tiny").model.scripted_fit  # what a new run gets
     assert config_differences(old, config.to_dict()) == []
     now = get_config("mbd", "maven", "tiny").to_dict()

@@ -26,8 +26,11 @@ from test_simulator import (
     trained_variables,
 )
 
+from experiments import factory, train
+from experiments.input_pipeline import Batch
 from maven_jax.models import REGISTRY, get_model
 from maven_jax.models.base import SEARCHES
+from maven_jax.scene import stack_scenes
 from maven_jax.simulator import DataSpec, Simulator, model_config
 
 NAMES = sorted(REGISTRY)
@@ -185,6 +188,66 @@ def test_gradients_finite_on_a_batch(name):
     leaves = jax.tree_util.tree_leaves(grads["params"])
     assert all(np.isfinite(leaf).all() for leaf in leaves)
     assert sum(float(np.square(leaf).sum()) for leaf in leaves) > 0
+
+
+def _mixed_batch(name: str) -> Batch:
+    """Four scenes of different real sizes (with and without the tet box) in one bucket."""
+    first = _case(name, tiny_trajectory(seed=0))
+    cases = [first] + [_case(name, tiny_trajectory(seed=s, tets=s % 2 == 0),
+                             bucket=first[0].bucket) for s in (1, 2, 3)]
+    assert len({int(np.asarray(c[0].vertex_mask).sum()) for c in cases}) == 2
+    return Batch(stack_scenes([c[0] for c in cases]),
+                 jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[c[1] for c in cases]))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_microbatched_gradient_equals_the_whole_batch(name):
+    """The training gradient taken 2 scenes at a time (`train.microbatch`) is the whole vmapped
+    batch's, and so are the loss and its aux scalars: the same noise keys per scene, only the
+    order of the sums differs."""
+    sim = _sim(name)
+    variables = trained_variables(sim)
+    batch = _mixed_batch(name)
+
+    def value_and_grad(microbatch):
+        fn = lambda p: train._batch_value_and_grad(sim, p, variables["norm"], batch,
+                                                   jax.random.PRNGKey(3), microbatch)
+        return jax.device_get(jax.jit(fn)(variables["params"]))
+
+    (loss, aux), grads = value_and_grad(0)
+    (loss_m, aux_m), grads_m = value_and_grad(2)
+    np.testing.assert_allclose(loss_m, loss, rtol=1e-5)
+    chex.assert_trees_all_close(aux_m, aux, rtol=1e-5, atol=1e-6)
+    scale = max(float(np.abs(g).max()) for g in jax.tree_util.tree_leaves(grads))
+    chex.assert_trees_all_close(grads_m, grads, rtol=1e-4, atol=1e-5 * scale)
+    assert scale > 0
+    with pytest.raises(ValueError, match="does not divide the batch of 4"):
+        train._batch_value_and_grad(sim, variables["params"], variables["norm"], batch,
+                                    jax.random.PRNGKey(3), 3)
+
+
+def test_microbatched_training_follows_the_same_loss_curve():
+    """The pipeline's train step with the gradient 1 and 2 scenes at a time trains the same
+    run as with the whole batch at once: the loss curve and the final parameters agree to
+    float round-off over 10 steps (noise on, so the per-scene keys must match too). Plain SGD:
+    Adam would scale the round-off gradient of a bias that feeds a softmax (zero in exact
+    arithmetic) up to lr-sized steps."""
+    sim = _sim("maven")
+    batch = _mixed_batch("maven")
+    tx = optax.sgd(1e-2)
+    init = factory.train_state(tx, trained_variables(sim), seed=0)
+    curves, finals = {}, {}
+    for microbatch in (0, 1, 2):
+        step, losses = train.make_train_step(sim, tx, microbatch=microbatch), []
+        state = jax.tree_util.tree_map(jnp.copy, init)  # the step donates its state
+        for _ in range(10):
+            state, metrics = step(state, batch)
+            losses.append(float(metrics["loss"]))
+        curves[microbatch], finals[microbatch] = np.array(losses), jax.device_get(state.params)
+    assert curves[0][-1] < curves[0][0]
+    for microbatch in (1, 2):
+        np.testing.assert_allclose(curves[microbatch], curves[0], rtol=1e-4)
+        chex.assert_trees_all_close(finals[microbatch], finals[0], atol=1e-5)
 
 
 @pytest.mark.parametrize("name", network_class_representatives())

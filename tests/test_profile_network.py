@@ -25,9 +25,11 @@ def test_a_traced_matmul_is_a_dot_op_with_its_source():
 
 
 def test_training_step_parts_are_each_timed(profile_training_step, capsys):
-    """`--train B`: every part of the training step is timed (no timing is compared: the
-    figures belong to docs/perf_findings.md), then the gradient's ops by kind."""
-    profile_training_step(["--model", "maven@8x1", "--train", "2", "--calls", "2", "--top", "3"])
+    """`--train B --microbatch M`: every part of the training step, gradients M windows at a
+    time, is timed (no timing is compared: the figures belong to docs/perf_findings.md), then
+    the gradient's ops by kind."""
+    profile_training_step(["--model", "maven@8x1", "--train", "2", "--microbatch", "1",
+                           "--calls", "2", "--top", "3"])
     out = capsys.readouterr().out
     ms = {m.group(2): float(m.group(1))
           for m in re.finditer(r"^ *([\d.]+) ms  ([a-z +]+)$", out, re.MULTILINE)}
@@ -35,4 +37,5 @@ def test_training_step_parts_are_each_timed(profile_training_step, capsys):
              "loss value and gradient", "whole training step")
     assert set(parts) <= set(ms), out
     assert all(ms[p] > 0 for p in parts), ms
+    assert "training step at batch 2, microbatch 1" in out
     assert "ms of op (thread) time per call" in out and "by op kind (" in out

@@ -46,7 +46,8 @@ def _final_state(run: Path):
 def test_cli_rejects_unknown_names(capsys):
     for args, known in ((["--dataset", "xyz"], "mbd, dp, cg"),
                         (["--model", "gnn"], "maven, mgn, fignet, maven_a, maven_b, maven_c"),
-                        (["--config.train.stepz=3"], "unknown key 'train.stepz'")):
+                        (["--config.train.stepz=3"], "unknown key 'train.stepz'"),
+                        (["--config.train.microbatch=3"], "divide train.batch_size (8), got 3")):
         with pytest.raises(SystemExit):
             train.parse_args(args)
         assert known in capsys.readouterr().err
@@ -233,10 +234,11 @@ def test_resume_refuses_another_config_or_a_missing_flag(reference, tmp_path):
 
 @pytest.mark.parametrize("dataset", ["dp", "cg"])
 def test_dp_and_cg_train_end_to_end_like_mbd(tmp_path, dataset, train_cli):
-    """`make train DATASET=dp|cg` works the same way: generate, fit the contact capacity, train,
-    checkpoint, evaluate (tiny preset, 4 steps)."""
+    """`make train DATASET=dp|cg` works the same way: generate, fit the contact capacity, train
+    (the gradient 2 scenes at a time, as the `small` preset takes it), checkpoint, evaluate
+    (tiny preset, 4 steps)."""
     args = ["--dataset", dataset, "--steps", "4", "--run", str(tmp_path / "run"), "--data",
-            str(tmp_path / "data")]
+            str(tmp_path / "data"), "--config.train.microbatch=2"]
     proc = train_cli(args, tmp_path / "xla", timeout=900)  # its --dataset replaces mbd
     assert proc.returncode == 0, proc.stderr[-3000:]
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
@@ -245,6 +247,7 @@ def test_dp_and_cg_train_end_to_end_like_mbd(tmp_path, dataset, train_cli):
     assert ("stress" in m["rmse_all"]) == (dataset == "dp")  # cg has no field head
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["data"]["contact_capacity"] > 0  # fitted from the generated training data
+    assert config["train"]["microbatch"] == 2
 
 
 def test_ema_update_closed_form():

@@ -62,21 +62,23 @@ MODELS = {name: dict(latent=m.latent, layers=m.layers) for name, m in REGISTRY.i
 SMALL_STEPS = {"mbd": 1000, "dp": 400, "cg": 400}
 
 # Per preset: model size as (latent divisor, layers), training budget (steps, or steps per
-# dataset) and the generator preset of its dataset (split sizes:
-# `data_tools.families.DEFAULT_SPLITS`). Learning rate: Adam,
+# dataset), the generator preset of its dataset (split sizes:
+# `data_tools.families.DEFAULT_SPLITS`) and the scenes per gradient chunk (`train.microbatch`:
+# on a CPU 2 at a time keep the reverse pass in cache, docs/perf_findings.md; a GPU takes the
+# whole batch at once; `tiny`, whose tests compare loss curves across devices, too). Learning rate: Adam,
 # exponential decay lr[0] -> lr[1] over the run (paper: 1e-4 -> 1e-5 over 1M steps). The
 # `small` preset (MAVEN 32 x 3, 1,000 steps at 1e-3 -> 1e-4) is what the measurements in
 # docs/training.md chose for two CPU cores: the checkpoint is picked by validation rollout error.
 PRESETS = {
     "paper": dict(latent_div=1, layers=15, steps=1_000_000, lr=(1e-4, 1e-5), norm_warmup=1000,
                   checkpoint_every=10_000, log_every=100, valid_batches=16, gen="paper",
-                  matmul_dtype="bfloat16"),
+                  matmul_dtype="bfloat16", microbatch=0),
     "small": dict(latent_div=3, layers=3, steps=SMALL_STEPS, lr=(1e-3, 1e-4), norm_warmup=20,
                   checkpoint_every=100, log_every=10, valid_batches=4, gen="small",
-                  matmul_dtype="float32"),
+                  matmul_dtype="float32", microbatch=2),
     "tiny": dict(latent_div=6, layers=2, steps=30, lr=(1e-4, 1e-5), norm_warmup=2,
                  checkpoint_every=10, log_every=1, valid_batches=1, gen="tiny",
-                 matmul_dtype="float32"),
+                 matmul_dtype="float32", microbatch=0),
 }
 
 
@@ -148,6 +150,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "minutes": 0.0,  # wall-clock training budget (0 = none): stops early, checkpointed
             "pushforward": 0,  # model-rolled frames before each trained step (0 = plain one-step)
             "ema_decay": 0.0,  # > 0: validate, choose and evaluate a moving average of the params
+            "microbatch": p["microbatch"],  # scenes per gradient chunk (0 = all at once)
             "prefetch": 2,
             "steps_changes": (),  # ((step, total before), ...): each resume that changed steps
         },
@@ -166,15 +169,17 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
 # existed was trained with: `config_from_dict` and the checkpoint check read an absent key so.
 ADDED_KEYS = {"model.scripted_fit": False, "model.scan_unroll": 1,
               "model.matmul_dtype": "float32", "model.processor_mlp_layers": 1,
-              "train.steps_changes": (), "data.max_buckets": 0}
+              "train.steps_changes": (), "data.max_buckets": 0,
+              "train.microbatch": 0}
 
 # Keys that may change between a checkpoint and a resumed run: those that do not affect the
-# result, and the total `train.steps` (`--resume --steps N`, N at least the checkpoint's step)
+# result beyond float round-off (`model.scan_unroll` and `train.microbatch` change the order of
+# sums only), and the total `train.steps` (`--resume --steps N`, N at least the checkpoint's step)
 # with its record `train.steps_changes`, which `factory.lr_schedule` continues from the resumed
 # step (`factory.resumed_steps_changes`; docs/training.md, "Training longer").
 RESUMABLE_KEYS = ("train.checkpoint_every", "train.keep", "train.log_every", "train.prefetch",
-                  "train.minutes", "model.scan_unroll", "eval", "generate", "train.steps",
-                  "train.steps_changes")
+                  "train.minutes", "model.scan_unroll", "train.microbatch", "eval", "generate",
+                  "train.steps", "train.steps_changes")
 
 
 def _parse_value(text: str):

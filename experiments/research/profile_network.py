@@ -2,7 +2,7 @@
 a benchmark scene, summed per fused XLA op.
 
     python -m experiments.research.profile_network [--model maven] [--scene mbd] [--calls 5]
-                                                   [--top 20] [--train B]
+                                                   [--top 20] [--train B [--microbatch M]]
 
 Prints the ms per call of the `--top` fused ops (with the HLO op they belong to, from the
 compiled module's metadata) and the share of the dot fusions (`ynn_fusion`, `dot`) in the sum,
@@ -75,9 +75,12 @@ def op_sources(hlo_text: str) -> dict[str, str]:
     return out
 
 
-def train_parts(sim, variables: dict, ep: ip.Episode, batch_size: int, repeats: int):
+def train_parts(sim, variables: dict, ep: ip.Episode, batch_size: int, repeats: int,
+                microbatch: int = 0):
     """({part: median ms}, the network's jitted gradient, its args) of the training step on
-    `batch_size` windows of `ep`: where a step's time goes, each part jitted alone."""
+    `batch_size` windows of `ep`, gradients taken `microbatch` windows at a time as the training
+    step takes them (`train.microbatched_value_and_grad`): where a step's time goes, each part
+    jitted alone."""
     windows = np.array([[0, 1 + t % (ep.num_frames - 2)] for t in range(batch_size)])
     batch = jax.device_put(ip.make_batch([ep], windows))
     rng = jax.random.PRNGKey(0)
@@ -86,10 +89,14 @@ def train_parts(sim, variables: dict, ep: ip.Episode, batch_size: int, repeats: 
     x = inputs(batch.scene, batch.sample)
     forward = lambda p, x: jax.vmap(lambda xi: sim.network.apply({"params": p}, *xi))(x)
     net = jax.jit(forward)
-    net_grad = jax.jit(jax.grad(lambda p, x: sum(jnp.sum(o) for o in forward(p, x))))
+    summed = lambda p, x: (sum(jnp.sum(o) for o in forward(p, x)),
+                           jnp.zeros(jax.tree_util.tree_leaves(x)[0].shape[0]))
+    net_grad = jax.jit(lambda p, x: train.microbatched_value_and_grad(summed, p, x, microbatch)[1])
     loss = lambda p: train._batch_loss(sim, p, variables["norm"], batch, rng)[0]
+    loss_grad = lambda p: train._batch_value_and_grad(sim, p, variables["norm"], batch, rng,
+                                                      microbatch)
     tx = optax.adam(1e-4)
-    step = train.make_train_step(sim, tx)
+    step = train.make_train_step(sim, tx, microbatch=microbatch)
     state = [factory.train_state(tx, jax.tree_util.tree_map(jnp.copy, variables), seed=0)]
 
     def whole_step():  # the step donates its state: carry the new one
@@ -100,7 +107,7 @@ def train_parts(sim, variables: dict, ep: ip.Episode, batch_size: int, repeats: 
     parts = {"features + contact search": (inputs, batch.scene, batch.sample),
              "network forward": (net, params, x), "network gradient": (net_grad, params, x),
              "loss": (jax.jit(loss), params),
-             "loss value and gradient": (jax.jit(jax.value_and_grad(loss)), params),
+             "loss value and gradient": (jax.jit(loss_grad), params),
              "whole training step": (whole_step,)}
     ms = {k: 1e3 * timing.median_time(fn, *a, repeats=repeats) for k, (fn, *a) in parts.items()}
     return ms, net_grad, (params, x)
@@ -114,14 +121,17 @@ def main(argv=None) -> None:
     p.add_argument("--top", type=int, default=20)
     p.add_argument("--train", type=int, default=0, metavar="B",
                    help="profile the training step's network gradient over B windows")
+    p.add_argument("--microbatch", type=int, default=0, metavar="M",
+                   help="with --train: gradients M windows at a time (train.microbatch)")
     a = p.parse_args(argv)
     sim = records.simulator(a.model, a.scene)
     ep = scenes.episode(scenes.SCENES[a.scene](), sim.spec, sim.model.hierarchy)
     ep = ip.with_capacity([ep], ip.fit_capacity([ep], sim, progress=False))[0]
     variables = scenes.init_variables(sim, ep)
     if a.train:
-        ms, net, args = train_parts(sim, variables, ep, a.train, a.calls)
-        print(f"{a.model} on {a.scene}, training step at batch {a.train} (median of {a.calls}):")
+        ms, net, args = train_parts(sim, variables, ep, a.train, a.calls, a.microbatch)
+        print(f"{a.model} on {a.scene}, training step at batch {a.train}, microbatch "
+              f"{a.microbatch} (median of {a.calls}):")
         for part, t in ms.items():
             print(f"{t:8.1f} ms  {part}")
     else:

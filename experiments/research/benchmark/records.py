@@ -63,6 +63,7 @@ class Options(NamedTuple):
     repeats: int = 5  # median over this many rollouts / step calls
     train_steps: int = 3  # timed training steps (after one warm-up step)
     train_batch: int = get_config().train.batch_size  # windows per timed training step
+    train_microbatch: int = get_config().train.microbatch  # windows per gradient chunk
     fem_steps: int | None = None  # ground-truth solver load steps (None = all, 0 = skip)
     latent: int | None = None  # None = the model's paper width
     layers: int | None = None  # None = 15
@@ -94,16 +95,16 @@ def simulator(model: str, family: str, latent: int | None = None,
 
 
 def train_rate(sim: Simulator, variables: dict, ep: ip.Episode, steps: int,
-               batch: int) -> tuple[float, float]:
+               batch: int, microbatch: int = 0) -> tuple[float, float]:
     """(steps/s, seconds of the first step = compile + one run) of the pipeline's jitted
-    training step at `batch` windows of `ep` (state donated), from `variables` (no second init
-    compile)."""
+    training step at `batch` windows of `ep`, the gradient `microbatch` windows at a time
+    (state donated), from `variables` (no second init compile)."""
     windows = np.array([[0, 1 + t % (ep.num_frames - 2)] for t in range(batch)])
     batch = jax.device_put(ip.make_batch([ep], windows))
     tx = optax.adam(1e-4)
     v = jax.tree_util.tree_map(jnp.copy, variables)  # the step donates its state
     state = factory.train_state(tx, v, seed=0)
-    step = train.make_train_step(sim, tx)
+    step = train.make_train_step(sim, tx, microbatch=microbatch)
     t0 = time.perf_counter()
     state, metrics = jax.block_until_ready(step(state, batch))
     first_s = time.perf_counter() - t0
@@ -147,7 +148,7 @@ def bench_record(model: str, bench: BenchScene, opts: Options, device: str) -> d
     part_ms = split_ms(sim, variables, ep, opts.repeats)
     lap("split")
     steps_per_s, train_first_s = train_rate(sim, variables, ep, opts.train_steps,
-                                            opts.train_batch)
+                                            opts.train_batch, opts.train_microbatch)
     lap("train")
     gflops = flops / 1e9
     return {

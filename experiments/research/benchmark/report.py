@@ -36,7 +36,8 @@ METHOD = (
     "models), its contact search and its network (encoders, L message-passing layers, decoder), "
     "each jitted alone on the first step's inputs.",
     "train steps/s: the training pipeline's jitted step (value_and_grad of the vmapped loss over "
-    "the run's `train_batch` windows, Adam, state donated), median after one warm-up step.",
+    "the run's `train_batch` windows, `train_microbatch` at a time, Adam, state donated), median "
+    "after one warm-up step.",
     "Contact pair slots: sized from the scene's own frames as training sizes them from the "
     f"training split (`input_pipeline.fit_capacity`: {ip.CAPACITY_MARGIN} x the most pairs, "
     "bucketed); the bucket column `contacts` of the JSON records them.",
