@@ -65,8 +65,8 @@ SMALL_STEPS = {"mbd": 1000, "dp": 400, "cg": 400}
 # dataset), the generator preset of its dataset (split sizes:
 # `data_tools.families.DEFAULT_SPLITS`) and the scenes per gradient chunk (`train.microbatch`:
 # on a CPU 2 at a time keep the reverse pass in cache, docs/perf_findings.md; a GPU takes the
-# whole batch at once; `tiny`, whose tests compare loss curves across devices, too). Learning rate: Adam,
-# exponential decay lr[0] -> lr[1] over the run (paper: 1e-4 -> 1e-5 over 1M steps). The
+# whole batch at once; `tiny`, whose tests compare loss curves across devices, too). Learning
+# rate: Adam, exponential decay lr[0] -> lr[1] over the run (paper: 1e-4 -> 1e-5 over 1M steps). The
 # `small` preset (MAVEN 32 x 3, 1,000 steps at 1e-3 -> 1e-4) is what the measurements in
 # docs/training.md chose for two CPU cores: the checkpoint is picked by validation rollout error.
 PRESETS = {
