@@ -61,6 +61,12 @@ MODELS = {name: dict(latent=m.latent, layers=m.layers) for name, m in REGISTRY.i
 # validation score was at its best by step 100 (docs/training.md).
 SMALL_STEPS = {"mbd": 1000, "dp": 400, "cg": 400}
 
+# The `small` preset's pushforward frames per dataset (`train.pushforward`: the trained step
+# starts from the model's own rollout of k earlier frames): on mbd, with the correction to the
+# scripted fit as the target, 2 frames are what brought the 3-seed mean below the fit alone
+# over the first 50 steps (docs/training.md); dp and cg not yet measured with it.
+SMALL_PUSHFORWARD = {"mbd": 2, "dp": 0, "cg": 0}
+
 # Per preset: model size as (latent divisor, layers), training budget (steps, or steps per
 # dataset), the generator preset of its dataset (split sizes:
 # `data_tools.families.DEFAULT_SPLITS`) and the scenes per gradient chunk (`train.microbatch`:
@@ -73,7 +79,8 @@ PRESETS = {
     "paper": dict(latent_div=1, layers=15, steps=1_000_000, lr=(1e-4, 1e-5), norm_warmup=1000,
                   checkpoint_every=10_000, log_every=100, valid_batches=16, gen="paper",
                   matmul_dtype="bfloat16", microbatch=0),
-    "small": dict(latent_div=3, layers=3, steps=SMALL_STEPS, lr=(1e-3, 1e-4), norm_warmup=20,
+    "small": dict(latent_div=3, layers=3, steps=SMALL_STEPS, pushforward=SMALL_PUSHFORWARD,
+                  lr=(1e-3, 1e-4), norm_warmup=20,
                   checkpoint_every=100, log_every=10, valid_batches=4, gen="small",
                   matmul_dtype="float32", microbatch=2),
     "tiny": dict(latent_div=6, layers=2, steps=30, lr=(1e-4, 1e-5), norm_warmup=2,
@@ -103,6 +110,11 @@ def check_name(kind: str, name: str) -> str:
     if name not in known(kind):
         raise ValueError(f"unknown {kind} {name!r}; known: {', '.join(known(kind))}")
     return name
+
+
+def _of_dataset(value, dataset: str):
+    """A preset's setting for `dataset`: its entry where the preset gives one per dataset."""
+    return value[dataset] if isinstance(value, dict) else value
 
 
 # What a command line without --dataset / --model / --preset means.
@@ -136,7 +148,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
         "data": dict(spec, noise_history=0.0, noise_random_scale=False, contact_factor=2.0,
                      contact_capacity=0, max_buckets=MAX_BUCKETS),
         "train": {
-            "steps": p["steps"][dataset] if isinstance(p["steps"], dict) else p["steps"],
+            "steps": _of_dataset(p["steps"], dataset),
             "batch_size": 8,
             "lr_init": p["lr"][0],
             "lr_final": p["lr"][1],
@@ -148,7 +160,8 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "valid_batches": p["valid_batches"],
             "valid_rollouts": 0,  # validation trajectories rolled out per checkpoint (0 = all)
             "minutes": 0.0,  # wall-clock training budget (0 = none): stops early, checkpointed
-            "pushforward": 0,  # model-rolled frames before each trained step (0 = plain one-step)
+            # model-rolled frames before each trained step (0 = plain one-step)
+            "pushforward": _of_dataset(p.get("pushforward", 0), dataset),
             "ema_decay": 0.0,  # > 0: validate, choose and evaluate a moving average of the params
             "microbatch": p["microbatch"],  # scenes per gradient chunk (0 = all at once)
             "prefetch": 2,
