@@ -226,7 +226,7 @@ def test_microbatched_gradient_equals_the_whole_batch(name):
                                     jax.random.PRNGKey(3), 3)
 
 
-def test_microbatched_training_follows_the_same_loss_curve():
+def test_microbatched_training_follows_the_same_loss_curve(train_steps):
     """The pipeline's train step with the gradient 1 and 2 scenes at a time trains the same
     run as with the whole batch at once: the loss curve and the final parameters agree to
     float round-off over 10 steps (noise on, so the per-scene keys must match too). Plain SGD:
@@ -238,7 +238,7 @@ def test_microbatched_training_follows_the_same_loss_curve():
     init = factory.train_state(tx, trained_variables(sim), seed=0)
     curves, finals = {}, {}
     for microbatch in (0, 1, 2):
-        step, losses = train.make_train_step(sim, tx, microbatch=microbatch), []
+        step, losses = train_steps.make_train_step(sim, tx, microbatch=microbatch), []
         state = jax.tree_util.tree_map(jnp.copy, init)  # the step donates its state
         for _ in range(10):
             state, metrics = step(state, batch)
