@@ -84,12 +84,16 @@ POSITIVE_TRAIN_KEYS = ("steps", "batch_size", "log_every", "checkpoint_every", "
 WARMUP_STREAM, TRAIN_STREAM, VALID_STREAM = 1, 0, 2
 
 
+def _scene_losses(sim: Simulator, params, norm, chunk):
+    """Per-scene losses and aux of a (scenes, samples, noise keys) chunk, vmapped over scenes."""
+    return jax.vmap(lambda scene, sample, key: sim.loss({"params": params, "norm": norm}, scene,
+                                                        sample, key))(*chunk)
+
+
 def _batch_loss(sim: Simulator, params, norm, batch: ip.Batch, rng):
     """Mean over the batch of the per-scene loss (vmapped), and the batch-mean aux scalars."""
     keys = jax.random.split(rng, batch.sample.world_pos.shape[0])
-    per_scene = lambda scene, sample, key: sim.loss({"params": params, "norm": norm}, scene,
-                                                    sample, key)
-    losses, aux = jax.vmap(per_scene)(batch.scene, batch.sample, keys)
+    losses, aux = _scene_losses(sim, params, norm, (batch.scene, batch.sample, keys))
     return jnp.mean(losses), jax.tree_util.tree_map(jnp.mean, aux)
 
 
@@ -98,15 +102,15 @@ def microbatched_value_and_grad(fn, params, batch, microbatch: int = 0):
     over the leading (scene) axis of `batch` and `aux` has that axis first, taken `microbatch`
     scenes at a time.
 
-    0 (or the batch size) differentiates the whole batch at once. Otherwise a `lax.scan` over
-    B / microbatch chunks sums the chunks' values and gradients and concatenates their aux: the
-    same result up to float round-off, with one chunk's activations live at a time instead of
-    the whole batch's, which on a CPU keeps the reverse pass in cache (docs/perf_findings.md).
-    Chunk j holds scenes j, j + B/m, ...: with the batch axis sharded over devices in contiguous
-    blocks, every chunk still spans all of them."""
+    0 (or the batch size) differentiates the whole batch at once; otherwise `microbatch` must
+    divide the batch, and a `lax.scan` over B / microbatch chunks sums the chunks' values and
+    gradients and concatenates their aux: the same result up to float round-off, with one
+    chunk's activations live at a time instead of the whole batch's, which on a CPU keeps the
+    reverse pass in cache (docs/perf_findings.md). Chunk j holds scenes j, j + B/m, ...: with
+    the batch axis sharded over devices in contiguous blocks, every chunk still spans them all."""
     size = jax.tree_util.tree_leaves(batch)[0].shape[0]
     grad_fn = jax.value_and_grad(fn, has_aux=True)
-    if not microbatch or microbatch >= size:
+    if not microbatch or microbatch == size:
         return grad_fn(params, batch)
     if size % microbatch:
         raise ValueError(f"train.microbatch {microbatch} does not divide the batch of {size}")
@@ -118,8 +122,8 @@ def microbatched_value_and_grad(fn, params, batch, microbatch: int = 0):
         (value, aux), grads = grad_fn(params, chunk)
         return jax.tree_util.tree_map(jnp.add, total, (value, grads)), aux
 
-    zeros = jax.tree_util.tree_map(jnp.zeros_like, (jax.eval_shape(fn, params, batch)[0],
-                                                    params))
+    first = jax.tree_util.tree_map(lambda x: x[0], chunks)
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, (jax.eval_shape(fn, params, first)[0], params))
     (value, grads), aux = jax.lax.scan(body, zeros, chunks)
     # aux [count, microbatch, ...] back to the batch's scene order
     aux = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1).reshape(size, *x.shape[2:]),
@@ -135,8 +139,7 @@ def _batch_value_and_grad(sim: Simulator, params, norm, batch: ip.Batch, rng,
     keys = jax.random.split(rng, size)
 
     def summed(p, chunk):
-        losses, aux = jax.vmap(lambda scene, sample, key: sim.loss(
-            {"params": p, "norm": norm}, scene, sample, key))(*chunk)
+        losses, aux = _scene_losses(sim, p, norm, chunk)
         return jnp.sum(losses), aux
 
     (loss, aux), grads = microbatched_value_and_grad(

@@ -78,14 +78,14 @@ SMALL_PUSHFORWARD = {"mbd": 2, "dp": 0, "cg": 0}
 PRESETS = {
     "paper": dict(latent_div=1, layers=15, steps=1_000_000, lr=(1e-4, 1e-5), norm_warmup=1000,
                   checkpoint_every=10_000, log_every=100, valid_batches=16, gen="paper",
-                  matmul_dtype="bfloat16", microbatch=0),
+                  matmul_dtype="bfloat16", microbatch=0, pushforward=0),
     "small": dict(latent_div=3, layers=3, steps=SMALL_STEPS, pushforward=SMALL_PUSHFORWARD,
                   lr=(1e-3, 1e-4), norm_warmup=20,
                   checkpoint_every=100, log_every=10, valid_batches=4, gen="small",
                   matmul_dtype="float32", microbatch=2),
     "tiny": dict(latent_div=6, layers=2, steps=30, lr=(1e-4, 1e-5), norm_warmup=2,
                  checkpoint_every=10, log_every=1, valid_batches=1, gen="tiny",
-                 matmul_dtype="float32", microbatch=0),
+                 matmul_dtype="float32", microbatch=0, pushforward=0),
 }
 
 
@@ -161,7 +161,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "valid_rollouts": 0,  # validation trajectories rolled out per checkpoint (0 = all)
             "minutes": 0.0,  # wall-clock training budget (0 = none): stops early, checkpointed
             # model-rolled frames before each trained step (0 = plain one-step)
-            "pushforward": _of_dataset(p.get("pushforward", 0), dataset),
+            "pushforward": _of_dataset(p["pushforward"], dataset),
             "ema_decay": 0.0,  # > 0: validate, choose and evaluate a moving average of the params
             "microbatch": p["microbatch"],  # scenes per gradient chunk (0 = all at once)
             "prefetch": 2,
