@@ -34,6 +34,7 @@ SLOW_FIXTURES = {
     "train_steps": "the pipeline's training steps (`experiments.train`), many, in this process",
     "fem_generate": "the ground-truth FEM generator, solving for real",
     "profile_training_step": "`profile_network --train`: a training step of a paper-size scene",
+    "rollout_rate_main": "`rollout_rate`: batched rollouts of a paper-size scene",
 }
 
 
@@ -245,6 +246,14 @@ def profile_training_step():
     from experiments.research import profile_network
 
     return profile_network.main
+
+
+@pytest.fixture(scope="session")
+def rollout_rate_main():
+    """`experiments.research.rollout_rate.main` (slow by rule)."""
+    from experiments.research import rollout_rate
+
+    return rollout_rate.main
 
 
 @pytest.fixture(scope="session")
