@@ -115,7 +115,8 @@ def batched_rollout(sim: Simulator):
     return jax.jit(jax.vmap(sim.rollout, in_axes=(None, 0, 0, 0)))
 
 
-def _stack(trees):
+def stack(trees):
+    """A list of pytrees of one structure as one pytree, the list's axis first (host arrays)."""
     return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *trees)
 
 
@@ -132,7 +133,7 @@ def run_rollouts(sim: Simulator, variables, episodes: Sequence[ip.Episode],
         eps = [episodes[i] for i in idx]
         horizon = max(ep.num_frames for ep in eps) - 2
         traj, info = jax.device_get(rollout(
-            variables, _stack([ep.scene for ep in eps]), _stack([initial_state(ep) for ep in eps]),
+            variables, stack([ep.scene for ep in eps]), stack([initial_state(ep) for ep in eps]),
             np.stack([scripted_positions(ep, horizon) for ep in eps])))
         for k, (i, ep) in enumerate(zip(idx, eps)):
             n = ep.num_frames - 2

@@ -2,23 +2,30 @@
 
 import json
 
-import numpy as np
 import pytest
 
+from experiments import rollouts
 from experiments.research import rollout_rate
 from experiments.research.benchmark import timing
 
 
-def test_copies_stack_a_tree_on_a_new_axis():
-    tree = {"a": np.arange(3), "b": (np.ones((2, 2)),)}
-    out = rollout_rate.copies(tree, 4)
-    assert out["a"].shape == (4, 3) and out["b"][0].shape == (4, 2, 2)
-    np.testing.assert_array_equal(out["a"][3], tree["a"])
-
-
 def test_each_batch_is_timed_and_its_rates_agree(rollout_rate_main, tmp_path, capsys,
                                                  monkeypatch):
+    """Each B is rolled out as B trajectories in one call, and the JSON's figures agree with
+    each other and with the step's FLOPs."""
     monkeypatch.setitem(timing.MATMUL_SHAPES, timing.LIMIT_PROBE, (64, 64, 64))  # a quick probe
+    rolled, batched = [], rollouts.batched_rollout
+
+    def spied(sim):
+        roll = batched(sim)
+
+        def call(variables, scenes, states, kin):
+            rolled.append((scenes.node_type.shape[0], kin.shape[:2]))
+            return roll(variables, scenes, states, kin)
+
+        return call
+
+    monkeypatch.setattr(rollouts, "batched_rollout", spied)
     out = tmp_path / "rate.json"
     rollout_rate_main(["--models", "maven@8x1", "--batches", "1,2", "--steps", "2",
                        "--repeats", "1", "--out", str(out)])
@@ -34,6 +41,8 @@ def test_each_batch_is_timed_and_its_rates_agree(rollout_rate_main, tmp_path, ca
             model["batches"]["1"]["ms_per_trajectory_step"] / r["ms_per_trajectory_step"])
     assert model["batches"]["1"]["gain_over_one"] == 1.0
     assert model["gflop_per_step"] > 0 and result["device"]
+    # a warm-up and `--repeats` timed calls per batch, each with B trajectories of 2 steps
+    assert rolled == [(1, (1, 2))] * 2 + [(2, (2, 2))] * 2
     assert "maven@8x1 B=2:" in capsys.readouterr().out
 
 

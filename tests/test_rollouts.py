@@ -179,3 +179,10 @@ def test_pushforward_rolls_the_model_over_the_earlier_frames(setup):
     assert pushed.fields.shape == plain.fields.shape
     with pytest.raises(ValueError, match=r"window t=3 outside \[4, 8\]"):
         ip.sample_at(ep, 3, history=3)
+
+
+def test_stack_puts_a_list_of_trees_on_a_new_axis():
+    tree = {"a": np.arange(3), "b": (np.ones((2, 2)),)}
+    out = rollouts.stack([tree] * 4)
+    assert out["a"].shape == (4, 3) and out["b"][0].shape == (4, 2, 2)
+    np.testing.assert_array_equal(out["a"][3], tree["a"])

@@ -14,7 +14,6 @@ import argparse
 
 import numpy as np
 
-from experiments import input_pipeline as ip
 from experiments.research.benchmark import records, scenes
 from maven_jax.simulator import Simulator
 
@@ -43,8 +42,7 @@ def concatenated(traj: dict, copies: int) -> dict:
 def step_ms(sim: Simulator, scene: scenes.BenchScene, batch: int,
             steps: int) -> tuple[float, str]:
     """(median ms of the training step, bucket) with the capacity fitted as training fits it."""
-    ep = scenes.episode(scene, sim.spec, sim.model.hierarchy)
-    ep = ip.with_capacity([ep], ip.fit_capacity([ep], sim, progress=False))[0]
+    ep = scenes.fitted_episode(sim, scene)
     rate, _ = records.train_rate(sim, scenes.init_variables(sim, ep), ep, steps, batch)
     b = ep.scene.bucket
     return 1e3 / rate, f"{b.vertices} vertices, {b.facets} facets, {b.contacts} pair slots"

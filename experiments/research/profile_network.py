@@ -125,8 +125,7 @@ def main(argv=None) -> None:
                    help="with --train: gradients M windows at a time (train.microbatch)")
     a = p.parse_args(argv)
     sim = records.simulator(a.model, a.scene)
-    ep = scenes.episode(scenes.SCENES[a.scene](), sim.spec, sim.model.hierarchy)
-    ep = ip.with_capacity([ep], ip.fit_capacity([ep], sim, progress=False))[0]
+    ep = scenes.fitted_episode(sim, scenes.SCENES[a.scene]())
     variables = scenes.init_variables(sim, ep)
     if a.train:
         ms, net, args = train_parts(sim, variables, ep, a.train, a.calls, a.microbatch)

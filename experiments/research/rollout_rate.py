@@ -21,41 +21,31 @@ import statistics
 from pathlib import Path
 
 import jax
-import numpy as np
 
-from experiments import input_pipeline as ip
 from experiments import rollouts
 from experiments.device import device_name
 from experiments.research.benchmark import records, scenes, timing
-
-
-def copies(tree, count: int):
-    """`count` copies of a pytree of arrays stacked on a new leading axis."""
-    return jax.tree_util.tree_map(lambda x: np.stack([np.asarray(x)] * count), tree)
 
 
 def model_rates(model: str, scene: str, batches: list[int], steps: int,
                 repeats: int) -> dict:
     """{B: figures} of one model's rollout at each batch of B trajectories (see the module)."""
     sim = records.simulator(model, scene)
-    ep = scenes.episode(scenes.SCENES[scene](), sim.spec, sim.model.hierarchy)
-    ep = ip.with_capacity([ep], ip.fit_capacity([ep], sim, progress=False))[0]
+    ep = scenes.fitted_episode(sim, scenes.SCENES[scene]())
     variables = scenes.init_variables(sim, ep)
     flops = timing.step_flops(sim, ep)
     probe = timing.matmul_probe(timing.MATMUL_SHAPES[timing.LIMIT_PROBE])
-    state = rollouts.initial_state(ep)
-    kin = rollouts.scripted_positions(ep._replace(world_pos=ep.world_pos[:steps + 2]), steps)
+    one = (ep.scene, *timing.rollout_inputs(ep, steps))
     roll = rollouts.batched_rollout(sim)
     out = {}
     for b in batches:
-        args = jax.device_put((variables, copies(ep.scene, b), copies(state, b), copies(kin, b)))
+        args = jax.device_put((variables, *rollouts.stack([one] * b)))
         seconds, gflops = timing.paired_times(roll, args, probe, repeats)
         call = statistics.median(seconds)
-        rate = flops * b * steps / call / 1e9
         out[str(b)] = {
             "ms_per_call": 1e3 * call,
             "ms_per_trajectory_step": 1e3 * call / (b * steps),
-            "gflops": rate,
+            "gflops": flops * b * steps / call / 1e9,
             "probe_gflops": statistics.median(gflops),
             "matmul_fraction": statistics.median(
                 flops * b * steps / t / 1e9 / g for t, g in zip(seconds, gflops)),

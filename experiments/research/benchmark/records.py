@@ -18,7 +18,7 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from experiments import factory, rollouts, train
+from experiments import factory, train
 from experiments import input_pipeline as ip
 from experiments.configs import SCRIPTED_FIT, TARGET, get_config
 from experiments.device import device_name
@@ -27,7 +27,7 @@ from experiments.research.benchmark.scenes import (
     SCENES,
     BenchScene,
     data_spec,
-    episode,
+    fitted_episode,
     init_variables,
 )
 from experiments.research.benchmark.timing import (
@@ -37,6 +37,7 @@ from experiments.research.benchmark.timing import (
     matmul_probe,
     matmul_throughput,
     paired_times,
+    rollout_inputs,
     split_ms,
     step_flops,
 )
@@ -119,9 +120,7 @@ def train_rate(sim: Simulator, variables: dict, ep: ip.Episode, steps: int,
 def bench_record(model: str, bench: BenchScene, opts: Options, device: str) -> dict:
     """Every figure of one (model, scene): see `report.METHOD`."""
     sim = simulator(model, bench.name, opts.latent, opts.layers)
-    ep = episode(bench, sim.spec, sim.model.hierarchy)
-    # pair slots sized from the data, as training does
-    ep = ip.with_capacity([ep], ip.fit_capacity([ep], sim, progress=False))[0]
+    ep = fitted_episode(sim, bench)
     phase, t0 = {}, time.perf_counter()
 
     def lap(part: str) -> None:
@@ -132,9 +131,7 @@ def bench_record(model: str, bench: BenchScene, opts: Options, device: str) -> d
     variables = init_variables(sim, ep)
     lap("init")
     T = opts.rollout_steps
-    state = rollouts.initial_state(ep)
-    kin = rollouts.scripted_positions(ep._replace(world_pos=ep.world_pos[:T + 2]), T)
-    args = jax.device_put((variables, ep.scene, state, kin))
+    args = jax.device_put((variables, ep.scene, *rollout_inputs(ep, T)))
     roll = compile_fn(sim.rollout, *args)
     run_s, probe_gflops = paired_times(roll.fn, args, matmul_probe(MATMUL_SHAPES[LIMIT_PROBE]),
                                        opts.repeats)

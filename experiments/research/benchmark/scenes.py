@@ -175,6 +175,13 @@ def episode(bench: BenchScene, spec: DataSpec, hierarchy: str | None = None) -> 
                       scene_lib.pad_vertices(fields, v, 1), traj["mesh_pos"].shape[0])
 
 
+def fitted_episode(sim: Simulator, bench: BenchScene) -> ip.Episode:
+    """`episode` for `sim`'s model with the pair slots sized from the data, as training sizes
+    them (`input_pipeline.fit_capacity`)."""
+    ep = episode(bench, sim.spec, sim.model.hierarchy)
+    return ip.with_capacity([ep], ip.fit_capacity([ep], sim, progress=False))[0]
+
+
 def init_variables(sim: Simulator, ep: ip.Episode, seed: int = 0) -> dict:
     """Parameters and normalisers after one statistics update on frame 1 (realistic scales)."""
 

@@ -115,6 +115,12 @@ def network_inputs(sim: Simulator, variables: dict, ep: ip.Episode):
     return jax.jit(inputs)(variables, ep.scene, state.prev_pos, state.pos, nxt, state.fields)
 
 
+def rollout_inputs(ep: ip.Episode, steps: int):
+    """(initial state, scripted positions [steps, V, 3]) of a `steps`-step rollout of `ep`."""
+    return (rollouts.initial_state(ep),
+            rollouts.scripted_positions(ep._replace(world_pos=ep.world_pos[:steps + 2]), steps))
+
+
 def split_ms(sim: Simulator, variables: dict, ep: ip.Episode, repeats: int) -> dict[str, float]:
     """ms of the step's parts, each jitted alone on the first step's inputs: geometry, contact
     search, and the network (encoders, the message-passing layers, decoder)."""
