@@ -10,13 +10,13 @@ when it is parametrised by a registered model that is not the first of its netwo
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,7 @@ SLOW_FIXTURES = {
     "fem_generate": "the ground-truth FEM generator, solving for real",
     "profile_training_step": "`profile_network --train`: a training step of a paper-size scene",
     "rollout_rate_main": "`rollout_rate`: batched rollouts of a paper-size scene",
+    "bench_gpu_script": "the GPU script with a stand-in python: a process per command",
 }
 
 
@@ -44,7 +45,8 @@ TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
 def pytest_configure(config):
     """One compilation cache per test session, in a fresh folder: the xdist workers (started
     after this, with this environment), this process and the commands the tests start reuse
-    each other's compiled programs instead of compiling the same model again.
+    each other's compiled programs instead of compiling the same model again. One more fresh
+    folder (`shared`) holds the session's reference run, for every worker.
 
     The tests compile for compile time, not run time (`TEST_XLA_FLAGS`,
     `jax_disable_most_optimizations`: LLVM at -O0, no expensive passes, XLA's older loop
@@ -53,7 +55,9 @@ def pytest_configure(config):
     measured by the scripts of docs/, never here."""
     if not hasattr(config, "workerinput"):
         config.compile_cache = tempfile.mkdtemp(prefix="maven_jax_tests_")
+        config.shared = tempfile.mkdtemp(prefix="maven_jax_shared_")
         os.environ.update(JAX_COMPILATION_CACHE_DIR=config.compile_cache,
+                          MAVEN_JAX_TEST_SHARED=config.shared,
                           JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                           JAX_DISABLE_MOST_OPTIMIZATIONS="1",
                           XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip())
@@ -65,8 +69,12 @@ def pytest_configure(config):
 
 
 def pytest_unconfigure(config):
+    run = getattr(config, "reference_run", None)
+    if run is not None:  # another worker may still be waiting for it
+        run.wait()
     if hasattr(config, "compile_cache"):
         shutil.rmtree(config.compile_cache, ignore_errors=True)
+        shutil.rmtree(config.shared, ignore_errors=True)
 
 
 def network_class_representatives() -> list[str]:
@@ -85,10 +93,13 @@ def pytest_collection_modifyitems(config, items):
     """Mark `slow` every test whose fixture closure holds one of SLOW_FIXTURES or that is
     parametrised by a variant model (not in `network_class_representatives`), and put the
     tests parametrised by a registered model (`name`) in one xdist group per model: under
-    `--dist loadgroup` one worker runs them all and traces and compiles that model once."""
+    `--dist loadgroup` one worker runs them all and traces and compiles that model once.
+    The tests that wait for the reference run go last, so the workers run the others while
+    it trains (`pytest_collection_finish`)."""
     from maven_jax.models import REGISTRY
 
     representatives = network_class_representatives()
+    items.sort(key=lambda item: "reference" in getattr(item, "fixturenames", ()))  # stable
     for item in items:
         if SLOW_FIXTURES.keys() & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
@@ -97,6 +108,14 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.xdist_group(name))
             if name not in representatives:
                 item.add_marker(pytest.mark.slow)
+
+
+def pytest_collection_finish(session):
+    """Start the reference run in the background as soon as a selected test needs it (the
+    first worker to get here starts it; `reference` waits for it)."""
+    needed = any("reference" in getattr(item, "fixturenames", ()) for item in session.items)
+    if needed and not session.config.option.collectonly:
+        session.config.reference_run = start_reference(Path(os.environ["MAVEN_JAX_TEST_SHARED"]))
 
 UNIT_HEX = np.array(
     [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float
@@ -197,6 +216,7 @@ def make_meta():
 
 # The tiny end-to-end training run shared by the training, faults and study tests.
 ROOT = Path(__file__).resolve().parents[1]
+BENCH_GPU_SCRIPT = ROOT / "experiments" / "research" / "bench_gpu.sh"
 TRAIN_CLI = [sys.executable, "-m", "experiments.train", "--dataset", "mbd", "--model", "maven",
              "--preset", "tiny", "--quiet"]
 
@@ -257,6 +277,29 @@ def rollout_rate_main():
 
 
 @pytest.fixture(scope="session")
+def bench_gpu_script():
+    """`run(tmp_path, *args, **env) -> (process, commands)`: experiments/research/bench_gpu.sh
+    with `tests/python_stand_in.py` for PY (slow by rule)."""
+    stand_in = ROOT / "tests" / "python_stand_in.py"
+
+    def run(tmp_path: Path, *args: str, **env_vars: str):
+        python = tmp_path / "python"
+        python.write_text(f'#!/bin/sh\nexec "{sys.executable}" "{stand_in}" "$@"\n')
+        python.chmod(0o755)
+        log = tmp_path / "commands.jsonl"
+        log.unlink(missing_ok=True)
+        env = dict(train_env(tmp_path / "xla"), PY=str(python), REQUIRE_GPU="0",
+                   STAND_IN_LOG=str(log), DATA=str(tmp_path / "data"),
+                   DOCS=str(tmp_path / "docs"), RUNS=str(tmp_path / "runs"), **env_vars)
+        proc = subprocess.run(["bash", str(BENCH_GPU_SCRIPT), *args], cwd=ROOT, env=env,
+                              capture_output=True, text=True, timeout=300)
+        lines = log.read_text().splitlines() if log.exists() else []
+        return proc, [json.loads(x) for x in lines]
+
+    return run
+
+
+@pytest.fixture(scope="session")
 def fem_generate():
     """The `data_tools.generate` module, whose FEM solver the test runs (slow by rule)."""
     import data_tools.generate as gen
@@ -264,25 +307,46 @@ def fem_generate():
     return gen
 
 
+# What the reference run's background launcher writes when the run ends (its exit status, output).
+REFERENCE_RECORD = "reference.json"
+_REFERENCE_LAUNCHER = """import json, os, subprocess, sys
+proc = subprocess.run(sys.argv[2:], capture_output=True, text=True)
+record = {"rc": proc.returncode, "out": proc.stdout, "err": proc.stderr[-5000:]}
+with open(sys.argv[1] + ".tmp", "w") as f:
+    json.dump(record, f)
+os.replace(sys.argv[1] + ".tmp", sys.argv[1])"""
+
+
+def start_reference(shared: Path) -> subprocess.Popen | None:
+    """Start the reference run (generate data/, train run/, evaluate) in the background unless
+    some process of this session already has; it writes `REFERENCE_RECORD` when it ends."""
+    shared.mkdir(parents=True, exist_ok=True)
+    try:
+        os.close(os.open(shared / "started", os.O_CREAT | os.O_EXCL))
+    except FileExistsError:
+        return None
+    cmd = TRAIN_CLI + ["--run", str(shared / "run"), "--data", str(shared / "data")]
+    return subprocess.Popen([sys.executable, "-c", _REFERENCE_LAUNCHER,
+                             str(shared / REFERENCE_RECORD), *cmd],
+                            cwd=ROOT, env=train_env(shared / "xla"))
+
+
 @pytest.fixture(scope="session")
-def shared(tmp_path_factory) -> Path:
+def shared() -> Path:
     """A folder shared by all xdist workers of this session (or this process without xdist)."""
-    base = tmp_path_factory.getbasetemp()
-    return (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "train_shared"
+    return Path(os.environ["MAVEN_JAX_TEST_SHARED"])
 
 
 @pytest.fixture(scope="session")
 def reference(shared) -> dict:
-    """The uninterrupted reference run: generates data/, trains run/, evaluates; once."""
-    shared.mkdir(parents=True, exist_ok=True)
-    with open(shared / "lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        record = shared / "reference.json"
-        if not record.exists():
-            proc = run_train(["--run", str(shared / "run"), "--data", str(shared / "data")],
-                             shared / "xla")
-            record.write_text(json.dumps({"rc": proc.returncode, "out": proc.stdout,
-                                          "err": proc.stderr[-5000:]}))
+    """The uninterrupted reference run: generates data/, trains run/, evaluates; once, started
+    at collection (`pytest_collection_finish`) or here."""
+    start_reference(shared)
+    record, deadline = shared / REFERENCE_RECORD, time.monotonic() + 1800
+    while not record.exists():
+        if time.monotonic() > deadline:
+            pytest.fail(f"{record}: the reference run did not finish in 30 minutes")
+        time.sleep(0.5)
     out = json.loads(record.read_text())
     assert out["rc"] == 0, out["err"]
     return dict(out, run=shared / "run", data=shared / "data", cache=shared / "xla")

@@ -70,9 +70,9 @@ def test_batched_rollouts_equal_single_rollouts(setup):
         np.testing.assert_allclose(out.fields, np.asarray(traj.fields), rtol=1e-5, atol=1e-4)
 
 
-@pytest.mark.parametrize("target, reference", [("acceleration", rollouts.constant_velocity),
+@pytest.mark.parametrize("target, predictor", [("acceleration", rollouts.constant_velocity),
                                                ("fit", rollouts.scripted_fit)])
-def test_a_zero_correction_is_the_model_free_predictor_it_corrects(setup, target, reference):
+def test_a_zero_correction_is_the_model_free_predictor_it_corrects(setup, target, predictor):
     """With the acceleration (fit) target an all-zero network output (zeroed position head,
     identity normaliser) integrates to exactly constant velocity (the scripted fit)."""
     _, eps, _ = setup
@@ -83,7 +83,7 @@ def test_a_zero_correction_is_the_model_free_predictor_it_corrects(setup, target
     head = variables["params"]["decoder"]["pos_head"]
     variables["params"]["decoder"]["pos_head"] = jax.tree_util.tree_map(np.zeros_like, head)
     out = rollouts.run_rollouts(sim, variables, [ep])[0]
-    expected, _ = reference(ep, ep.num_frames - 2)
+    expected, _ = predictor(ep, ep.num_frames - 2)
     normal = rollouts.normal_mask(ep.scene)
     np.testing.assert_allclose(out.pos[:, normal], expected[:, normal], atol=2e-5)
 

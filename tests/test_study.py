@@ -8,7 +8,6 @@ import json
 import math
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -260,33 +259,30 @@ def test_eval_on_another_dataset_writes_its_own_metrics(reference, tmp_path):
 
 
 def test_study_trains_each_run_once_and_writes_the_pages(reference, tmp_path):
+    """Two seeds of a variant (named config overrides): each trained once with the overrides,
+    its rows and pages written; run again, nothing trains."""
     docs, runs = tmp_path / "docs", tmp_path / "runs"
     cmd = [sys.executable, "-m", "experiments.research.study", "--models", "maven",
            "--seeds", "0,1", "--preset", "tiny", "--steps", "3", "--data", str(reference["data"]),
-           "--runs", str(runs), "--docs", str(docs)]
+           "--runs", str(runs), "--docs", str(docs), "--variant", "pmlp2", "--overrides",
+           "model.processor_mlp_layers=2"]
     env = train_env(reference["cache"])
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.count("$ python -m experiments.train") == 2
+    assert proc.stdout.count("--config.model.processor_mlp_layers=2") == 2
     results = sorted(p.name for p in (docs / "study").iterdir())
     # mbd's default inputs carry the scripted fit (configs.SCRIPTED_FIT): the rows say so
-    assert results == ["mbd-maven+fit-tiny-3-s0.json", "mbd-maven+fit-tiny-3-s1.json"]
+    assert results == ["mbd-maven+fit+pmlp2-tiny-3-s0.json", "mbd-maven+fit+pmlp2-tiny-3-s1.json"]
     assert proc.stdout.count("--config.model.scripted_fit=True") == 2
     saved = json.loads((docs / "study.json").read_text())
-    assert [(r["model"], r["seed"], r["train_steps"], r["scripted_fit"])
-            for r in saved["runs"]] == [("maven", 0, 3, True), ("maven", 1, 3, True)]
-    assert "| maven+fit | 2 | 16 x 2 |" in (docs / "study.md").read_text()
+    assert [(r["model"], r["seed"], r["train_steps"], r["scripted_fit"], r["variant"])
+            for r in saved["runs"]] == [("maven", s, 3, True, "pmlp2") for s in (0, 1)]
+    assert "| maven+fit+pmlp2 | 2 | 16 x 2 |" in (docs / "study.md").read_text()
+    # one more hidden layer (16 x 16 weights + 16 biases) in each processor MLP of each layer
+    # than the reference run (the same tiny MAVEN on mbd without the overrides)
+    plain = json.loads((reference["run"] / "metrics.json").read_text())["num_params"]
+    extra = saved["runs"][0]["num_params"] - plain
+    assert extra > 0 and extra % (16 * 16 + 16) == 0
     again = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "$ python" not in again.stdout  # finished runs are skipped
-
-    variant = cmd[:6] + ["0", *cmd[7:], "--variant", "pmlp2", "--overrides",
-                         "model.processor_mlp_layers=2"]
-    proc = subprocess.run(variant, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert proc.stdout.count("--config.model.processor_mlp_layers=2") == 1
-    rows = {r["seed"] if not r.get("variant") else r["variant"]: r
-            for r in map(json.loads, map(Path.read_text, (docs / "study").iterdir()))}
-    # one more hidden layer (16 x 16 weights + 16 biases) in each processor MLP of each layer
-    extra = rows["pmlp2"]["num_params"] - rows[0]["num_params"]
-    assert extra > 0 and extra % (16 * 16 + 16) == 0
-    assert "| maven+fit+pmlp2 | 1 | 16 x 2 |" in (docs / "study.md").read_text()
