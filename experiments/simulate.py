@@ -1,5 +1,7 @@
-"""Simulate a part nobody has simulated: a trained (or shipped) run on a user's own mesh and tool
-motion, or on a dataset trajectory rolled out past its stored end.
+"""Simulate a part nobody has simulated: a trained run on your own mesh and tool motion.
+
+A trained (or shipped) run on a user's own mesh and tool motion, or on a dataset trajectory
+rolled out past its stored end.
 
     python -m experiments.simulate [--run RUN | pretrained:NAME] [--scene scene.json] [--steps N]
     python -m experiments.simulate --from DATA:split:k [--steps N] [--kinematics hold|extrapolate]

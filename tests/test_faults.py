@@ -22,6 +22,8 @@ from test_train import _final_state
 from experiments import layout, train
 from maven_jax import data
 
+# One xdist worker runs this module (`--dist loadgroup`): `trained` trains once, not per worker.
+pytestmark = pytest.mark.xdist_group("test_faults")
 # cg: no physical fields and metre units, like the tiny test scene
 TINY = ["--dataset", "cg", "--preset", "tiny", "--quiet", "--no-eval",
         "--config.train.batch_size=2", "--config.train.checkpoint_every=2"]

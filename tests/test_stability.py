@@ -32,6 +32,8 @@ from maven_jax.contact import facet_distance, find_facet_contacts
 from maven_jax.data import NodeType
 from maven_jax.simulator import Simulator, State, first_nonfinite, model_config
 
+# One xdist worker runs this module (`--dist loadgroup`): `trained` trains once, not per worker.
+pytestmark = pytest.mark.xdist_group("test_stability")
 HORIZON = 8  # frames of the training trajectory
 ROLLOUT = 2 * HORIZON  # every rollout here: twice the training horizon
 TRAIN_STEPS = 30

@@ -1,5 +1,6 @@
-"""Where the network's time goes: a `jax.profiler` trace of MAVEN's (or MGN's) jitted network on
-a benchmark scene, summed per fused XLA op.
+"""Where the network's time goes: its `jax.profiler` trace on a benchmark scene, per fused op.
+
+A trace of MAVEN's (or MGN's) jitted network, summed per fused XLA op.
 
     python -m experiments.research.profile_network [--model maven] [--scene mbd] [--calls 5]
                                                    [--top 20] [--train B [--microbatch M]]

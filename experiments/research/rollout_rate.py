@@ -1,5 +1,4 @@
-"""What bounds a small model's rollout step: its rate against how many trajectories roll out
-together.
+"""What bounds a small model's rollout step: its rate against trajectories rolled out together.
 
     python -m experiments.research.rollout_rate [--models maven@32x3,mgn@42x3] [--scene mbd]
         [--batches 1,2,4,8] [--steps 20] [--repeats 5] [--out docs/rollout_rate.json]
