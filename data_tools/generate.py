@@ -383,7 +383,8 @@ def _glue_shard(argv: list[str]) -> list[str]:
     return out
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> tuple[argparse.Namespace, tuple[int, int] | None]:
+    """The command line, checked: (arguments, the --shard part (I, N) or None)."""
     p = argparse.ArgumentParser(prog="python -m data_tools.generate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("family", help=f"one of {', '.join(FAMILIES)}")
@@ -418,6 +419,11 @@ def main(argv=None) -> int:
             shard = parse_shard(a.shard)
         except ValueError as err:
             p.error(str(err))
+    return a, shard
+
+
+def main(argv=None) -> int:
+    a, shard = parse_args(argv)
     try:
         family_module(a.family)
         if a.finalize:

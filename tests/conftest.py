@@ -99,7 +99,7 @@ def pytest_collection_modifyitems(config, items):
     from maven_jax.models import REGISTRY
 
     representatives = network_class_representatives()
-    items.sort(key=lambda item: "reference" in getattr(item, "fixturenames", ()))  # stable
+    items.sort(key=_needs_reference)  # stable: the others keep their order
     for item in items:
         if SLOW_FIXTURES.keys() & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
@@ -113,9 +113,14 @@ def pytest_collection_modifyitems(config, items):
 def pytest_collection_finish(session):
     """Start the reference run in the background as soon as a selected test needs it (the
     first worker to get here starts it; `reference` waits for it)."""
-    needed = any("reference" in getattr(item, "fixturenames", ()) for item in session.items)
+    needed = any(map(_needs_reference, session.items))
     if needed and not session.config.option.collectonly:
         session.config.reference_run = start_reference(Path(os.environ["MAVEN_JAX_TEST_SHARED"]))
+
+
+def _needs_reference(item) -> bool:
+    return "reference" in getattr(item, "fixturenames", ())
+
 
 UNIT_HEX = np.array(
     [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float

@@ -1,15 +1,13 @@
 """Stands in for `python` where a test checks a shell script's commands without running them
 (tests/test_bench_gpu.py): `-c CODE ARGS` runs CODE; `-m MODULE ARGS` checks ARGS with MODULE's
-own command-line parser, appends one JSON line {"module", "args"} to $STAND_IN_LOG and exits 0,
-or exits with the parser's one-line error. Nothing is trained, generated or timed.
+own `parse_args` (the checks its `main` makes before any work), appends one JSON line
+{"module", "args"} to $STAND_IN_LOG and exits 0, or exits with the parser's one-line error.
+Nothing is trained, generated or timed.
 
-- `experiments.train`: `train.parse_args` (the config overrides applied and checked); "args"
-  also holds the config; the --run folder gets a metrics.json naming the command, where a
-  finished run's metrics would be.
-- `experiments.research.benchmark`: its `parse_args` (the model and scene names checked).
-- other modules: their `main` up to its `ArgumentParser.parse_args`; for
-  `experiments.research.train_rate` the `experiments.train` commands it would run are parsed
-  as above too ("args" gets "train_commands": their configs)."""
+- `experiments.train`: "args" also holds the config (the overrides applied); the --run folder
+  gets a metrics.json naming the command, where a finished run's metrics would be.
+- `experiments.research.train_rate`: the `experiments.train` commands it would run are parsed
+  too ("args" gets "train_commands": their configs)."""
 
 from __future__ import annotations
 
@@ -17,13 +15,11 @@ import argparse
 import importlib
 import json
 import os
-import runpy
 import sys
 from pathlib import Path
 
-
-class _Parsed(Exception):
-    """Raised by the patched `ArgumentParser.parse_args` with the parsed namespace."""
+# The module whose `parse_args` checks each command line (a package's is in its __main__).
+PARSERS = {"experiments.research.benchmark": "experiments.research.benchmark.__main__"}
 
 
 def _train_config(args: list[str]) -> dict:
@@ -33,23 +29,6 @@ def _train_config(args: list[str]) -> dict:
     return {"args": vars(a), "config": config.to_dict()}
 
 
-def _main_namespace(module: str, args: list[str]) -> argparse.Namespace:
-    parse = argparse.ArgumentParser.parse_args
-
-    def stop(self, argv=None, namespace=None):
-        raise _Parsed(parse(self, argv, namespace))
-
-    argparse.ArgumentParser.parse_args = stop
-    sys.argv = [module, *args]
-    try:
-        runpy.run_module(module, run_name="__main__", alter_sys=True)
-    except _Parsed as parsed:
-        return parsed.args[0]
-    finally:
-        argparse.ArgumentParser.parse_args = parse
-    sys.exit(f"{module}: exited without parsing its arguments")
-
-
 def check(module: str, args: list[str]) -> dict:
     if module == "experiments.train":
         out = _train_config(args)
@@ -57,16 +36,15 @@ def check(module: str, args: list[str]) -> dict:
         run.mkdir(parents=True, exist_ok=True)
         (run / "metrics.json").write_text(json.dumps({"command": [module, *args]}))
         return out
-    if module == "experiments.research.benchmark":
-        _, a = importlib.import_module(f"{module}.__main__").parse_args(args)
-        return vars(a)
-    out = vars(_main_namespace(module, args))
+    parsed = importlib.import_module(PARSERS.get(module, module)).parse_args(args)
+    if isinstance(parsed, tuple):  # the namespace beside the benchmark's options, a shard
+        parsed = next(x for x in parsed if isinstance(x, argparse.Namespace))
+    out = vars(parsed)
     if module == "experiments.research.train_rate":
         from experiments.research import train_rate
 
-        data = out["data"] or Path("data") / out["dataset"]
         out["train_commands"] = {side: _train_config(train_rate.train_command(
-            out["dataset"], out["model"], out["preset"], out["steps"], data,
+            out["dataset"], out["model"], out["preset"], out["steps"], out["data"],
             out["runs"] / side, out[side])[2:])["config"] for side in ("before", "after")}
     return out
 

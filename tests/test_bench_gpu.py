@@ -74,6 +74,9 @@ def test_parts_are_chosen_and_a_bad_argument_stops_the_script(tmp_path, bench_gp
     proc, commands = bench_gpu_script(tmp_path, PARTS="1", MODELS="maven,nosuch")
     assert proc.returncode != 0 and commands == []
     assert "unknown model 'nosuch'" in proc.stderr
+    proc, commands = bench_gpu_script(tmp_path, PARTS="2", TRAIN_STEPS="10")  # train_rate's
+    assert proc.returncode != 0 and commands == []  # own check after its parser
+    assert "--steps must be at least 20" in proc.stderr
     proc, commands = bench_gpu_script(tmp_path, PARTS="4", PRESET="huge")
     assert proc.returncode != 0 and commands == []
     assert "huge" in proc.stderr

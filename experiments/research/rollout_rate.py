@@ -40,14 +40,13 @@ def model_rates(model: str, scene: str, batches: list[int], steps: int,
     for b in batches:
         args = jax.device_put((variables, *rollouts.stack([one] * b)))
         seconds, gflops = timing.paired_times(roll, args, probe, repeats)
-        call = statistics.median(seconds)
+        call, gflop = statistics.median(seconds), flops * b * steps / 1e9
         out[str(b)] = {
             "ms_per_call": 1e3 * call,
             "ms_per_trajectory_step": 1e3 * call / (b * steps),
-            "gflops": flops * b * steps / call / 1e9,
+            "gflops": gflop / call,
             "probe_gflops": statistics.median(gflops),
-            "matmul_fraction": statistics.median(
-                flops * b * steps / t / 1e9 / g for t, g in zip(seconds, gflops)),
+            "matmul_fraction": statistics.median(gflop / t / g for t, g in zip(seconds, gflops)),
         }
     for r in out.values():  # batches start at 1 (main checks)
         r["gain_over_one"] = out["1"]["ms_per_trajectory_step"] / r["ms_per_trajectory_step"]
@@ -64,7 +63,10 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=5, help="timed calls per batch (median)")
     p.add_argument("--out", type=Path, default=Path("docs/rollout_rate.json"))
     a = p.parse_args(argv)
-    batches = [int(b) for b in a.batches.split(",")]
+    try:
+        batches = [int(b) for b in a.batches.split(",")]
+    except ValueError:
+        p.error(f"--batches must be comma-separated counts, got {a.batches!r}")
     if batches[0] != 1 or any(b < 1 for b in batches):
         p.error("--batches must start at 1 and hold positive counts")
     result = {"scene": a.scene, "steps": a.steps, "repeats": a.repeats,

@@ -59,7 +59,8 @@ def device() -> str:
                           check=True).stdout.strip()
 
 
-def main(argv=None) -> None:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked; `data` filled with the dataset's default folder."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--before", nargs="*", default=[], metavar="KEY=VALUE",
                    help="config overrides of the 'before' runs (without --config.)")
@@ -82,18 +83,23 @@ def main(argv=None) -> None:
         raise SystemExit(str(e)) from None
     if a.steps < 20 or a.pairs < 1:
         raise SystemExit("--steps must be at least 20 (two logged intervals) and --pairs >= 1")
-    data = a.data or default_data_dir(a.dataset)
+    a.data = a.data or default_data_dir(a.dataset)
+    return a
+
+
+def main(argv=None) -> None:
+    a = parse_args(argv)
     sides = {"before": a.before, "after": a.after}
     rates = {side: [] for side in sides}
     commands = {side: shlex.join([Path(sys.executable).name, *train_command(
-        a.dataset, a.model, a.preset, a.steps, data, a.runs / side, o)])
+        a.dataset, a.model, a.preset, a.steps, a.data, a.runs / side, o)])
         for side, o in sides.items()}
     for i in range(a.pairs):
         for side, overrides in sides.items():
             run = a.runs / f"{side}{i}"
             shutil.rmtree(run, ignore_errors=True)
             t0 = time.perf_counter()
-            cmd = train_command(a.dataset, a.model, a.preset, a.steps, data, run, overrides)
+            cmd = train_command(a.dataset, a.model, a.preset, a.steps, a.data, run, overrides)
             done = subprocess.run([sys.executable, *cmd])
             if done.returncode:
                 raise SystemExit(f"{run}: training exited with {done.returncode}")
