@@ -212,12 +212,18 @@ def _by_field(per_traj) -> dict[str, list[np.ndarray]]:
 
 
 def evaluated_episodes(config, ds: Dataset, spec, sim, progress: bool = True) -> list:
-    """The evaluated split of `ds` as padded episodes (DatasetError naming the folder)."""
+    """The evaluated split of `ds` as padded episodes (DatasetError naming the folder), with
+    contact slots grown past the run's where a frame of this split has more pairs (slots are a
+    static size, not a parameter: every frame's pairs fit, none is dropped)."""
     try:
-        return ip.run_episodes(config, ds.split(config.eval.split), spec, sim.model.hierarchy,
-                               limit=config.eval.max_trajectories, progress=progress)
+        episodes = ip.run_episodes(config, ds.split(config.eval.split), spec,
+                                   sim.model.hierarchy, limit=config.eval.max_trajectories,
+                                   progress=progress)
     except ValueError as e:
         raise DatasetError(f"{ds.root}: {e}") from None
+    capacity = config.data.contact_capacity
+    return ip.with_capacity(episodes, ip.fit_capacity(episodes, sim, progress=progress,
+                                                      minimum=capacity)) if capacity else episodes
 
 
 def rollout_split(sim, variables, episodes, fields, progress: bool = True):

@@ -173,17 +173,28 @@ def max_contacts(episodes: Sequence[Episode], sim: Simulator, progress: bool = T
 
 
 def fit_capacity(episodes: Sequence[Episode], sim: Simulator, margin: float = CAPACITY_MARGIN,
-                 progress: bool = True) -> int:
+                 progress: bool = True, minimum: int = 0) -> int:
     """Contact pair slots sized from the data: `margin` x the most pairs (and x the most
-    broad-phase candidates / `candidate_factor`) of any frame of `episodes`, bucketed.
-    The default capacity is 1.3-60x the real count, and every processor layer pays for every
-    slot. 0 when no scene can touch; the scenes' own capacity if a search at it overflowed (the
-    counts are then only lower bounds)."""
+    broad-phase candidates / `candidate_factor`) of any frame of `episodes`, bucketed, and at
+    least `minimum`. The default capacity is 1.3-60x the real count, and every processor layer
+    pays for every slot. Where a search at the scenes' capacity overflows, the counts are only
+    lower bounds: the search is repeated at twice the capacity until no frame overflows, so the
+    slots always hold every pair of the data. 0 when no frame of `episodes` has a pair."""
+    capacity = max((sim.capacity(ep.scene) for ep in episodes), default=0)
+    if not capacity:
+        return minimum
     pairs, cands, over = max_contacts(episodes, sim, progress)
-    if over:
-        return max(sim.capacity(ep.scene) for ep in episodes)
+    while over:
+        biggest = max(ep.scene.contact_receivers.shape[-1] * ep.scene.contact_senders.shape[-1] +
+                      ep.scene.world_receivers.shape[-1] * ep.scene.world_senders.shape[-1]
+                      for ep in episodes)
+        if capacity >= biggest:
+            raise ValueError(f"the contact search overflows at {capacity} pair slots, more than "
+                             "every (receiver, sender) pair: raise model.contact.cell_slots")
+        capacity = bucket_size(2 * capacity)
+        pairs, cands, over = max_contacts(with_capacity(episodes, capacity), sim, progress)
     need = max(pairs, cands / sim.config.contact.candidate_factor)
-    return bucket_size(math.ceil(margin * need)) if pairs else 0
+    return max(bucket_size(math.ceil(margin * need)) if pairs else 0, minimum)
 
 
 def with_capacity(episodes: Sequence[Episode], capacity: int) -> list[Episode]:

@@ -280,11 +280,13 @@ class Trainer:
                                                   capacity=cap)  # whole: see docs/design.md
         t = config.train
         train_eps = load("train", config.data.contact_capacity)
-        if not config.data.contact_capacity:
-            config.data.contact_capacity = ip.fit_capacity(train_eps, sim, progress=progress)
-            train_eps = ip.with_capacity(train_eps, config.data.contact_capacity)
-        sampler = ip.BatchSampler(train_eps, t.batch_size, t.seed, t.pushforward)
         valid_eps = load("valid", config.data.contact_capacity)
+        if not config.data.contact_capacity:  # every training and validation frame fits
+            config.data.contact_capacity = ip.fit_capacity(train_eps + valid_eps, sim,
+                                                           progress=progress)
+            train_eps = ip.with_capacity(train_eps, config.data.contact_capacity)
+            valid_eps = ip.with_capacity(valid_eps, config.data.contact_capacity)
+        sampler = ip.BatchSampler(train_eps, t.batch_size, t.seed, t.pushforward)
         valid_sampler = ip.BatchSampler(valid_eps, t.batch_size, t.seed)
         valid = [valid_sampler.batch(k, VALID_STREAM) for k in range(t.valid_batches)]
         valid_eps = valid_eps[:t.valid_rollouts] if t.valid_rollouts else valid_eps

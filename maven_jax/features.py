@@ -21,8 +21,10 @@ from maven_jax.types import NodeType
 
 
 class StepGeometry(NamedTuple):
-    """Geometry of cells and facets at the current positions; element slots sorted by distance
-    to the element centroid (ties by local index, padded slots last)."""
+    """Geometry of cells and facets at the current positions; element slots in their rest
+    shape's canonical order (`geometry.canonical_order` of the rest centroid->vertex vectors:
+    by distance to the centroid, padded slots last), which neither training noise, the motion
+    nor the file's vertex numbering can change."""
 
     cell: jnp.ndarray  # [C,4] volume, surface area (current), volume, surface area (rest)
     facet: jnp.ndarray  # [F,4] area, perimeter (current), area, perimeter (rest)
@@ -38,9 +40,11 @@ class StepGeometry(NamedTuple):
     facet_cell_slot: jnp.ndarray  # [F,2] slot of facet f in cell facet_cells[f,k]
 
 
-def _sorted_slots(idx, vmask, x):
+def _sorted_slots(idx, vmask, x, rest):
+    """(centroid, idx, vmask, centroid->vertex vectors) of elements at positions x [N,K,3],
+    slots in the canonical order of the rest positions rest [N,K,3]."""
     centroid, vec = geometry.centroid_vectors(x, vmask)
-    perm = geometry.sort_by_distance(vec, vmask)
+    perm = geometry.canonical_order(geometry.centroid_vectors(rest, vmask)[1], vmask)
     take = lambda a: jnp.take_along_axis(a, perm if a.ndim == 2 else perm[..., None], axis=1)
     return centroid, take(idx), take(vmask), take(vec)
 
@@ -63,10 +67,12 @@ def step_geometry(scene: Scene, pos: jnp.ndarray) -> StepGeometry:
     """All element geometry one step needs, shared by every processor layer."""
     chex.assert_shape(pos, (scene.node_type.shape[0], 3))
     cell, facet = element_features(scene, pos)
+    rest = scene.mesh_pos
     cell_c, cell_idx, cell_vmask, cell_vec = _sorted_slots(scene.cells, scene.cell_vmask,
-                                                           pos[scene.cells])
+                                                           pos[scene.cells], rest[scene.cells])
     fx = pos[scene.facets]
-    facet_c, facet_idx, facet_vmask, facet_vec = _sorted_slots(scene.facets, scene.facet_vmask, fx)
+    facet_c, facet_idx, facet_vmask, facet_vec = _sorted_slots(scene.facets, scene.facet_vmask, fx,
+                                                               rest[scene.facets])
     normal, _ = geometry.facet_normal(fx)
     to_facet = facet_c[scene.cell_facets] - cell_c[:, None, :]  # [C,6,3]
     n_cf = normal[scene.cell_facets]

@@ -129,19 +129,35 @@ def centroid_vectors(x: jnp.ndarray, mask: jnp.ndarray) -> tuple[jnp.ndarray, jn
     return c, jnp.where(mask[..., None], x - c[..., None, :], 0.0)
 
 
-def sort_by_distance(vectors: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
-    """Permutation [...,K] ordering real slots by distance to the centroid, padded slots last.
+# A fixed direction with no rational relation between its components: the tie-break of
+# `canonical_order`, so that two vertices of an element tie only when they coincide.
+_TIE_DIRECTION = np.array([1.0, 0.6180339887, 0.4142135624]) / np.sqrt(1 + 0.6180339887**2
+                                                                          + 0.4142135624**2)
+DISTANCE_BINS = 256  # `canonical_order` compares squared distances in 1/256 of the element's largest
 
-    Stable: equal distances keep their local index order; a non-finite distance counts as a
-    padded slot. Ranks from all K x K comparisons instead of a sort: K is 4 or 8, and this is
-    elementwise work XLA fuses, where a sort of short rows is a slow serial loop on CPU.
+
+def canonical_order(vectors: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """Permutation [...,K] ordering an element's real slots by distance to its centroid, padded
+    (or non-finite) slots last; `vectors` [...,K,3] are centroid->vertex vectors.
+
+    Distances are compared in `DISTANCE_BINS` bins of the element's largest squared distance,
+    and slots in one bin by their projection on a fixed generic direction, then by index: the
+    order is a function of the element's shape alone (not of the file's vertex order within it,
+    except for coincident vertices), and float rounding (a translated or noisy copy) cannot
+    reorder the nearly equidistant vertices of a regular element. Ranks come from all K x K
+    comparisons instead of a sort: K is 4 or 8, and this is elementwise work XLA fuses, where a
+    sort of short rows is a slow serial loop on CPU.
     """
     d = jnp.sum(vectors * vectors, axis=-1)
-    d = jnp.where(mask & jnp.isfinite(d), d, jnp.inf)
+    ok = mask & jnp.isfinite(d)
+    top = jnp.max(jnp.where(ok, d, 0.0), axis=-1, keepdims=True)
+    q = jnp.where(ok, jnp.round(d / jnp.where(top > 0, top, 1.0) * DISTANCE_BINS), jnp.inf)
+    p = jnp.where(ok, jnp.sum(vectors * jnp.asarray(_TIE_DIRECTION, vectors.dtype), -1), 0.0)
     i = jnp.arange(d.shape[-1])
-    di, dj = d[..., :, None], d[..., None, :]
-    before = (dj < di) | ((dj == di) & (i < i[:, None]))  # [...,i,j]: slot j sorts before slot i
-    rank = jnp.sum(before, axis=-1)  # a permutation of 0..K-1: (d, index) is a strict order
+    qi, qj, pi, pj = q[..., :, None], q[..., None, :], p[..., :, None], p[..., None, :]
+    # [...,i,j]: slot j sorts before slot i; (q, p, index) is a strict order
+    before = (qj < qi) | ((qj == qi) & ((pj < pi) | ((pj == pi) & (i < i[:, None]))))
+    rank = jnp.sum(before, axis=-1)
     return jnp.sum(jnp.where(rank[..., None, :] == i[:, None], i, 0), axis=-1).astype(jnp.int32)
 
 

@@ -150,28 +150,45 @@ def test_degenerate_and_inverted_elements_are_finite():
     assert np.all(np.isfinite(out))
 
 
-def test_sort_by_distance_is_stable_and_puts_padding_last():
-    vec = jnp.array([[2.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0], [0, 0, 0.5]])
+def test_canonical_order_by_distance_then_direction_padding_last():
+    vec = jnp.array([[2.0, 0, 0], [0, 1.0, 0], [1.0, 0, 0], [0, 0, 0.5]])
     mask = jnp.array([True, True, True, False])
-    order = geometry.sort_by_distance(vec, mask)
-    assert order.tolist() == [1, 2, 0, 3]  # slots 1 and 2 tie: local order kept
+    # slots 1 and 2 are equidistant: (0,1,0) projects to 0.618/|u|, (1,0,0) to 1/|u|
+    assert geometry.canonical_order(vec, mask).tolist() == [1, 2, 0, 3]
+    # the 8 corners of a box about its centroid are equidistant: ordered by the projection on
+    # (1, 0.618, 0.414); by hand, corner 1 (+,-,-) at 1 - 0.618 - 0.414 < 0 comes before 7
     cube = jnp.asarray(UNIT_HEX - 0.5)
-    assert geometry.sort_by_distance(cube, jnp.ones(8, bool)).tolist() == list(range(8))
+    proj = (UNIT_HEX - 0.5) @ np.array([1.0, 0.6180339887, 0.4142135624])
+    assert geometry.canonical_order(cube, jnp.ones(8, bool)).tolist() == \
+        np.argsort(proj, kind="stable").tolist() == [0, 4, 3, 1, 7, 5, 2, 6]
 
 
 @pytest.mark.parametrize("k", [4, 8])
-def test_sort_by_distance_matches_a_stable_argsort(k):
+def test_canonical_order_ignores_the_slot_numbering_and_float_rounding(k):
+    """Permuting an element's slots permutes the order with them (it picks the same vertices),
+    and a copy moved far off and rounded to float32 (a regular element: all its vertices
+    equidistant up to rounding) keeps the order."""
     rng = np.random.default_rng(k)
-    vec = rng.integers(-2, 3, size=(2000, k, 3)).astype(np.float32)  # small integers: many ties
-    mask = rng.random((2000, k)) > 0.2
-    ref = np.argsort(np.where(mask, np.sum(vec * vec, -1), np.inf), axis=-1, kind="stable")
-    np.testing.assert_array_equal(geometry.sort_by_distance(jnp.asarray(vec), jnp.asarray(mask)),
-                                  ref)
+    regular = (UNIT_HEX - 0.5)[:k] if k == 8 else np.array(
+        [[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], float)
+    shapes = np.concatenate([rng.standard_normal((500, k, 3)),
+                             np.broadcast_to(regular * [1.0, 3.0, 5.0], (500, k, 3))])
+    perm = np.argsort(rng.random(shapes.shape[:2]), axis=1)
+    mask = np.ones(shapes.shape[:2], bool)
+    def picked(x):  # the slot contents in canonical order, as centroid->vertex vectors
+        x = jnp.asarray(x, jnp.float32)
+        _, vec = geometry.centroid_vectors(x, jnp.asarray(mask))
+        order = np.asarray(geometry.canonical_order(vec, jnp.asarray(mask)))
+        return np.take_along_axis(np.asarray(x), order[..., None], axis=1)
+    base = picked(shapes)
+    np.testing.assert_array_equal(picked(np.take_along_axis(shapes, perm[..., None], 1)), base)
+    moved = (shapes + 1e3).astype(np.float32)
+    np.testing.assert_allclose(picked(moved) - 1e3, base, atol=1e-3)
 
 
-def test_sort_by_distance_is_a_permutation_with_non_finite_vectors():
+def test_canonical_order_is_a_permutation_with_non_finite_vectors():
     vec = jnp.array([[1.0, 0, 0], [jnp.nan, 0, 0], [jnp.inf, 0, 0], [0.5, 0, 0]])
-    order = geometry.sort_by_distance(vec, jnp.array([True, True, True, False]))
+    order = geometry.canonical_order(vec, jnp.array([True, True, True, False]))
     assert order.tolist() == [0, 1, 2, 3]  # non-finite slots go with the padded one, by index
 
 

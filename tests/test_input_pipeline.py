@@ -186,7 +186,9 @@ def test_capacity_fitted_to_the_data(two_bucket_dataset, node_based):
     fitted = ip.with_capacity(episodes, cap)
     assert all(ep.scene.contact_capacity == cap for ep in fitted if ep.scene.has_contact)
     assert ip.max_contacts(fitted, sim, progress=False) == (top, cands, 0)
-    # a capacity below the data's count overflows, and fitting then keeps the scenes' own
-    tight = ip.with_capacity(episodes, max(top // 2, 1))
+    # a capacity below the data's count overflows; fitting then grows it until the counts are
+    # exact, and ends where it ends from ample slots (never at the overflowing capacity)
+    tight = ip.with_capacity(episodes, max(top // 4, 1))
     assert ip.max_contacts(tight, sim, progress=False)[2] > 0
-    assert ip.fit_capacity(tight, sim, progress=False) == max(top // 2, 1)
+    assert ip.fit_capacity(tight, sim, progress=False) == cap
+    assert ip.fit_capacity(tight, sim, progress=False, minimum=4 * cap) == 4 * cap

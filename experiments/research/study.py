@@ -135,6 +135,8 @@ def result_record(run: Path, seed: int, preset: str, command: str, variant: str 
         "train_minutes": train[-1]["train_s"] / 60.0, "ms_per_step": m["ms_per_step"],
         **{k: m[k] for k in keys if k in m}, "checkpoint_step": m["checkpoint_step"],
         "num_trajectories": m["num_trajectories"], "nonfinite_rollouts": m["nonfinite_rollouts"],
+        "contact_capacity": config["data"]["contact_capacity"],
+        **{k: m.get(k) for k in ("contact_overflow_steps", "contact_overflow_pairs")},
         "device": m["device"], "curve": learning_curve(log),
         "score_curve": [[e["step"], e["valid_score"]] for e in log if "valid_score" in e],
         "command": command,

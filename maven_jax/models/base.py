@@ -47,6 +47,8 @@ class ModelConfig(NamedTuple):
     mlp_layers: int = 2  # hidden layers per MLP, LayerNorm on outputs (MGN convention)
     processor_mlp_layers: int = 1  # hidden layers of the MAVEN/FIGNet processor MLPs (~3.1M)
     aggregator: str = "paper"  # | "equivariant"
+    weights: str = "softmax"  # | "centred": MAVEN's vertex weights (`maven.WEIGHTS`)
+    disaggregation: str = "mean"  # | "sum": MAVEN's Eq. 10 (`maven.DISAGGREGATIONS`)
     scan_layers: bool = True  # nn.scan over processor layers (stacked parameters)
     scan_unroll: int = 0  # layers per iteration of that scan's loop (`nn.layer_stack`): 0 = all
     #   (no loop: a faster training step), 1 = compile time flat in depth

@@ -5,7 +5,7 @@ Vertices, cells and facets are nodes. Per step (once, shared by all layers): enc
 cell, facet, scripted and face-face contact features, and the aggregation weights a_{e,v}
 (geometric aggregator, `paper` or `equivariant` mode) and a_{c,f}. Per layer: vertex -> element
 geometric aggregation, facet stage (contacts, scripted motion, adjacent cells), cell stage
-(its facets), geometric disaggregation to vertices (weighted average) with residual + FFN.
+(its facets), geometric disaggregation to vertices (`disaggregate`) with residual + FFN.
 
 Switches: `geometric_weights=False` is Model A (degree averages instead of learned weights);
 `geometric_features=False` is Model B (cell/facet input features replaced by zeros);
@@ -40,6 +40,15 @@ from maven_jax.nn import (
 from maven_jax.scene import Scene
 
 AGGREGATORS = ("paper", "equivariant")
+# How an element's K vertex weights a_{e,v} are normalised (paper Eq. 6, "a centered normalized
+# vertex aggregation weight a in R": two readings): "softmax", positive and summing to 1 (every
+# aggregation a convex average); "centred", (1 + c_v) / K with a zero-mean correction c (sum 1,
+# a zero correction is the plain average; negative weights can take differences of vertices).
+WEIGHTS = ("softmax", "centred")
+# The geometric disaggregation (paper Eq. 10): "sum", sum_c a_{v,c} h_c as the equation writes
+# it (a vertex in more cells gets more); "mean", that sum divided by sum_c |a_{v,c}| (the
+# text's "boundary-aware averaging").
+DISAGGREGATIONS = ("mean", "sum")
 
 
 class MavenInputs(NamedTuple):
@@ -65,7 +74,7 @@ class _Context(NamedTuple):
     a_fv: jnp.ndarray  # [F,4] sorted slots
     a_cf: jnp.ndarray | None  # [C,6]
     a_fc: jnp.ndarray | None  # [F,2]
-    inv_deg: jnp.ndarray  # [V,1] 1 / sum of disaggregation weights
+    inv_deg: jnp.ndarray  # [V,1] `disaggregation_scale`
     geom: StepGeometry
     facet_cells: jnp.ndarray
     cell_facets: jnp.ndarray
@@ -73,16 +82,18 @@ class _Context(NamedTuple):
 
 
 class ElementWeights(nn.Module):
-    """Aggregation weights a_{e,v} over an element's slots (sum to 1 over real slots).
+    """Aggregation weights a_{e,v} over an element's slots (sum to 1 over real slots, 0 on
+    padded ones).
 
-    `paper`: MLP on the concatenated centroid->vertex vectors in distance order -> K logits.
-    `equivariant`: a shared per-vertex MLP on its own vector and the element's pooled embedding,
-    so permuting the slots permutes the weights and no sort can flip.
+    `paper`: MLP on the concatenated centroid->vertex vectors in canonical slot order -> K
+    logits. `equivariant`: a shared per-vertex MLP on its own vector and the element's pooled
+    embedding, so permuting the slots permutes the weights. `normalisation`: see WEIGHTS.
     """
 
     hidden: int
     mode: str = "paper"
     num_hidden: int = 2
+    normalisation: str = "softmax"
 
     @nn.compact
     def __call__(self, vec: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
@@ -98,7 +109,18 @@ class ElementWeights(nn.Module):
                 nn.relu(emb), jnp.broadcast_to(pooled, emb.shape))[..., 0]
         else:
             raise ValueError(f"unknown aggregator {self.mode!r}; known: {', '.join(AGGREGATORS)}")
+        if self.normalisation == "centred":
+            return centred_weights(logits, mask)
         return masked_softmax(logits, mask)
+
+
+def centred_weights(logits: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """(1 + c_k) / K over the K real slots of each row, c = logits minus their mean over the
+    real slots; 0 on padded slots. Rows sum to 1; all-equal logits give the plain average."""
+    m = mask.astype(logits.dtype)
+    k = jnp.maximum(jnp.sum(m, -1, keepdims=True), 1.0)
+    c = logits - jnp.sum(logits * m, -1, keepdims=True) / k
+    return jnp.where(mask, (1.0 + c) / k, 0.0)
 
 
 def _uniform(mask: jnp.ndarray) -> jnp.ndarray:
@@ -106,17 +128,37 @@ def _uniform(mask: jnp.ndarray) -> jnp.ndarray:
     return m / jnp.maximum(jnp.sum(m, -1, keepdims=True), 1.0)
 
 
-def _gather_sum(weights, h, idx):
+def aggregate(weights, h, idx):
     """sum_k w[n,k] h[idx[n,k]]: weighted aggregation over an index table [N,K], one term per
     slot (K <= 8), which XLA fuses into one pass over the gathered rows instead of writing the
     gathered [N,K,H] block for a batched dot (4-6 % of a MAVEN step, docs/perf_findings.md)."""
     return sum(weights[:, k, None] * h[idx[:, k]] for k in range(idx.shape[1]))
 
 
-def _scatter_mean(weights, h, idx, inv_deg, num):
-    """sum over (n,k) with idx[n,k] = v of w[n,k] h[n], divided by the weight sum (per vertex)."""
+def disaggregation_scale(weights: jnp.ndarray, idx: jnp.ndarray, num: int,
+                         mode: str) -> jnp.ndarray:
+    """[V,1] factor of the disaggregation (paper Eq. 10) per vertex: 1 for "sum",
+    1 / sum over (n,k) with idx[n,k] = v of |weights[n,k]| for "mean" (0 where v is in no
+    element). weights, idx [N,K]."""
+    if mode == "sum":
+        return jnp.ones((num, 1), weights.dtype)
+    deg = segment_sum(jnp.abs(weights).reshape(-1), idx.reshape(-1), num)
+    return jnp.where(deg > 0, 1.0 / jnp.where(deg > 0, deg, 1.0), 0.0)[:, None]
+
+
+def disaggregate(weights: jnp.ndarray, h: jnp.ndarray, idx: jnp.ndarray,
+                 scale: jnp.ndarray) -> jnp.ndarray:
+    """[V,H]: scale[v] * sum over (n,k) with idx[n,k] = v of weights[n,k] h[n] (paper Eq. 10,
+    the symmetric weights a_{v,n} = a_{n,v}); h [N,H], scale from `disaggregation_scale`."""
     msg = (weights[..., None] * h[:, None, :]).reshape(-1, h.shape[-1])
-    return segment_sum(msg, idx.reshape(-1), num) * inv_deg
+    return segment_sum(msg, idx.reshape(-1), scale.shape[0]) * scale
+
+
+def facet_cell_weights(a_cf: jnp.ndarray, scene: Scene, slot: jnp.ndarray) -> jnp.ndarray:
+    """[F,2] a_{f,c} = a_{c,f} (paper Eqs. 8-9, symmetric): the weight cell facet_cells[f,k]
+    gives facet f in its slot `slot`[f,k] of a_cf [C,6]; 0 where the facet has no k-th cell."""
+    picked = jnp.take_along_axis(a_cf[scene.facet_cells], slot[..., None], axis=-1)[..., 0]
+    return picked * scene.facet_cell_mask
 
 
 class MavenLayer(nn.Module):
@@ -130,21 +172,21 @@ class MavenLayer(nn.Module):
     def __call__(self, h_v: jnp.ndarray, ctx: _Context):
         mlp = lambda name: MLP(self.latent, self.latent, self.mlp_layers, name=name)
         g, num_f = ctx.geom, ctx.h_facet.shape[0]
-        h_f = mlp("vertex_to_facet")(ctx.h_facet, _gather_sum(ctx.a_fv, h_v, g.facet_idx))
+        h_f = mlp("vertex_to_facet")(ctx.h_facet, aggregate(ctx.a_fv, h_v, g.facet_idx))
         facet_in = [ctx.h_scripted, h_f]
         if ctx.h_contact is not None:
             p = ctx.pairs
             msg = mlp("facet_to_facet")(ctx.h_contact, h_f[p.senders])
             facet_in.append(segment_sum(msg, p.receivers, num_f, p.mask))
         if self.use_cells:
-            h_c = mlp("vertex_to_cell")(ctx.h_cell, _gather_sum(ctx.a_cv, h_v, g.cell_idx))
-            facet_in.append(_gather_sum(ctx.a_fc, h_c, ctx.facet_cells))
+            h_c = mlp("vertex_to_cell")(ctx.h_cell, aggregate(ctx.a_cv, h_v, g.cell_idx))
+            facet_in.append(aggregate(ctx.a_fc, h_c, ctx.facet_cells))
             h_f = mlp("facet_update")(*facet_in)
-            h_c = mlp("cell_update")(h_c, _gather_sum(ctx.a_cf, h_f, ctx.cell_facets))
-            back = _scatter_mean(ctx.a_cv, h_c, g.cell_idx, ctx.inv_deg, h_v.shape[0])
+            h_c = mlp("cell_update")(h_c, aggregate(ctx.a_cf, h_f, ctx.cell_facets))
+            back = disaggregate(ctx.a_cv, h_c, g.cell_idx, ctx.inv_deg)
         else:
             h_f = mlp("facet_update")(*facet_in)
-            back = _scatter_mean(ctx.a_fv, h_f, g.facet_idx, ctx.inv_deg, h_v.shape[0])
+            back = disaggregate(ctx.a_fv, h_f, g.facet_idx, ctx.inv_deg)
         h_up = mlp("vertex_update")(h_v, back)
         u = h_v + h_up
         return u + FFN(self.latent, self.latent, name="ffn")(u), None
@@ -165,6 +207,8 @@ class Maven(nn.Module):
     use_cells: bool = True
     geometric_weights: bool = True
     geometric_features: bool = True
+    weights: str = "softmax"  # WEIGHTS
+    disaggregation: str = "mean"  # DISAGGREGATIONS
 
     @nn.compact
     @uses_matmul_dtype
@@ -177,7 +221,8 @@ class Maven(nn.Module):
             (jnp.zeros_like(x.cell), jnp.zeros_like(x.facet))
         mlp = lambda name: MLP(self.latent, self.latent, self.mlp_layers, name=name)
         weights = lambda name: ElementWeights(hidden=self.latent, mode=self.aggregator,
-                                              num_hidden=self.mlp_layers, name=name)
+                                              num_hidden=self.mlp_layers,
+                                              normalisation=self.weights, name=name)
         fmask = g.facet_vmask & scene.facet_mask[:, None]
         a_fv = weights("facet_weights")(g.facet_vec, fmask) if self.geometric_weights \
             else _uniform(fmask)
@@ -190,19 +235,18 @@ class Maven(nn.Module):
             a_cf = masked_softmax(MLP(1, self.latent, self.mlp_layers, layer_norm=False,
                                       name="cell_facet_weights")(g.cell_facet)[..., 0], cf_mask) \
                 if self.geometric_weights else _uniform(cf_mask)
-            a_fc = jnp.take_along_axis(a_cf[scene.facet_cells], g.facet_cell_slot[..., None],
-                                       axis=-1)[..., 0] * scene.facet_cell_mask
+            a_fc = facet_cell_weights(a_cf, scene, g.facet_cell_slot)
             h_cell = mlp("cell_encoder")(cell)
-            deg = segment_sum(a_cv.reshape(-1), g.cell_idx.reshape(-1), num_v)
+            back_w, back_idx = a_cv, g.cell_idx
         else:
-            deg = segment_sum(a_fv.reshape(-1), g.facet_idx.reshape(-1), num_v)
+            back_w, back_idx = a_fv, g.facet_idx
         ctx = _Context(
             h_cell=h_cell,
             h_facet=mlp("facet_encoder")(facet),
             h_scripted=mlp("scripted_encoder")(x.facet_scripted),
             h_contact=None if x.contact is None else mlp("contact_encoder")(x.contact),
             a_cv=a_cv, a_fv=a_fv, a_cf=a_cf, a_fc=a_fc,
-            inv_deg=jnp.where(deg > 0, 1.0 / jnp.where(deg > 0, deg, 1.0), 0.0)[:, None],
+            inv_deg=disaggregation_scale(back_w, back_idx, num_v, self.disaggregation),
             geom=g, facet_cells=scene.facet_cells, cell_facets=scene.cell_facets, pairs=x.pairs,
         )
         h = mlp("vertex_encoder")(x.vertex)
@@ -223,9 +267,11 @@ class MavenModel(Model):
 
     def check(self, config: ModelConfig) -> None:
         super().check(config)
-        if config.aggregator not in AGGREGATORS:
-            raise ValueError(f"unknown aggregator {config.aggregator!r}; "
-                             f"known: {', '.join(AGGREGATORS)}")
+        for key, known in (("aggregator", AGGREGATORS), ("weights", WEIGHTS),
+                           ("disaggregation", DISAGGREGATIONS)):
+            if getattr(config, key) not in known:
+                raise ValueError(f"unknown {key} {getattr(config, key)!r}; "
+                                 f"known: {', '.join(known)}")
 
     def geometry(self, scene: Scene, pos: jnp.ndarray) -> StepGeometry:
         return feat.step_geometry(scene, pos)
@@ -254,14 +300,18 @@ class MavenModel(Model):
         n = normalised
         geom = geom._replace(cell_vec=n["cell_vec"], facet_vec=n["facet_vec"],
                              cell_facet=n["cell_facet"])
-        return MavenInputs(n["vertex"], n["cell"], n["facet"],
-                           feat.facet_scripted(geom, n["scripted"]), geom, n.get("contact"),
-                           step.pairs)
+        # the flag of Eq. 4 is 1 on every row the scripted normaliser sees, which maps a
+        # constant to 0: it is put back after normalisation
+        flag = feat.is_scripted(step.scene).astype(n["scripted"].dtype)
+        scripted = n["scripted"].at[:, 0].set(flag)
+        return MavenInputs(n["vertex"], n["cell"], n["facet"], feat.facet_scripted(geom, scripted),
+                           geom, n.get("contact"), step.pairs)
 
     def network(self, config: ModelConfig, num_fields: int) -> Maven:
         return Maven(**network_settings(config, num_fields),
                      processor_mlp_layers=config.processor_mlp_layers,
-                     aggregator=config.aggregator, use_cells=self.use_cells,
+                     aggregator=config.aggregator, weights=config.weights,
+                     disaggregation=config.disaggregation, use_cells=self.use_cells,
                      geometric_weights=self.geometric_weights,
                      geometric_features=self.geometric_features)
 

@@ -1,0 +1,177 @@
+"""Each of MAVEN's paper equations (docs/model.md, "Equations and the code") against a hand
+computation on a tiny scene: one tet and one box hex (Eq. 2), two facets facing each other
+(Eqs. 3-5), and two tets sharing a face with given weights (Eqs. 6-10). A changed sign, a swapped
+sender and receiver, or another normalisation fails one of these."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_simulator import SMALL, TINY_DATA, make_case, tiny_trajectory, trained_variables
+
+from maven_jax import features as feat
+from maven_jax.contact import find_facet_contacts
+from maven_jax.models import maven
+from maven_jax.scene import make_scene
+from maven_jax.simulator import Simulator, model_config
+from maven_jax.types import NodeType
+
+BOX = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
+                [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
+RIGHT_TET = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+
+
+def _facet_row(scene, vertices) -> int:
+    """The facet id of the real facet with exactly these vertices."""
+    rows = [f for f in range(scene.facets.shape[0]) if scene.facet_mask[f] and
+            set(np.asarray(scene.facets[f])[np.asarray(scene.facet_vmask[f])]) == set(vertices)]
+    assert len(rows) == 1, vertices
+    return rows[0]
+
+
+def test_eq2_cell_and_facet_features_current_then_rest():
+    """A right tet and a 1x2x3 box, both stretched 2x along x: [volume, surface area] of each
+    cell and [area, perimeter] of each facet, at the current positions, then at rest."""
+    rest = np.concatenate([RIGHT_TET, BOX * [1, 2, 3] + [5, 0, 0]])
+    scene = make_scene(rest, np.zeros(12, np.int32), np.arange(4)[None], 4 + np.arange(8)[None])
+    pos = jnp.asarray(np.pad(rest * [2, 1, 1], ((0, scene.node_type.shape[0] - 12), (0, 0))),
+                      jnp.float32)
+    cell, facet = feat.element_features(scene, pos)
+    tet_area_rest, tet_area_now = 1.5 + np.sqrt(3) / 2, 1 + 1 + 0.5 + 1.5
+    np.testing.assert_allclose(cell[0], [2 / 6, tet_area_now, 1 / 6, tet_area_rest], rtol=1e-6)
+    np.testing.assert_allclose(cell[1], [12, 2 * (2 * 2 + 2 * 3 + 2 * 3), 6, 2 * (1 * 2 + 1 * 3 + 2 * 3)], rtol=1e-6)
+    s2, s5 = np.sqrt(2), np.sqrt(5)
+    tet_facets = {  # the tet's faces as vertex sets: (current area, perimeter), (rest ...)
+        (0, 1, 2): ((1.0, 3 + s5), (0.5, 2 + s2)),
+        (0, 1, 3): ((1.0, 3 + s5), (0.5, 2 + s2)),
+        (0, 2, 3): ((0.5, 2 + s2), (0.5, 2 + s2)),
+        (1, 2, 3): ((1.5, 2 * s5 + s2), (np.sqrt(3) / 2, 3 * s2)),
+    }
+    for vertices, (now, then) in tet_facets.items():
+        np.testing.assert_allclose(facet[_facet_row(scene, vertices)], [*now, *then], rtol=1e-6)
+    # the box's x = 5 face (2 x 3, unchanged by the stretch along x) and its z = 0 face (1 x 2,
+    # stretched to 2 x 2)
+    np.testing.assert_allclose(facet[_facet_row(scene, (4, 7, 11, 8))], [6, 10, 6, 10], rtol=1e-6)
+    np.testing.assert_allclose(facet[_facet_row(scene, (4, 5, 6, 7))], [4, 8, 2, 6], rtol=1e-6)
+
+
+def _facing_facets():
+    """A unit box hex (NORMAL) and, 0.1 above its top face, an OBSTACLE triangle whose normal
+    points down at the box; the triangle moves down by 0.05 in the next step."""
+    tri = np.array([[0.2, 0.2, 1.1], [0.2, 0.8, 1.1], [0.8, 0.2, 1.1]])  # normal -z
+    rest = np.concatenate([BOX, tri])
+    node_type = np.r_[np.zeros(8), np.full(3, int(NodeType.OBSTACLE))].astype(np.int32)
+    scene = make_scene(rest, node_type, None, np.arange(8)[None], np.array([[8, 9, 10, -1]]))
+    v = scene.node_type.shape[0]
+    pos = jnp.asarray(np.pad(rest, ((0, v - 11), (0, 0))), jnp.float32)
+    next_pos = pos.at[8:11, 2].add(-0.05)
+    return scene, pos, next_pos
+
+
+def test_eq3_face_face_features_of_two_facing_facets():
+    scene, pos, _ = _facing_facets()
+    top, tri = _facet_row(scene, (4, 5, 6, 7)), _facet_row(scene, (8, 9, 10))
+    pairs = find_facet_contacts(scene, pos, 0.2, 8)
+    # the box's top facet receives from the triangle (0.1 away), and nothing else is in reach
+    assert int(pairs.count) == 1 and int(pairs.overflow) == 0
+    assert (int(pairs.receivers[0]), int(pairs.senders[0])) == (top, tri)
+    geom = feat.step_geometry(scene, pos)
+    got = np.asarray(feat.contact_features(geom, pairs))[0]
+    d = np.array([0.5, 0.5, 1.0]) - np.array([0.4, 0.4, 1.1])  # receiver - sender centroid
+    # vertex -> own centroid vectors in canonical order: by distance, ties by the projection on
+    # (1, 0.618, 0.414); the triangle's slot 3 is padding
+    sender = [[-0.2, -0.2, 0], [-0.2, 0.4, 0], [0.4, -0.2, 0], [0, 0, 0]]
+    receiver = [[-0.5, -0.5, 0], [-0.5, 0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0]]
+    want = np.concatenate([d, [np.linalg.norm(d)], np.ravel(sender), np.ravel(receiver),
+                           [0, 0, -1], [0, 0, 1]])
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    assert np.all(np.asarray(feat.contact_features(geom, pairs))[1:] == 0)  # padded pairs
+
+
+def test_eq4_eq5_scripted_features_and_the_flag_through_the_normaliser():
+    scene, pos, next_pos = _facing_facets()
+    s = np.asarray(feat.scripted_features(scene, pos, next_pos))
+    np.testing.assert_allclose(s[8:11], [[1, 0, 0, -0.05]] * 3, atol=1e-7)
+    assert np.all(s[:8] == 0) and np.all(s[11:] == 0)
+    geom = feat.step_geometry(scene, pos)
+    tri, top = _facet_row(scene, (8, 9, 10)), _facet_row(scene, (4, 5, 6, 7))
+    f = np.asarray(feat.facet_scripted(geom, jnp.asarray(s)))
+    np.testing.assert_allclose(f[tri], [1, 0, 0, -0.05] * 3 + [0] * 4, atol=1e-7)
+    assert np.all(f[top] == 0)
+    # the flag is constant (1) over the rows its normaliser sees: normalised it would be 0, the
+    # same as a free vertex; the network must still get 1
+    sim = Simulator(model_config("maven", **SMALL), TINY_DATA)
+    traj = tiny_trajectory()
+    variables = trained_variables(sim)
+    case_scene, sample = make_case(traj)
+    wp = sample.world_pos
+    (_, inputs), _ = sim.network_inputs(variables, case_scene, wp[0], wp[1], wp[2],
+                                        sample.fields[0])
+    plate = _facet_row(case_scene, tuple(range(len(traj["mesh_pos"]) - 4,
+                                               len(traj["mesh_pos"]))))
+    np.testing.assert_array_equal(np.asarray(inputs.facet_scripted)[plate, ::4], 1.0)
+    free = np.asarray(~feat.is_scripted(case_scene))[np.asarray(case_scene.facets)].all(-1)
+    assert np.all(np.asarray(inputs.facet_scripted)[free & np.asarray(case_scene.facet_mask)] == 0)
+
+
+def test_eq6_weight_normalisations_by_hand():
+    logits = jnp.array([[1.0, 2.0, 3.0, 6.0, 9.0], [0.5, 0.5, 0.5, 0.5, 0.5]])
+    mask = jnp.array([[True, True, True, True, False], [True, True, True, True, True]])
+    # centred: mean of the real logits 3, corrections (-2, -1, 0, 3), (1 + c) / 4
+    np.testing.assert_allclose(maven.centred_weights(logits, mask),
+                               [[-0.25, 0, 0.25, 1.0, 0], [0.2] * 5], atol=1e-7)
+    e = np.exp([1.0, 2.0, 3.0, 6.0])
+    np.testing.assert_allclose(maven.masked_softmax(logits, mask)[0], [*(e / e.sum()), 0],
+                               rtol=1e-6)
+
+
+def _two_tets():
+    """Two tets sharing the face (1, 2, 3): vertex 0 and 4 are in one cell each, 1-3 in both."""
+    cells = jnp.array([[0, 1, 2, 3], [4, 1, 3, 2]])
+    w = jnp.array([[0.1, 0.2, 0.3, 0.4], [0.5, -0.25, 0.5, 0.25]])  # centred weights may be < 0
+    return cells, w
+
+
+def test_eq7_vertex_to_cell_aggregation():
+    cells, w = _two_tets()
+    h_v = jnp.arange(10.0).reshape(5, 2)  # vertex v carries (2v, 2v + 1)
+    want = [[0.2 * 2 + 0.3 * 4 + 0.4 * 6, 0.1 + 0.2 * 3 + 0.3 * 5 + 0.4 * 7],
+            [0.5 * 8 - 0.25 * 2 + 0.5 * 6 + 0.25 * 4, 0.5 * 9 - 0.25 * 3 + 0.5 * 7 + 0.25 * 5]]
+    np.testing.assert_allclose(maven.aggregate(w, h_v, cells), want, rtol=1e-6)
+
+
+def test_eq8_eq9_facet_cell_weights_are_the_cells_weights_of_that_facet():
+    traj = tiny_trajectory()
+    scene, _ = make_case(traj)
+    geom = feat.step_geometry(scene, jnp.asarray(scene.mesh_pos))
+    a_cf = jnp.asarray(np.random.default_rng(0).random(scene.cell_facets.shape), jnp.float32)
+    a_fc = np.asarray(maven.facet_cell_weights(a_cf, scene, geom.facet_cell_slot))
+    fc, fmask = np.asarray(scene.facet_cells), np.asarray(scene.facet_cell_mask)
+    cf = np.asarray(scene.cell_facets)
+    checked = 0
+    for f in np.flatnonzero(np.asarray(scene.facet_mask)):
+        for k in range(2):
+            if not fmask[f, k]:
+                assert a_fc[f, k] == 0
+                continue
+            c = fc[f, k]
+            slot = int(np.flatnonzero(cf[c] == f)[0])  # where the cell lists this facet
+            assert a_fc[f, k] == np.asarray(a_cf)[c, slot]
+            checked += 1
+    assert checked > scene.facet_mask.sum()  # interior facets (two cells) were among them
+
+
+@pytest.mark.parametrize("mode", maven.DISAGGREGATIONS)
+def test_eq10_disaggregation_sum_and_mean(mode):
+    cells, w = _two_tets()
+    h_c = jnp.array([[1.0, 10.0], [2.0, 20.0]])
+    scale = maven.disaggregation_scale(w, cells, 6, mode)
+    got = np.asarray(maven.disaggregate(w, h_c, cells, scale))
+    # vertex: (its weight in cell 0, in cell 1); vertex 5 is in no cell
+    share = {0: (0.1, 0), 1: (0.2, -0.25), 2: (0.3, 0.25), 3: (0.4, 0.5), 4: (0, 0.5), 5: (0, 0)}
+    for v, (a0, a1) in share.items():
+        total = a0 * np.array([1.0, 10.0]) + a1 * np.array([2.0, 20.0])
+        norm = abs(a0) + abs(a1)
+        want = total if mode == "sum" else (total / norm if norm else 0 * total)
+        np.testing.assert_allclose(got[v], want, rtol=1e-6, atol=1e-7, err_msg=f"vertex {v}")
