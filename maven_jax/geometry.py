@@ -133,7 +133,7 @@ def centroid_vectors(x: jnp.ndarray, mask: jnp.ndarray) -> tuple[jnp.ndarray, jn
 # `canonical_order`, so that two vertices of an element tie only when they coincide.
 _TIE_DIRECTION = np.array([1.0, 0.6180339887, 0.4142135624]) / np.sqrt(1 + 0.6180339887**2
                                                                           + 0.4142135624**2)
-DISTANCE_BINS = 256  # `canonical_order` compares squared distances in 1/256 of the element's largest
+DISTANCE_BINS = 256  # `canonical_order`: squared distances in 1/256 of the element's largest
 
 
 def canonical_order(vectors: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:

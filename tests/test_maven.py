@@ -102,7 +102,8 @@ def test_slot_order_ignores_noise_and_the_cells_local_numbering():
               "cells_hex": traj["cells_hex"][:, [1, 2, 3, 0, 5, 6, 7, 4]]}
     other, _ = make_case(turned)
     c = step_geometry(other, pos)
-    cells = lambda g: {tuple(r[m]) for r, m in zip(np.asarray(g.cell_idx), np.asarray(g.cell_vmask))}
+    cells = lambda g: {tuple(r[m]) for r, m in zip(np.asarray(g.cell_idx),
+                                                   np.asarray(g.cell_vmask))}
     assert cells(c) == cells(a)  # the same vertices in each slot, whatever the file's order
     sim = Simulator(model_config("maven", **SMALL), TINY_DATA)
     variables = trained_variables(sim)

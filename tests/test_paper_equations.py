@@ -40,7 +40,8 @@ def test_eq2_cell_and_facet_features_current_then_rest():
     cell, facet = feat.element_features(scene, pos)
     tet_area_rest, tet_area_now = 1.5 + np.sqrt(3) / 2, 1 + 1 + 0.5 + 1.5
     np.testing.assert_allclose(cell[0], [2 / 6, tet_area_now, 1 / 6, tet_area_rest], rtol=1e-6)
-    np.testing.assert_allclose(cell[1], [12, 2 * (2 * 2 + 2 * 3 + 2 * 3), 6, 2 * (1 * 2 + 1 * 3 + 2 * 3)], rtol=1e-6)
+    np.testing.assert_allclose(cell[1], [12, 2 * (2 * 2 + 2 * 3 + 2 * 3), 6,
+                                         2 * (1 * 2 + 1 * 3 + 2 * 3)], rtol=1e-6)
     s2, s5 = np.sqrt(2), np.sqrt(5)
     tet_facets = {  # the tet's faces as vertex sets: (current area, perimeter), (rest ...)
         (0, 1, 2): ((1.0, 3 + s5), (0.5, 2 + s2)),
