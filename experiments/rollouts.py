@@ -24,6 +24,7 @@ from experiments import input_pipeline as ip
 from experiments import metrics
 from maven_jax import features
 from maven_jax.data import NodeType
+from maven_jax.scene import bucket_size
 from maven_jax.simulator import Simulator, State
 
 
@@ -120,10 +121,23 @@ def stack(trees):
     return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *trees)
 
 
+def _more_slots(episodes: Sequence[ip.Episode]) -> list[ip.Episode] | None:
+    """The episodes with twice their contact pair slots; None where the slots already hold
+    every (receiver, sender) pair of the search tables (more cannot help)."""
+    s = episodes[0].scene
+    most = max(s.contact_receivers.shape[-1] * s.contact_senders.shape[-1],
+               s.world_receivers.shape[-1] * s.world_senders.shape[-1])
+    capacity = max(s.contact_capacity, s.world_capacity)
+    return None if capacity >= most else ip.with_capacity(episodes, bucket_size(2 * capacity))
+
+
 def run_rollouts(sim: Simulator, variables, episodes: Sequence[ip.Episode],
                  rollout=None) -> list[Rollout]:
     """Roll out every episode: the episodes of one bucket together (vmapped, at the group's
-    longest horizon), one compiled call per bucket."""
+    longest horizon), one compiled call per bucket. A group whose contact search overflowed
+    (the model's own positions can bring more elements within reach than any frame of the data)
+    is rolled out again with twice the pair slots until none does, so no rollout drops a pair
+    (`Rollout.contact_overflow` stays nonzero only where the slots cannot grow further)."""
     rollout = rollout or batched_rollout(sim)
     out: list = [None] * len(episodes)
     groups: dict = {}
@@ -132,9 +146,15 @@ def run_rollouts(sim: Simulator, variables, episodes: Sequence[ip.Episode],
     for idx in groups.values():
         eps = [episodes[i] for i in idx]
         horizon = max(ep.num_frames for ep in eps) - 2
-        traj, info = jax.device_get(rollout(
-            variables, stack([ep.scene for ep in eps]), stack([initial_state(ep) for ep in eps]),
-            np.stack([scripted_positions(ep, horizon) for ep in eps])))
+        while True:
+            traj, info = jax.device_get(rollout(
+                variables, stack([ep.scene for ep in eps]),
+                stack([initial_state(ep) for ep in eps]),
+                np.stack([scripted_positions(ep, horizon) for ep in eps])))
+            grown = _more_slots(eps) if np.any(info.contact_overflow) else None
+            if grown is None:
+                break
+            eps = grown
         for k, (i, ep) in enumerate(zip(idx, eps)):
             n = ep.num_frames - 2
             out[i] = Rollout(traj.pos[k, :n], traj.fields[k, :n], info.finite[k, :n],

@@ -85,6 +85,13 @@ def step_geometry(scene: Scene, pos: jnp.ndarray) -> StepGeometry:
                            facet_vec, facet_c, normal, cell_facet, slot)
 
 
+def element_vectors(vec, idx, vmask, scene: Scene) -> jnp.ndarray:
+    """[N,6K]: an element's centroid->vertex vectors at the current positions (vec [N,K,3], in
+    its canonical slot order idx [N,K]) and at rest, flattened; 0 on padded slots."""
+    _, rest = geometry.centroid_vectors(scene.mesh_pos[idx], vmask)
+    return jnp.concatenate([vec.reshape(vec.shape[0], -1), rest.reshape(rest.shape[0], -1)], -1)
+
+
 FIT_RCOND = 1e-6  # spread (eigenvalue) below this share of a body's largest counts as none
 
 

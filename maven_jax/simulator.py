@@ -175,7 +175,7 @@ class Simulator:
         fit = feat.scripted_fit(scene, pos, next_pos) if self.config.scripted_fit else None
         step = Step(scene, prev_pos, pos, next_pos, self._input_fields(fields),
                     self.contacts(scene, pos), fit)
-        return (step, *self.model.features(step))
+        return (step, *self.model.features(step, self.config))
 
     def _network_args(self, norm: dict[str, NormStats], step: Step, raw: Raw,
                       structure) -> tuple:

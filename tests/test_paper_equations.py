@@ -176,3 +176,26 @@ def test_eq10_disaggregation_sum_and_mean(mode):
         norm = abs(a0) + abs(a1)
         want = total if mode == "sum" else (total / norm if norm else 0 * total)
         np.testing.assert_allclose(got[v], want, rtol=1e-6, atol=1e-7, err_msg=f"vertex {v}")
+
+
+def test_element_vectors_current_then_rest_in_canonical_order():
+    """`model.element_vectors` (not in the paper): a unit box stretched 2x along x carries its
+    centroid->vertex vectors, current then rest, in the rest shape's order (equidistant corners
+    by the projection on (1, 0.618, 0.414): vertices 0, 4, 3, 1, 7, 5, 2, 6)."""
+    scene = make_scene(BOX, np.zeros(8, np.int32), None, np.arange(8)[None])
+    pos = jnp.asarray(np.pad(BOX * [2, 1, 1], ((0, scene.node_type.shape[0] - 8), (0, 0))),
+                      jnp.float32)
+    geom = feat.step_geometry(scene, pos)
+    got = np.asarray(feat.element_vectors(geom.cell_vec, geom.cell_idx, geom.cell_vmask, scene))
+    order = [0, 4, 3, 1, 7, 5, 2, 6]
+    rest = BOX[order] - 0.5
+    np.testing.assert_allclose(got[0], np.r_[np.ravel(rest * [2, 1, 1]), np.ravel(rest)],
+                               atol=1e-6)
+    sim = Simulator(model_config("maven", **SMALL, element_vectors=True), TINY_DATA)
+    scene, sample = make_case(tiny_trajectory())
+    wp = sample.world_pos
+    raw = sim._raw(scene, wp[0], wp[1], wp[2], sample.fields[0])[1]
+    assert raw["cell_shape"][0].shape == (scene.cells.shape[0], 48)
+    assert raw["facet_shape"][0].shape == (scene.facets.shape[0], 24)
+    assert "cell_shape" not in Simulator(model_config("maven", **SMALL), TINY_DATA)._raw(
+        scene, wp[0], wp[1], wp[2], sample.fields[0])[1]

@@ -186,3 +186,25 @@ def test_stack_puts_a_list_of_trees_on_a_new_axis():
     out = rollouts.stack([tree] * 4)
     assert out["a"].shape == (4, 3) and out["b"][0].shape == (4, 2, 2)
     np.testing.assert_array_equal(out["a"][3], tree["a"])
+
+
+def test_a_rollout_that_overflows_its_contact_slots_is_run_again_with_more(setup):
+    """With 1 pair slot the search overflows; the rollout comes back with no overflow and equal
+    to the one with the scene's own (ample) slots, and it was re-run with grown slots (a spy on
+    the batched rollout sees the capacities)."""
+    sim, eps, variables = setup
+    ep = eps[1]
+    assert ep.scene.has_contact
+    ample = rollouts.run_rollouts(sim, variables, [ep])[0]
+    assert not ample.contact_overflow.any()
+    seen, inner = [], rollouts.batched_rollout(sim)
+
+    def spy(variables, scenes, *args):
+        seen.append(scenes.contact_capacity)
+        return inner(variables, scenes, *args)
+
+    tight = ip.with_capacity([ep], 1)
+    out = rollouts.run_rollouts(sim, variables, tight, rollout=spy)[0]
+    assert seen[0] == 1 and len(seen) > 1 and seen == sorted(seen)
+    assert not out.contact_overflow.any()
+    np.testing.assert_allclose(out.pos, ample.pos, atol=1e-5)

@@ -48,10 +48,11 @@ SCRIPTED_FIT = {"mbd": True, "dp": False, "cg": False}
 # zero correction is the model-free scripted-fit predictor; measured in docs/training.md).
 TARGET = {name: "fit" if fit else "velocity" for name, fit in SCRIPTED_FIT.items()}
 
-# MAVEN's readings of the paper's Eqs. 6 and 10 per dataset (`model.weights`,
-# `model.disaggregation`; `maven_jax.models.maven.WEIGHTS`, `DISAGGREGATIONS`).
-WEIGHTS = {"mbd": "softmax", "dp": "softmax", "cg": "softmax"}
-DISAGGREGATION = {"mbd": "mean", "dp": "mean", "cg": "mean"}
+# MAVEN's readings of the paper's Eqs. 6 and 10 (`model.weights`, `model.disaggregation`:
+# `maven_jax.models.maven.WEIGHTS`, `DISAGGREGATIONS`) and its element inputs
+# (`model.element_vectors`) per dataset.
+_PAPER_READING = dict(weights="softmax", disaggregation="mean", element_vectors=False)
+MAVEN_READINGS = {"mbd": _PAPER_READING, "dp": _PAPER_READING, "cg": _PAPER_READING}
 
 # Padding buckets per split (`maven_jax.scene.merge_buckets`): each compiles its own training
 # step and rollout. Generated dp scenes fall into 12 buckets on the training split; merged into
@@ -143,8 +144,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "mlp_layers": 2,
             "processor_mlp_layers": 1,
             "aggregator": "paper",
-            "weights": WEIGHTS[dataset],
-            "disaggregation": DISAGGREGATION[dataset],
+            **MAVEN_READINGS[dataset],
             "scan_layers": True,
             "scan_unroll": 0,
             "matmul_dtype": p["matmul_dtype"],
@@ -190,7 +190,8 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
 ADDED_KEYS = {"model.scripted_fit": False, "model.scan_unroll": 1,
               "model.matmul_dtype": "float32", "model.processor_mlp_layers": 1,
               "train.steps_changes": (), "data.max_buckets": 0,
-              "train.microbatch": 0, "model.weights": "softmax", "model.disaggregation": "mean"}
+              "train.microbatch": 0, "model.weights": "softmax", "model.disaggregation": "mean",
+              "model.element_vectors": False}
 
 # Keys that may change between a checkpoint and a resumed run: those that do not affect the
 # result beyond float round-off (`model.scan_unroll` and `train.microbatch` change the order of

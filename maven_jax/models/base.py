@@ -49,6 +49,9 @@ class ModelConfig(NamedTuple):
     aggregator: str = "paper"  # | "equivariant"
     weights: str = "softmax"  # | "centred": MAVEN's vertex weights (`maven.WEIGHTS`)
     disaggregation: str = "mean"  # | "sum": MAVEN's Eq. 10 (`maven.DISAGGREGATIONS`)
+    element_vectors: bool = False  # MAVEN's cell and facet inputs also carry their centroid ->
+    #   vertex vectors, current and rest, in canonical slot order (what MGN's edges carry as
+    #   x_s - x_r and X_s - X_r, per element; the paper's Eq. 2 has the scalars only)
     scan_layers: bool = True  # nn.scan over processor layers (stacked parameters)
     scan_unroll: int = 0  # layers per iteration of that scan's loop (`nn.layer_stack`): 0 = all
     #   (no loop: a faster training step), 1 = compile time flat in depth
@@ -112,8 +115,9 @@ class Model(abc.ABC):
                              f"{', '.join(MATMUL_DTYPES)}")
 
     @abc.abstractmethod
-    def features(self, step: Step) -> tuple[Raw, Any]:
-        """(raw feature groups, structure the network needs besides them) of one step."""
+    def features(self, step: Step, config: ModelConfig) -> tuple[Raw, Any]:
+        """(raw feature groups, structure the network needs besides them) of one step, as
+        `config` (this model's) asks for them."""
 
     @abc.abstractmethod
     def inputs(self, step: Step, normalised: dict[str, jnp.ndarray], structure: Any) -> Any:

@@ -155,8 +155,8 @@ class HcmtModel(MeshGraphNetModel):
         edge = jnp.stack([feat.mesh_edge_features(scene, pos, *a) for a in zip(s, r, mask)])
         return EdgeSet(s, r, mask), edge
 
-    def features(self, step: Step) -> tuple[Raw, HcmtGeometry]:
-        raw, mesh = super().features(step)
+    def features(self, step: Step, config: ModelConfig) -> tuple[Raw, HcmtGeometry]:
+        raw, mesh = super().features(step, config)
         coarse, coarse_edge = self.coarse_geometry(step.scene, step.pos)
         fine, fine_mask = raw["mesh_edge"]
         raw["mesh_edge"] = (jnp.concatenate([fine, coarse_edge.reshape(-1, fine.shape[1])]),

@@ -165,8 +165,8 @@ class HoodModel(MeshGraphNetModel):
     hierarchy: str = "hood"
     fine_fraction: float = 0.4  # fine share of the blocks (Table 3: MBD 6+9; 0.8 DP, 2/3 CG)
 
-    def features(self, step: Step) -> tuple[Raw, HoodStructure]:
-        raw, mesh = super().features(step)
+    def features(self, step: Step, config: ModelConfig) -> tuple[Raw, HoodStructure]:
+        raw, mesh = super().features(step, config)
         scene = step.scene
         h = scene.hierarchy
         if h is None:

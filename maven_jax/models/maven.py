@@ -55,8 +55,8 @@ class MavenInputs(NamedTuple):
     """Normalised per-step inputs of MAVEN (masked rows are 0)."""
 
     vertex: jnp.ndarray  # [V,dv]
-    cell: jnp.ndarray  # [C,4]
-    facet: jnp.ndarray  # [F,4]
+    cell: jnp.ndarray  # [C,4] (+ [C,48] with ModelConfig.element_vectors)
+    facet: jnp.ndarray  # [F,4] (+ [F,24])
     facet_scripted: jnp.ndarray  # [F,16]
     geom: StepGeometry  # index tables + scale-normalised element vectors
     contact: jnp.ndarray | None  # [K,34] or None when the scene cannot touch
@@ -216,7 +216,8 @@ class Maven(nn.Module):
         g = x.geom
         num_v = x.vertex.shape[0]
         chex.assert_shape(x.facet_scripted, (g.facet_idx.shape[0], 16))
-        chex.assert_shape([x.cell, x.facet], [(g.cell_idx.shape[0], 4), (g.facet_idx.shape[0], 4)])
+        chex.assert_shape([x.cell, x.facet], [(g.cell_idx.shape[0], None),
+                                              (g.facet_idx.shape[0], None)])
         cell, facet = (x.cell, x.facet) if self.geometric_features else \
             (jnp.zeros_like(x.cell), jnp.zeros_like(x.facet))
         mlp = lambda name: MLP(self.latent, self.latent, self.mlp_layers, name=name)
@@ -276,7 +277,7 @@ class MavenModel(Model):
     def geometry(self, scene: Scene, pos: jnp.ndarray) -> StepGeometry:
         return feat.step_geometry(scene, pos)
 
-    def features(self, step: Step) -> tuple[Raw, StepGeometry]:
+    def features(self, step: Step, config: ModelConfig) -> tuple[Raw, StepGeometry]:
         scene, pairs = step.scene, step.pairs
         geom = self.geometry(scene, step.pos)
         raw = {
@@ -291,6 +292,11 @@ class MavenModel(Model):
             "facet_vec": (geom.facet_vec, geom.facet_vmask & scene.facet_mask[:, None]),
             "cell_facet": (geom.cell_facet, scene.cell_facet_mask & scene.cell_mask[:, None]),
         }
+        if config.element_vectors:
+            raw["cell_shape"] = (feat.element_vectors(geom.cell_vec, geom.cell_idx,
+                                                      geom.cell_vmask, scene), scene.cell_mask)
+            raw["facet_shape"] = (feat.element_vectors(geom.facet_vec, geom.facet_idx,
+                                                       geom.facet_vmask, scene), scene.facet_mask)
         if pairs is not None:
             raw["contact"] = (feat.contact_features(geom, pairs), pairs.mask)
         return raw, geom
@@ -304,8 +310,10 @@ class MavenModel(Model):
         # constant to 0: it is put back after normalisation
         flag = feat.is_scripted(step.scene).astype(n["scripted"].dtype)
         scripted = n["scripted"].at[:, 0].set(flag)
-        return MavenInputs(n["vertex"], n["cell"], n["facet"], feat.facet_scripted(geom, scripted),
-                           geom, n.get("contact"), step.pairs)
+        cell, facet = (jnp.concatenate([n[k], n[f"{k}_shape"]], -1) if f"{k}_shape" in n
+                       else n[k] for k in ("cell", "facet"))
+        return MavenInputs(n["vertex"], cell, facet, feat.facet_scripted(geom, scripted), geom,
+                           n.get("contact"), step.pairs)
 
     def network(self, config: ModelConfig, num_fields: int) -> Maven:
         return Maven(**network_settings(config, num_fields),

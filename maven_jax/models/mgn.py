@@ -111,7 +111,7 @@ class MeshGraphNetModel(Model):
             if self.vertex_geometry else None
         return MeshGeometry(s, r, m, feat.mesh_edge_features(scene, pos, s, r, m), vg)
 
-    def features(self, step: Step) -> tuple[Raw, MeshGeometry]:
+    def features(self, step: Step, config: ModelConfig) -> tuple[Raw, MeshGeometry]:
         scene, pairs = step.scene, step.pairs
         geom = self.geometry(scene, step.pos)
         parts = [feat.vertex_features(scene, step.prev_pos, step.pos, step.input_fields,
