@@ -53,6 +53,7 @@ from maven_jax import data
 from maven_jax.cache import enable_compilation_cache
 from maven_jax.data import META_NAME, Dataset, DatasetError, NodeType
 from maven_jax.io import error_text, export_trajectory, read_mesh
+from maven_jax.mesh import canonical_numbering, renumbered_rows
 from maven_jax.simulator import State
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,14 +87,19 @@ class Run(NamedTuple):
 
 class SceneInput(NamedTuple):
     """What `Simulator.rollout` takes (`scene`, `state`, `kinematic_positions`) and what the
-    output needs: the host trajectory (frames 0..steps+1, the run's length unit; kinematic rows
-    scripted, the others the input frames), the scene-to-run length factor and notes."""
+    output needs: the host trajectory (frames 0..steps+1, the run's length unit, relative to
+    `origin`; kinematic rows scripted, the others the input frames), the scene-to-run length
+    factor and notes."""
 
     scene: Any
     state: State
     kinematic_positions: np.ndarray  # [steps,Vp,3]
     trajectory: dict
     length_factor: float  # scene length x factor = run length
+    origin: np.ndarray  # [3] float64, run length: the trajectory's positions + origin = the
+    #                     scene's (a user's part is centred in float64 before float32)
+    new_id: np.ndarray  # [V]: row new_id[i] of scene, state and positions is `trajectory`'s
+    #                     vertex i (the canonical order, `canonical`)
     length_unit: str  # of the files given (the output is written in it)
     kinematics: str
     notes: list[str]
@@ -503,9 +509,10 @@ def user_trajectory(path: str | Path, run: Run, steps: int | None = None,
     for start, points, bkeep, motion in body_groups:
         moved = motion_positions(motion, points, frames, kinematics)[:, bkeep]
         world[:, start:start + len(bkeep)] = moved
+    origin = factor * rest.mean(0)  # float64: the part's place is kept out of float32
     traj = {
-        "mesh_pos": (factor * rest).astype(np.float32),
-        "world_pos": (factor * world).astype(np.float32),
+        "mesh_pos": (factor * rest - origin).astype(np.float32),
+        "world_pos": (factor * world - origin).astype(np.float32),
         "node_type": np.concatenate([p["node_type"] for p in parts]).astype(np.int32),
         "cells_tet": part_scene["cells_tet"],
         "cells_hex": part_scene["cells_hex"],
@@ -525,7 +532,7 @@ def user_trajectory(path: str | Path, run: Run, steps: int | None = None,
     except DatasetError as e:
         raise DatasetError(f"{e} (the scene as built from its files)") from None
     check_size(traj, run.stats, run.dataset.meta["units"].get("length", ""), where)
-    return traj, factor, notes
+    return traj, factor, origin, notes
 
 
 def dataset_trajectory(source: str, run: Run, steps: int | None, kinematics: str
@@ -562,20 +569,40 @@ def dataset_trajectory(source: str, run: Run, steps: int | None, kinematics: str
     return out, notes
 
 
-def prepare(traj: dict, run: Run, where: str) -> tuple[Any, State, np.ndarray]:
-    """(scene, initial state, scripted positions) of a trajectory, built as evaluation builds
-    them: the config's node types, contact factor and capacity, the model's hierarchy."""
+def canonical(traj: dict) -> tuple[dict, np.ndarray]:
+    """(the trajectory with its vertices, cells and facets in the canonical order of the rest
+    positions (`maven_jax.mesh.canonical_numbering`), new_id [V]: the row of file vertex i).
+    A renumbered file then computes the same floats."""
+    order = canonical_numbering(traj["mesh_pos"])
+    new_id = np.empty_like(order)
+    new_id[order] = np.arange(len(order))
+    out = {}
+    for key, value in traj.items():
+        if key in ("cells_tet", "cells_hex", "obstacle_facets"):
+            out[key] = renumbered_rows(value, new_id).astype(np.int32)
+        elif key in ("mesh_pos", "node_type"):
+            out[key] = value[order]
+        else:  # world_pos and the fields, [T,V,...]
+            out[key] = value[:, order]
+    return out, new_id
+
+
+def prepare(traj: dict, run: Run, where: str) -> tuple[Any, State, np.ndarray, np.ndarray]:
+    """(scene, initial state, scripted positions, new_id) of a trajectory, built as evaluation
+    builds them (the config's node types, contact factor and capacity, the model's hierarchy),
+    in the canonical vertex order (`canonical`: row new_id[i] is the file's vertex i)."""
     config = run.config
     try:
         ip.check_node_types(traj, config.data.node_types, where)
     except ValueError as e:
         raise DatasetError(str(e)) from None
+    traj, new_id = canonical(traj)
     episode = ip.make_episode(traj, run.spec, config.data.contact_factor,
                               run.sim.model.hierarchy)
     episode = ip.with_capacity([episode], config.data.contact_capacity)[0]
     steps = episode.num_frames - 2
-    return episode.scene, rollouts.initial_state(episode), rollouts.scripted_positions(
-        episode, steps)
+    return (episode.scene, rollouts.initial_state(episode),
+            rollouts.scripted_positions(episode, steps), new_id)
 
 
 def load_scene(scene: str | Path, run: Run | str | Path, steps: int | None = None,
@@ -591,12 +618,12 @@ def load_scene(scene: str | Path, run: Run | str | Path, steps: int | None = Non
     run_unit = str(run.dataset.meta["units"].get("length"))
     if not Path(text).exists() and text.count(":") >= 2:
         traj, notes = dataset_trajectory(text, run, steps, kinematics)
-        factor, unit = 1.0, run_unit
+        factor, origin, unit = 1.0, np.zeros(3), run_unit
     else:
-        traj, factor, notes = user_trajectory(text, run, steps, kinematics)
+        traj, factor, origin, notes = user_trajectory(text, run, steps, kinematics)
         unit = _load_json(Path(text))["units"]["length"]
-    s, state, kin = prepare(traj, run, text)
-    return SceneInput(s, state, kin, traj, factor, unit, kinematics, notes, text)
+    s, state, kin, new_id = prepare(traj, run, text)
+    return SceneInput(s, state, kin, traj, factor, origin, new_id, unit, kinematics, notes, text)
 
 
 # ---------------------------------------------------------------- rollout and output
@@ -605,7 +632,7 @@ def load_scene(scene: str | Path, run: Run | str | Path, steps: int | None = Non
 class Result(NamedTuple):
     """A rollout on the host: frames 2.. of the real vertices, per-step info, timing."""
 
-    pos: np.ndarray  # [steps,V,3]
+    pos: np.ndarray  # [steps,V,3] float64, the scene's coordinates in the run's length unit
     fields: np.ndarray  # [steps,V,nf]
     finite: np.ndarray  # [steps] bool
     num_contacts: np.ndarray  # [steps] int
@@ -640,9 +667,10 @@ def simulate(run: Run, inp: SceneInput, progress: bool = True) -> Result:
             parts.append((traj, info))
             bar.update(min(size, steps - start))
     run_s = time.perf_counter() - t0
-    n = inp.trajectory["mesh_pos"].shape[0]
+    rows = inp.new_id  # the file's vertex order
     cat = lambda get: np.concatenate([get(p) for p in parts])[:steps]  # noqa: E731
-    return Result(cat(lambda p: p[0].pos[:, :n]), cat(lambda p: p[0].fields[:, :n]),
+    return Result(cat(lambda p: p[0].pos[:, rows]) + inp.origin,
+                  cat(lambda p: p[0].fields[:, rows]),
                   cat(lambda p: p[1].finite), cat(lambda p: p[1].num_contacts),
                   cat(lambda p: p[1].contact_overflow), 1e3 * run_s / steps, compile_s)
 
@@ -657,8 +685,9 @@ def write_output(out: str | Path, run: Run, inp: SceneInput, res: Result) -> dic
     traj, names = inp.trajectory, run.spec.fields
     good = len(res.finite) if res.finite.all() else int(np.argmin(res.finite))
     scale = 1.0 / inp.length_factor
-    world = scale * np.concatenate([traj["world_pos"][:2], res.pos[:good]]).astype(np.float64)
-    pred = {"mesh_pos": scale * traj["mesh_pos"].astype(np.float64), "world_pos": world,
+    world = scale * np.concatenate([traj["world_pos"][:2] + inp.origin, res.pos[:good]])
+    pred = {"mesh_pos": scale * (traj["mesh_pos"].astype(np.float64) + inp.origin),
+            "world_pos": world,
             **{k: traj[k] for k in ("node_type", "cells_tet", "cells_hex", "obstacle_facets")}}
     for k, name in enumerate(names):
         pred[name] = np.concatenate([traj[name][:2], res.fields[:good, :, k:k + 1]])

@@ -217,3 +217,29 @@ def contact_vertices(topology: Topology, num_vertices: int) -> np.ndarray:
     f = topology.facets[topology.facet_contact]
     mask[f[f >= 0]] = True
     return mask
+
+
+GRID = 1e-6  # `canonical_numbering` compares rest positions on a grid of this share of the extent
+
+
+def canonical_numbering(mesh_pos: np.ndarray) -> np.ndarray:
+    """[V] old vertex ids in the canonical order of their rest positions (lexicographic in x, y,
+    z on a grid of GRID x the mesh's extent, so that float rounding cannot swap two vertices):
+    any numbering of the same mesh gives the same order of its vertices (coincident vertices
+    keep their relative order). Computing in it makes every sum over elements run in one order,
+    so a renumbered file gives the same floats."""
+    x = np.asarray(mesh_pos, np.float64)
+    extent = float(np.ptp(x, axis=0).max(initial=0.0)) or 1.0
+    q = np.round((x - x.min(axis=0)) / (GRID * extent)).astype(np.int64)
+    return np.lexsort((q[:, 2], q[:, 1], q[:, 0]))
+
+
+def renumbered_rows(table: np.ndarray, new_id: np.ndarray) -> np.ndarray:
+    """An index table [N,K] (-1: absent) in new vertex ids, its rows in the order of their
+    sorted ids (each row keeps its own vertex order, so elements keep their orientation)."""
+    table = np.asarray(table)
+    if not len(table):
+        return table
+    out = np.where(table >= 0, new_id[np.maximum(table, 0)], -1)
+    key = np.sort(np.where(out >= 0, out, np.iinfo(np.int64).max), axis=1)
+    return out[np.lexsort(key.T[::-1])]

@@ -122,6 +122,29 @@ def first_nonfinite(info: RolloutInfo) -> tuple[int, int] | None:
     return step, int(np.asarray(info.first_bad_vertex)[step])
 
 
+def rest_centroid(scene: Scene) -> jnp.ndarray:
+    """[3] mean rest position of the scene's real vertices: the origin `Simulator.loss` and
+    `Simulator.rollout` compute in."""
+    m = jnp.asarray(scene.vertex_mask)[:, None]
+    return jnp.sum(jnp.where(m, scene.mesh_pos, 0.0), 0) / jnp.maximum(jnp.sum(m), 1)
+
+
+def _shift(scene: Scene, x: jnp.ndarray, by: jnp.ndarray) -> jnp.ndarray:
+    """x [...,V,3] moved by `by` [3] on the real vertices (padding stays 0)."""
+    return jnp.where(jnp.asarray(scene.vertex_mask)[:, None], x + by, x)
+
+
+def centred(scene: Scene, positions: jnp.ndarray) -> tuple[Scene, jnp.ndarray, jnp.ndarray]:
+    """(scene with rest positions, positions [...,V,3], origin [3]) in coordinates centred on
+    the rest centroid. Features are differences of positions, so this changes no result; but a
+    part placed far from the origin (assembly coordinates a metre off) keeps float32's precision
+    in what is integrated step after step, so it gives the answer it gives at the origin."""
+    origin = jax.lax.stop_gradient(rest_centroid(scene))
+    scene = jax.tree_util.tree_map(jnp.asarray, scene)
+    return (scene.replace(mesh_pos=_shift(scene, scene.mesh_pos, -origin)),
+            _shift(scene, positions, -origin), origin)
+
+
 def _normal(scene: Scene) -> jnp.ndarray:
     return scene.vertex_mask & (scene.node_type == int(NodeType.NORMAL))
 
@@ -270,7 +293,8 @@ class Simulator:
         over vertices), with training noise and the MGN target correction, after `pushforward`
         when the sample holds earlier frames."""
         self._check(scene, sample)
-        sample = self.pushforward(variables, scene, sample)
+        scene, world_pos, _ = centred(scene, sample.world_pos)
+        sample = self.pushforward(variables, scene, sample._replace(world_pos=world_pos))
         frames, target, normal = self._training_step_inputs(scene, sample, rng)
         pred, pairs = self._forward(variables, scene, frames[0], frames[1], frames[2],
                                     sample.fields[0])
@@ -310,16 +334,23 @@ class Simulator:
                 kinematic_positions: jnp.ndarray) -> tuple[Trajectory, RolloutInfo]:
         """Pure rollout through `lax.scan`: kinematic_positions [T,V,3] are the positions of
         frames 1..T (only kinematic rows are read); returns predicted frames 1..T and per-step
-        `RolloutInfo`. jit- and vmap-able."""
+        `RolloutInfo`. jit- and vmap-able. Computed in coordinates centred on the scene's rest
+        centroid (`centred`): the same trajectory wherever the scene sits."""
         chex.assert_equal_shape((initial_state.pos, initial_state.prev_pos))
         chex.assert_shape(kinematic_positions, (None, *initial_state.pos.shape))
+        scene, start, origin = centred(scene, jnp.stack([initial_state.prev_pos,
+                                                         initial_state.pos]))
 
         def body(state, next_kin):
             state, info = self.step(variables, scene, state, next_kin)
             return state, (Trajectory(state.pos, state.fields), info)
 
-        _, (traj, info) = jax.lax.scan(body, initial_state, kinematic_positions)
-        return traj, info
+        _, (traj, info) = jax.lax.scan(body, State(start[0], start[1], initial_state.fields),
+                                       _shift(scene, kinematic_positions, -origin))
+        # kinematic vertices are exactly where the script puts them (no round trip)
+        pos = jnp.where(feat.is_scripted(scene)[:, None], kinematic_positions,
+                        _shift(scene, traj.pos, origin))
+        return traj._replace(pos=pos), info
 
     def num_params(self, variables) -> int:
         """Number of trainable parameters."""

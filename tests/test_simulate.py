@@ -67,11 +67,12 @@ def end_quads(pts, ids):
                     -1).reshape(-1, 4)
 
 
-def write_part(folder, fmt, scale=1.0):
+def write_part(folder, fmt, scale=1.0, shift=(0.0, 0.0, 0.0), order=None):
     """The bar in `fmt` (msh: Gmsh 2.2 physical groups; vtu: point fields; inp: an Abaqus deck
-    with *NSET); returns the scene's handle selectors."""
+    with *NSET, its *NODE lines the bar's vertices `order` [V] in turn, renumbered 1..V), moved
+    by `shift`; returns the scene's handle selectors."""
     pts, hexes, fixed, clamp = bar()
-    pts = scale * pts
+    pts = scale * pts + np.asarray(shift)
     if fmt == "msh":
         quads = [end_quads(pts / scale, fixed), end_quads(pts / scale, clamp)]
         mesh = meshio.Mesh(pts, [("hexahedron", hexes), ("quad", quads[0]), ("quad", quads[1])],
@@ -89,24 +90,29 @@ def write_part(folder, fmt, scale=1.0):
         meshio.write(folder / "bar.vtu", meshio.Mesh(pts, [("hexahedron", hexes)],
                                                       point_data=flags))
         return "bar.vtu", [{"field": "fixed"}, {"field": "clamp"}]
+    order = np.arange(len(pts)) if order is None else np.asarray(order)
+    node_id = np.empty(len(pts), int)
+    node_id[order] = np.arange(1, len(pts) + 1)
     lines = ["*HEADING", "bar", "*NODE"]
-    lines += [f"{i + 1}, {x:.9g}, {y:.9g}, {z:.9g}" for i, (x, y, z) in enumerate(pts)]
+    lines += [f"{node_id[i]}, {x:.12g}, {y:.12g}, {z:.12g}" for i, (x, y, z) in
+              zip(order, pts[order])]
     lines.append("*ELEMENT, TYPE=C3D8R, ELSET=BAR")
-    lines += [f"{i + 1}, " + ", ".join(str(v + 1) for v in h) for i, h in enumerate(hexes)]
+    lines += [f"{i + 1}, " + ", ".join(str(node_id[v]) for v in h) for i, h in enumerate(hexes)]
     for name, ids in (("Fixed", fixed), ("Clamp", clamp)):
-        lines += [f"*NSET, NSET={name}", ", ".join(str(v + 1) for v in ids)]
+        lines += [f"*NSET, NSET={name}", ", ".join(str(node_id[v]) for v in ids)]
     lines += ["*STEP", "*STATIC", "*END STEP"]
     (folder / "bar.inp").write_text("\n".join(lines) + "\n")
     return "bar.inp", [{"set": "FIXED"}, {"set": "CLAMP"}]
 
 
-def write_scene(folder, fmt, unit="mm", scale=1.0):
-    """Bar + die files, the die's per-frame positions (npz) and scene.json."""
+def write_scene(folder, fmt, unit="mm", scale=1.0, shift=(0.0, 0.0, 0.0), order=None):
+    """Bar + die files, the die's per-frame positions (npz) and scene.json (`shift`, `order`:
+    `write_part`)."""
     folder.mkdir(parents=True, exist_ok=True)
-    mesh, (fixed, clamp) = write_part(folder, fmt, scale)
+    mesh, (fixed, clamp) = write_part(folder, fmt, scale, shift, order)
     pts, quads = die()
-    meshio.write(folder / "die.vtu", meshio.Mesh(scale * pts, [("quad", quads)]))
-    np.savez(folder / "die.npz", positions=scale * die_path(pts, STEPS + 2))
+    meshio.write(folder / "die.vtu", meshio.Mesh(scale * pts + shift, [("quad", quads)]))
+    np.savez(folder / "die.npz", positions=scale * die_path(pts, STEPS + 2) + shift)
     scene = {
         "units": {"length": unit},
         "part": {"mesh": mesh, "handles": [
@@ -169,6 +175,29 @@ def test_scene_in_metres_is_converted_and_gives_the_same_rollout(run, tmp_path):
     ref = sim_mod.simulate(run, mm, progress=False)
     _, pos, _ = read_xdmf(tmp_path / "out" / "rollout.xdmf")
     np.testing.assert_allclose(pos[2:], 1e-3 * ref.pos, atol=1e-8)  # written back in metres
+
+
+@pytest.mark.parametrize("shift, renumber", [((1e3, -5e2, 2.5e2), False),
+                                             ((1e4, -5e3, 2.5e3), False),
+                                             ((0.0, 0.0, 0.0), True)])
+def test_a_moved_or_renumbered_part_gives_the_same_rollout(run, tmp_path, shift, renumber):
+    """The same bar 1 m or 10 m from the origin, or with its *NODE lines shuffled, rolls out as
+    the bar at the origin with the file's numbering (an FE solver's answer depends on
+    neither). The product's bound is 0.01 mm RMSE; the float64 centring and the canonical
+    vertex order make it float64 round-off of the shift (1e-12 mm), and 1e-8 catches a lost
+    canonical order (9e-7 mm here in 6 steps; 0.02 mm with the shipped mbd model on
+    examples/bend over 98 steps)."""
+    ref = sim_mod.simulate(run, sim_mod.load_scene(write_scene(tmp_path / "ref", "inp"), run),
+                           progress=False)
+    n = len(bar()[0])
+    order = np.random.default_rng(0).permutation(n) if renumber else np.arange(n)
+    inp = sim_mod.load_scene(write_scene(tmp_path / "other", "inp", shift=shift, order=order),
+                             run)
+    pos = sim_mod.simulate(run, inp, progress=False).pos - np.asarray(shift)
+    want = np.concatenate([ref.pos[:, order], ref.pos[:, n:]], axis=1)  # file k: bar vertex
+    rmse = np.sqrt(np.mean(np.sum((pos - want) ** 2, -1)))              # order[k], then the die
+    assert rmse <= 1e-8, rmse
+    assert np.abs(ref.pos[-1] - ref.pos[0]).max() > 1e-3  # the model moved the bar
 
 
 def one_line_refusal(run, scene, match):
