@@ -199,3 +199,12 @@ def test_element_vectors_current_then_rest_in_canonical_order():
     assert raw["facet_shape"][0].shape == (scene.facets.shape[0], 24)
     assert "cell_shape" not in Simulator(model_config("maven", **SMALL), TINY_DATA)._raw(
         scene, wp[0], wp[1], wp[2], sample.fields[0])[1]
+
+
+def test_eq1_vertex_inputs_node_type_velocity_fields():
+    scene, pos, _ = _facing_facets()
+    prev = pos.at[0].add(jnp.array([0.1, 0.0, -0.2]))
+    fields = jnp.arange(pos.shape[0], dtype=jnp.float32)[:, None]
+    got = np.asarray(feat.vertex_features(scene, prev, pos, fields))
+    np.testing.assert_allclose(got[0], [1, 0, 0, -0.1, 0, 0.2, 0], atol=1e-6)  # NORMAL, x^t-x^t-1
+    np.testing.assert_allclose(got[9], [0, 1, 0, 0, 0, 0, 9], atol=1e-6)  # OBSTACLE, at rest
