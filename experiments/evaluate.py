@@ -28,7 +28,7 @@ import numpy as np
 import tqdm
 
 from experiments import input_pipeline as ip
-from experiments import metrics, plots, rollouts
+from experiments import metrics, ood, plots, rollouts
 from experiments.checkpoint import CheckpointError, ConfigMismatch
 from experiments.configs import DEFAULTS, dataset_family, get_config, known
 from experiments.device import device_name
@@ -270,6 +270,7 @@ def evaluate_run(run_dir: str | Path, step: int | None = None, progress: bool = 
     trained, moved = trained_data_dir(run_dir, data)
     data = None if moved else data  # the run's own dataset in a new folder: its own metrics
     config, ds, spec, sim, variables, step = load_run(run_dir, step, trained)
+    ranges = ood.run_ranges(run_dir, sim, config, ds, spec, progress)
     if data is not None:
         other = Dataset(data)
         check_compatible(ds, other, spec, config.eval.split)
@@ -278,6 +279,9 @@ def evaluate_run(run_dir: str | Path, step: int | None = None, progress: bool = 
     outs, errors = rollout_split(sim, variables, episodes, spec.fields, progress)
     ms_per_step, compile_s = time_rollouts(sim, variables, episodes)
     overflow = [o.contact_overflow for o in outs]
+    report = ood.merge([ood.report(sim, variables, ranges, ep.scene,
+                                   *ood.rollout_positions(ep, out))
+                        for ep, out in zip(episodes, outs)])
     result = {
         "dataset": config.dataset,
         "model": config.model.name,
@@ -295,6 +299,7 @@ def evaluate_run(run_dir: str | Path, step: int | None = None, progress: bool = 
         "contact_overflow_steps": int(sum(np.sum(o > 0) for o in overflow)),
         "contact_overflow_pairs": int(sum(np.sum(o) for o in overflow)),
         "compile_s": compile_s,
+        "out_of_distribution": report,
         "baseline": "constant velocity (positions), constant fields",
         "scripted_fit": "each body moved by the affine fit of its kinematic vertices' motion "
                         "(positions), constant fields",
@@ -302,6 +307,8 @@ def evaluate_run(run_dir: str | Path, step: int | None = None, progress: bool = 
     i = config.eval.plot_trajectory
     saved = outs[i] if data is None and i < len(outs) else None
     write_results(run_dir, result, data, config, ds, spec, saved)
+    if line := ood.warning_line(report):
+        print(line)
     return result
 
 
