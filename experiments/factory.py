@@ -117,7 +117,7 @@ def init_state(sim: Simulator, tx: optax.GradientTransformation, batch: ip.Batch
 def abstract_state(sim: Simulator, tx: optax.GradientTransformation, batch: ip.Batch,
                    seed: int, ema: bool = False) -> TrainState:
     """The shapes and dtypes of `init_state` on the first local device, traced but not compiled
-    nor run: what a checkpoint restore fills (evaluation, `experiments.simulate`)."""
+    nor run: what a checkpoint restore fills (evaluation, `experiments.shipped`)."""
     device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     shapes = jax.eval_shape(lambda: init_state(sim, tx, batch, seed, ema))
     return jax.tree_util.tree_map(

@@ -124,7 +124,7 @@ def load_episodes(split: Split, spec: DataSpec, node_types: Sequence[str] = tupl
 def make_episode(traj: dict, spec: DataSpec, contact_factor: float = 2.0,
                  hierarchy: str | None = None) -> Episode:
     """One validated trajectory dict as a padded `Episode` (no contact capacity fit: see
-    `with_capacity`). Shared by the dataset splits and `experiments.simulate`'s user scenes."""
+    `with_capacity`). Shared by the dataset splits and `experiments.scene_file`'s user scenes."""
     num_v = traj["mesh_pos"].shape[0]
     topo = build_topology(traj["cells_tet"], traj["cells_hex"], traj["obstacle_facets"], num_v)
     scene = make_scene(traj["mesh_pos"], traj["node_type"], topology=topo,

@@ -1,8 +1,9 @@
-"""experiments.simulate: a user's own part (Gmsh .msh with physical groups, VTU with point fields,
-an Abaqus deck with node sets) and tool motion rolled out with the tiny trained run; kinematic
-vertices on their prescribed path in the XDMF; refusals in one line (units, node sets, element
-types); `--from DATA:test:0` past the stored end agrees with evaluation's rollout; a packed
-run restores to the same parameters through the verified checkpoint path."""
+"""experiments.simulate, scene_file and shipped: a user's own part (Gmsh .msh with physical
+groups, VTU with point fields, an Abaqus deck with node sets) and tool motion rolled out with the
+tiny trained run; kinematic vertices on their prescribed path in the XDMF; refusals in one line
+(units, node sets, element types); `--from DATA:test:0` past the stored end agrees with
+evaluation's rollout; a packed run restores to the same parameters through the verified
+checkpoint path."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 from conftest import ROOT, train_env
 
-from experiments import evaluate, rollouts
+from experiments import evaluate, rollouts, scene_file, shipped
 from experiments import simulate as sim_mod
 from experiments.checkpoint import CheckpointError
 from experiments.layout import RunError
@@ -127,7 +128,7 @@ def write_scene(folder, fmt, unit="mm", scale=1.0, shift=(0.0, 0.0, 0.0), order=
 
 @pytest.fixture(scope="module")
 def run(reference):
-    return sim_mod.open_run(reference["run"])
+    return shipped.open_run(reference["run"])
 
 
 def read_xdmf(path):
@@ -142,7 +143,7 @@ def read_xdmf(path):
 @pytest.mark.parametrize("fmt", ["msh", "vtu", "inp"])
 def test_scene_files_roll_out_with_kinematics_on_their_path(run, tmp_path, fmt):
     scene = write_scene(tmp_path / fmt, fmt)
-    inp = sim_mod.load_scene(scene, run)
+    inp = scene_file.load_scene(scene, run)
     res = sim_mod.simulate(run, inp, progress=False)
     summary = sim_mod.write_output(tmp_path / "out", run, inp, res)
     points, pos, fields = read_xdmf(tmp_path / "out" / "rollout.xdmf")
@@ -164,8 +165,8 @@ def test_scene_files_roll_out_with_kinematics_on_their_path(run, tmp_path, fmt):
 
 
 def test_scene_in_metres_is_converted_and_gives_the_same_rollout(run, tmp_path):
-    mm = sim_mod.load_scene(write_scene(tmp_path / "mm", "inp"), run)
-    m = sim_mod.load_scene(write_scene(tmp_path / "m", "inp", "m", 1e-3), run)
+    mm = scene_file.load_scene(write_scene(tmp_path / "mm", "inp"), run)
+    m = scene_file.load_scene(write_scene(tmp_path / "m", "inp", "m", 1e-3), run)
     assert m.length_factor == pytest.approx(1e3)
     assert any("converted from m to the run's mm" in n for n in m.notes)
     np.testing.assert_allclose(m.state.pos, mm.state.pos, rtol=1e-6, atol=1e-5)
@@ -187,12 +188,12 @@ def test_a_moved_or_renumbered_part_gives_the_same_rollout(run, tmp_path, shift,
     vertex order make it float64 round-off of the shift (1e-12 mm), and 1e-8 catches a lost
     canonical order (9e-7 mm here in 6 steps; 0.02 mm with the shipped mbd model on
     examples/bend over 98 steps)."""
-    ref = sim_mod.simulate(run, sim_mod.load_scene(write_scene(tmp_path / "ref", "inp"), run),
-                           progress=False)
+    ref = sim_mod.simulate(
+        run, scene_file.load_scene(write_scene(tmp_path / "ref", "inp"), run), progress=False)
     n = len(bar()[0])
     order = np.random.default_rng(0).permutation(n) if renumber else np.arange(n)
-    inp = sim_mod.load_scene(write_scene(tmp_path / "other", "inp", shift=shift, order=order),
-                             run)
+    inp = scene_file.load_scene(
+        write_scene(tmp_path / "other", "inp", shift=shift, order=order), run)
     pos = sim_mod.simulate(run, inp, progress=False).pos - np.asarray(shift)
     want = np.concatenate([ref.pos[:, order], ref.pos[:, n:]], axis=1)  # file k: bar vertex
     rmse = np.sqrt(np.mean(np.sum((pos - want) ** 2, -1)))              # order[k], then the die
@@ -202,7 +203,7 @@ def test_a_moved_or_renumbered_part_gives_the_same_rollout(run, tmp_path, shift,
 
 def one_line_refusal(run, scene, match):
     with pytest.raises(DatasetError) as e:
-        sim_mod.load_scene(scene, run)
+        scene_file.load_scene(scene, run)
     text = str(e.value)
     assert "\n" not in text and str(scene) in text and match in text, text
     return text
@@ -231,15 +232,15 @@ def test_metres_labelled_mm_unknown_units_missing_set_and_tets_are_refused(run, 
 
 
 def test_keyframes_interpolate_translation_and_rotation():
-    motion = sim_mod.parse_motion({"keyframes": [
+    motion = scene_file.parse_motion({"keyframes": [
         {"frame": 0}, {"frame": 4, "translation": [4.0, 0, 0], "rotation": [0, 0, 90.0]}],
         "center": [0, 0, 0]}, "scene.json", "m", ROOT, 1)
-    pos = sim_mod.motion_positions(motion, np.array([[1.0, 0, 0]]), 7, "extrapolate")
+    pos = scene_file.motion_positions(motion, np.array([[1.0, 0, 0]]), 7, "extrapolate")
     half = np.sqrt(0.5)
     np.testing.assert_allclose(pos[2, 0], [2 + half, half, 0], atol=1e-12)  # 45 deg, 2 mm
     np.testing.assert_allclose(pos[4, 0], [4, 1, 0], atol=1e-12)
     np.testing.assert_allclose(pos[6, 0] - pos[5, 0], pos[4, 0] - pos[3, 0], atol=1e-12)
-    held = sim_mod.motion_positions(motion, np.array([[1.0, 0, 0]]), 7, "hold")
+    held = scene_file.motion_positions(motion, np.array([[1.0, 0, 0]]), 7, "hold")
     np.testing.assert_allclose(held[6], held[4])
 
 
@@ -290,12 +291,12 @@ def test_missing_node_set_is_one_line_from_the_command_line(reference, tmp_path)
 
 def test_packed_run_restores_the_same_parameters_and_is_verified(run, reference, tmp_path,
                                                                  monkeypatch):
-    out = sim_mod.pack_run(reference["run"], "tiny", dest=tmp_path)
+    out = shipped.pack_run(reference["run"], "tiny", dest=tmp_path)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     assert size < 5 << 20
     assert [p.name for p in (out / "checkpoints").iterdir()] == [str(run.step)]
-    monkeypatch.setattr(sim_mod, "PRETRAINED_DIR", tmp_path)
-    packed = sim_mod.open_run("pretrained:tiny")
+    monkeypatch.setattr(shipped, "PRETRAINED_DIR", tmp_path)
+    packed = shipped.open_run("pretrained:tiny")
     assert packed.step == run.step
     assert {k: packed.stats[k] for k in run.stats} == run.stats
     same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(a, b)), run.variables,
@@ -303,21 +304,21 @@ def test_packed_run_restores_the_same_parameters_and_is_verified(run, reference,
     assert jax.tree_util.tree_all(same)
     with pytest.raises(RunError, match=r"^pretrained:nope: no shipped model of that name "
                                        r"\(shipped: tiny\)"):
-        sim_mod.open_run("pretrained:nope")
+        shipped.open_run("pretrained:nope")
     state = sorted((out / "checkpoints" / str(run.step) / "state").rglob("d/*"))[0]
     raw = bytearray(state.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     state.write_bytes(bytes(raw))
     with pytest.raises(CheckpointError, match="damaged"):
-        sim_mod.open_run("pretrained:tiny")
+        shipped.open_run("pretrained:tiny")
 
 
-@pytest.mark.parametrize("name", sim_mod.shipped_models())
+@pytest.mark.parametrize("name", shipped.shipped_models())
 def test_every_shipped_model_restores_verified_with_its_own_metrics(name):
     """Each shipped model loads through the verified checkpoint path, is the run its metrics
     file describes (model, checkpoint, test split), carries both model-free rows, and is listed
     in README and docs/simulate.md."""
-    run = sim_mod.open_run(sim_mod.PRETRAINED + name)
+    run = shipped.open_run(shipped.PRETRAINED + name)
     metrics = json.loads((run.path / "metrics.json").read_text())
     assert metrics["model"] == run.config.model.name and metrics["split"] == "test"
     assert metrics["checkpoint_step"] == run.step and metrics["num_trajectories"] >= 10
