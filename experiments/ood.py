@@ -5,12 +5,14 @@ At the end of training `training_ranges` records, per raw input group of the mod
 `Model.features`: vertex, cell, facet, contact, ... before normalisation), each column's
 [min, max] over every training frame, and the per-frame range of the contact count and of the
 tool speed (the largest per-step motion of a kinematic vertex); the run keeps them in
-RUN/input_ranges.json (`RANGES_NAME`). `report` measures a rollout against them:
+RUN/input_ranges.json (`RANGES_NAME`). `report` measures a rollout against them, for the scene
+as given (the first step's inputs and the tool's motion throughout) and, apart, for every step
+of the model's own rollout (where its errors take it):
 - per group, `max_abs_z`: the largest |input - training mean| / training std over its rows
   (the run's own normaliser statistics, so it is what the network is fed), and
   `share_outside`: the share of its rows with a column outside the training range, widened by
   `SLACK` of the range's width on each side;
-- the contact count's and the tool speed's [min, max] over the rollout next to training's.
+- the contact count's and the tool speed's [min, max] next to training's.
 `warnings` gives one line per input past the documented thresholds (docs/simulate.md, "Out of
 distribution"): a group with more than `SHARE_LIMIT` of its rows outside, or a contact count or
 tool speed above `SLACK_FACTOR` x the training maximum.
@@ -98,12 +100,9 @@ def read_ranges(run_dir: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def report(sim: Simulator, variables, ranges: dict, scene, positions: np.ndarray,
-           fields: np.ndarray, stop: int | None = None) -> dict:
-    """The report of one rollout: positions [T,V,3] (input frames 0, 1, then the predicted
-    ones, kinematic rows scripted) and fields [T,V,nf] of the padded `scene`, frames up to
-    `stop` (default all)."""
-    stop = len(positions) if stop is None else stop
+def _per_frame(sim: Simulator, variables, ranges: dict, scene, positions, fields, stop):
+    """Per frame 1..stop-2: {group: (max |z|, rows outside, rows)}, contact counts, tool
+    speeds (numpy arrays over frames)."""
     groups = ranges["groups"]
     bounds = {k: (np.asarray(g["min"]), np.asarray(g["max"])) for k, g in groups.items()}
     wide = {k: (lo - SLACK * (hi - lo), hi + SLACK * (hi - lo)) for k, (lo, hi) in bounds.items()}
@@ -122,23 +121,45 @@ def report(sim: Simulator, variables, ranges: dict, scene, positions: np.ndarray
             return out, count, speed
         return jax.lax.map(one, (prev, pos, nxt, f))
 
-    z, off, rows, counts, speeds = {}, {}, {}, [], []
-    for part in _frames(positions, fields, stop):
-        per, c, s = jax.device_get(chunk(scene, *part))
-        for k, (zk, ok, rk) in per.items():
-            z[k] = max(z.get(k, 0.0), float(zk.max()))
-            off[k] = off.get(k, 0) + int(ok.sum())
-            rows[k] = rows.get(k, 0) + int(rk.sum())
-        counts.append(c)
-        speeds.append(s)
-    counts, speeds = np.concatenate(counts), np.concatenate(speeds)
+    parts = [jax.device_get(chunk(scene, *part)) for part in _frames(positions, fields, stop)]
+    n = stop - 2
+    per = {k: tuple(np.concatenate([p[0][k][i] for p in parts])[:n] for i in range(3))
+           for k in parts[0][0]}
+    return (per, np.concatenate([p[1] for p in parts])[:n],
+            np.concatenate([p[2] for p in parts])[:n])
+
+
+def report(sim: Simulator, variables, ranges: dict, scene, positions: np.ndarray,
+           fields: np.ndarray, stop: int | None = None) -> dict:
+    """The report of one rollout: positions [T,V,3] (input frames 0, 1, then the predicted
+    ones, kinematic rows scripted) and fields [T,V,nf] of the padded `scene`, frames up to
+    `stop` (default all).
+
+    "groups", "contacts", "tool_speed": the scene as given, i.e. the first step's inputs (the
+    given state, the rest geometry, the first contacts) and the tool's motion over the whole
+    rollout: what `warnings` judges. "rollout": per group the largest |z| and share of rows
+    outside over every step of the model's own rollout, and the first step where a group had
+    more than SHARE_LIMIT of its rows outside (None: never), which shows a rollout drifting
+    out of what the network saw in training (its own errors), not a scene outside it."""
+    stop = len(positions) if stop is None else stop
+    per, counts, speeds = _per_frame(sim, variables, ranges, scene, positions, fields, stop)
+    first = {k: {"max_abs_z": float(z[0]), "share_outside": float(o[0] / max(r[0], 1))}
+             for k, (z, o, r) in per.items()}
+    share = {k: o / np.maximum(r, 1) for k, (_, o, r) in per.items()}
+    over = np.any(np.stack([v > SHARE_LIMIT for v in share.values()]), axis=0)
     return {
-        "groups": {k: {"max_abs_z": z[k], "share_outside": off[k] / max(rows[k], 1)}
-                   for k in z},
-        "contacts": [int(counts.min()), int(counts.max())],
+        "groups": first,
+        "contacts": [int(counts[0]), int(counts[0])],
         "training_contacts": ranges["contacts"],
         "tool_speed": [float(speeds.min()), float(speeds.max())],
         "training_tool_speed": ranges["tool_speed"],
+        "rollout": {
+            "groups": {k: {"max_abs_z": float(z.max()),
+                           "share_outside": float(o.sum() / max(r.sum(), 1))}
+                       for k, (z, o, r) in per.items()},
+            "contacts": [int(counts.min()), int(counts.max())],
+            "left_training_range_at_step": int(np.argmax(over)) + 1 if over.any() else None,
+        },
     }
 
 
@@ -186,14 +207,20 @@ def rollout_positions(ep: ip.Episode, out) -> tuple[np.ndarray, np.ndarray, int]
 
 def merge(reports: Sequence[dict]) -> dict:
     """Reports of several rollouts as one: per group the largest |z| and the largest share
-    outside (the worst trajectory), the ranges over all of them, and which trajectories
-    (indices) have a warning."""
-    groups = {k: {"max_abs_z": max(r["groups"][k]["max_abs_z"] for r in reports),
-                  "share_outside": max(r["groups"][k]["share_outside"] for r in reports)}
-              for k in reports[0]["groups"]}
-    span = lambda key: [min(r[key][0] for r in reports), max(r[key][1] for r in reports)]
-    return {"groups": groups, "contacts": span("contacts"),
+    outside (the worst trajectory), the ranges over all of them, which trajectories (indices)
+    have a warning and at which step each rollout left the training range."""
+    worst = lambda part, k: {
+        "max_abs_z": max(part(r)["groups"][k]["max_abs_z"] for r in reports),
+        "share_outside": max(part(r)["groups"][k]["share_outside"] for r in reports)}
+    keys = reports[0]["groups"]
+    span = lambda get: [min(get(r)[0] for r in reports), max(get(r)[1] for r in reports)]
+    return {"groups": {k: worst(lambda r: r, k) for k in keys},
+            "contacts": span(lambda r: r["contacts"]),
             "training_contacts": reports[0]["training_contacts"],
-            "tool_speed": span("tool_speed"),
+            "tool_speed": span(lambda r: r["tool_speed"]),
             "training_tool_speed": reports[0]["training_tool_speed"],
-            "flagged_trajectories": [i for i, r in enumerate(reports) if warnings(r)]}
+            "flagged_trajectories": [i for i, r in enumerate(reports) if warnings(r)],
+            "rollout": {"groups": {k: worst(lambda r: r["rollout"], k) for k in keys},
+                        "contacts": span(lambda r: r["rollout"]["contacts"]),
+                        "left_training_range_at_step": [
+                            r["rollout"]["left_training_range_at_step"] for r in reports]}}

@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
+from experiments import ood
 from experiments.layout import (
     CHECKPOINT_DIR,
     CONFIG_NAME,
@@ -50,6 +51,7 @@ class Run(NamedTuple):
     step: int
     stats: dict  # `size_stats` of its training split
     rollout: Any  # jax.jit(sim.rollout), kept so that scenes of one shape compile once
+    ranges: dict | None  # its training inputs' ranges (`experiments.ood`); None: not recorded
 
 
 def shipped_models() -> list[str]:
@@ -94,7 +96,10 @@ def open_run(run: str | Path, step: int | None = None) -> Run:
     stats_file = path / STATS_NAME
     stats = (json.loads(stats_file.read_text()) if stats_file.is_file()
              else size_stats(ds.split("train")))
-    return Run(path, config, ds, spec, sim, variables, int(step), stats, jax.jit(sim.rollout))
+    ranges = (ood.read_ranges(path) if data_dir is not None  # packed: only what was shipped
+              else ood.run_ranges(path, sim, config, ds, spec, progress=False))
+    return Run(path, config, ds, spec, sim, variables, int(step), stats, jax.jit(sim.rollout),
+               ranges)
 
 
 def _first_frames(traj: dict, frames: int) -> dict:
@@ -120,7 +125,7 @@ def pack_run(run_dir: str | Path, name: str, step: int | None = None,
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
-    for item in (CONFIG_NAME, RUN_NAME, METRICS_NAME):
+    for item in (CONFIG_NAME, RUN_NAME, METRICS_NAME, ood.RANGES_NAME):
         if (run_dir / item).is_file():
             shutil.copy2(run_dir / item, out / item)
     shutil.copytree(run_dir / CHECKPOINT_DIR / str(source.step),

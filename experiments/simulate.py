@@ -26,6 +26,7 @@ import jax
 import numpy as np
 import tqdm
 
+from experiments import ood
 from experiments.checkpoint import CheckpointError, ConfigMismatch
 from experiments.device import device_name
 from experiments.layout import RunError
@@ -49,6 +50,7 @@ class Result(NamedTuple):
     contact_overflow: np.ndarray  # [steps] int
     ms_per_step: float
     compile_s: float
+    ood: dict | None  # `experiments.ood.report` of the rollout (None: the run has no ranges)
 
 
 def simulate(run: Run, inp: SceneInput, progress: bool = True) -> Result:
@@ -79,10 +81,18 @@ def simulate(run: Run, inp: SceneInput, progress: bool = True) -> Result:
     run_s = time.perf_counter() - t0
     rows = inp.new_id  # the file's vertex order
     cat = lambda get: np.concatenate([get(p) for p in parts])[:steps]  # noqa: E731
+    finite = cat(lambda p: p[1].finite)
+    report = None
+    if run.ranges is not None:
+        good = steps if finite.all() else int(np.argmin(finite))
+        start = inp.state
+        pos = np.concatenate([[start.prev_pos, start.pos], cat(lambda p: p[0].pos)[:good]])
+        fields = np.concatenate([[start.fields, start.fields], cat(lambda p: p[0].fields)[:good]])
+        report = ood.report(run.sim, run.variables, run.ranges, inp.scene, pos, fields)
     return Result(cat(lambda p: p[0].pos[:, rows]) + inp.origin,
-                  cat(lambda p: p[0].fields[:, rows]),
-                  cat(lambda p: p[1].finite), cat(lambda p: p[1].num_contacts),
-                  cat(lambda p: p[1].contact_overflow), 1e3 * run_s / steps, compile_s)
+                  cat(lambda p: p[0].fields[:, rows]), finite,
+                  cat(lambda p: p[1].num_contacts), cat(lambda p: p[1].contact_overflow),
+                  1e3 * run_s / steps, compile_s, report)
 
 
 def write_output(out: str | Path, run: Run, inp: SceneInput, res: Result) -> dict:
@@ -116,6 +126,7 @@ def write_output(out: str | Path, run: Run, inp: SceneInput, res: Result) -> dic
         "units": {"length": inp.length_unit, "length_factor": inp.length_factor,
                   "run": run.dataset.meta["units"]},
         "fields": list(names), "notes": inp.notes, "xdmf": str(xdmf),
+        "out_of_distribution": res.ood,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
@@ -176,6 +187,10 @@ def main(argv=None) -> None:
           f"{summary['device']}; kinematics: {inp.kinematics}; contact overflow on "
           f"{summary['contact_overflow_steps']} steps" +
           (f"; non-finite from step {bad}, frames written up to it" if bad is not None else ""))
+    if res.ood is None:
+        print("no out-of-distribution report: the run records no training ranges")
+    elif line := ood.warning_line(res.ood):
+        print(line)
     print(f"wrote {summary['xdmf']} ({summary['frames_written']} frames) and "
           f"{Path(summary['xdmf']).parent / 'summary.json'}")
 
