@@ -22,6 +22,8 @@ import hashlib
 import json
 import logging
 import re
+import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -115,6 +117,17 @@ def _quiet_orbax():
         logger.setLevel(level)
 
 
+def _silence_failed_writes() -> None:
+    """After a failed save, for the rest of the process: orbax's writer tasks that failed with
+    it are never awaited, and asyncio logs each when it is collected, and callbacks into its
+    closed event loop raise at exit (hundreds of lines after the one-line error). The process
+    is about to stop with that error, so these go nowhere."""
+    for name in ("asyncio", "absl"):  # absl: its writer threads log after the save returned
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+    sys.unraisablehook = lambda *_: None
+    threading.excepthook = lambda *_: None
+
+
 def config_differences(saved: dict, current: dict, ignore=RESUMABLE_KEYS) -> list[str]:
     """'key: checkpoint X, now Y' for every flattened key that differs (ignoring `ignore`)."""
     a, b = ({**ADDED_KEYS, **flatten(c)} for c in (saved, current))
@@ -167,6 +180,7 @@ class Checkpointer:
                     checksums=ocp.args.JsonSave(sums)), metrics=metrics, force=True)
                 self.manager.wait_until_finished()
         except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many kinds
+            _silence_failed_writes()
             raise CheckpointError(f"{self.directory / str(step)}: cannot save checkpoint "
                                   f"({_first_line(e)}); the earlier checkpoints are intact"
                                   ) from None

@@ -30,7 +30,13 @@ from experiments import ood
 from experiments.checkpoint import CheckpointError, ConfigMismatch
 from experiments.device import device_name
 from experiments.layout import RunError
-from experiments.scene_file import DEFAULT_SCENE, KINEMATICS, SceneInput, load_scene
+from experiments.scene_file import (
+    DEFAULT_SCENE,
+    EXAMPLE_SCENES,
+    KINEMATICS,
+    SceneInput,
+    load_scene,
+)
 from experiments.shipped import DEFAULT_RUN, PRETRAINED, Run, open_run, pack_run
 from maven_jax.cache import enable_compilation_cache
 from maven_jax.data import DatasetError
@@ -93,6 +99,25 @@ def simulate(run: Run, inp: SceneInput, progress: bool = True) -> Result:
                   cat(lambda p: p[0].fields[:, rows]), finite,
                   cat(lambda p: p[1].num_contacts), cat(lambda p: p[1].contact_overflow),
                   1e3 * run_s / steps, compile_s, report)
+
+
+GOLDEN_NAME = "golden.npz"  # a shipped run's reference rollout of its family's example scene
+GOLDEN_STEPS = 20
+
+
+def golden_rollout(run: Run) -> dict[str, np.ndarray]:
+    """The first GOLDEN_STEPS steps of the run's rollout of its family's example scene
+    (`EXAMPLE_SCENES`): what a shipped model must keep computing (tests/test_simulate.py)."""
+    inp = load_scene(EXAMPLE_SCENES[run.config.dataset], run, GOLDEN_STEPS)
+    res = simulate(run, inp, progress=False)
+    return {"pos": res.pos, "fields": res.fields}
+
+
+def write_golden(run: Run) -> Path:
+    """RUN/golden.npz from `golden_rollout`, written when a run is shipped."""
+    path = run.path / GOLDEN_NAME
+    np.savez(path, **golden_rollout(run))
+    return path
 
 
 def write_output(out: str | Path, run: Run, inp: SceneInput, res: Result) -> dict:
@@ -168,8 +193,9 @@ def main(argv=None) -> None:
         if args.pack:
             if not args.name:
                 raise RunError("--pack needs --name NAME")
-            print(f"packed: {pack_run(args.pack, args.name, args.step)} "
-                  f"(--run {PRETRAINED}{args.name})")
+            packed = pack_run(args.pack, args.name, args.step)
+            print(f"packed: {packed} (--run {PRETRAINED}{args.name}); reference rollout: "
+                  f"{write_golden(open_run(PRETRAINED + args.name))}")
             return
         if args.scene and args.source:
             raise RunError("give --scene or --from, not both")

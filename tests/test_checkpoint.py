@@ -267,10 +267,12 @@ FULL_DISK = textwrap.dedent("""
     from experiments.checkpoint import Checkpointer, CheckpointError
     ck = Checkpointer(sys.argv[1], {"x": 1})
     ck.save(1, {"big": jnp.ones(100_000)})
+    state = {"big": jnp.arange(100_000) * 1.37,  # many arrays, as a model has: many writer
+             **{f"w{i}": jnp.full((64, 64), i, jnp.float32) for i in range(60)}}  # tasks fail
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # writes past the limit fail with EFBIG
     resource.setrlimit(resource.RLIMIT_FSIZE, (1000, resource.RLIM_INFINITY))
     try:
-        ck.save(2, {"big": jnp.arange(100_000) * 1.37})
+        ck.save(2, state)
     except CheckpointError as e:
         resource.setrlimit(resource.RLIMIT_FSIZE, (-1, -1))
         print(e)
@@ -281,7 +283,8 @@ def test_missing_step_and_a_failed_save_are_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-c", FULL_DISK, str(tmp_path)], capture_output=True,
                           text=True, timeout=120, cwd=os.path.dirname(os.path.dirname(__file__)))
     assert proc.stdout.startswith(f"{tmp_path / '2'}: cannot save checkpoint"), proc.stderr
-    assert len(proc.stdout.splitlines()) == 1 and "Traceback" not in proc.stderr
+    assert len(proc.stdout.splitlines()) == 1
+    assert proc.stderr == ""  # nothing from orbax's failed writer tasks, during or at exit
     with Checkpointer(tmp_path, {"x": 1}) as ck:
         assert ck.all_steps() == [1]
         np.testing.assert_array_equal(np.asarray(ck.restore_raw(1)["big"]), np.ones(100_000))
