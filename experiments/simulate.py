@@ -102,7 +102,7 @@ def simulate(run: Run, inp: SceneInput, progress: bool = True) -> Result:
 
 
 GOLDEN_NAME = "golden.npz"  # a shipped run's reference rollout of its family's example scene
-GOLDEN_STEPS = 20
+GOLDEN_STEPS = 10
 
 
 def golden_rollout(run: Run) -> dict[str, np.ndarray]:
@@ -116,7 +116,7 @@ def golden_rollout(run: Run) -> dict[str, np.ndarray]:
 def write_golden(run: Run) -> Path:
     """RUN/golden.npz from `golden_rollout`, written when a run is shipped."""
     path = run.path / GOLDEN_NAME
-    np.savez(path, **golden_rollout(run))
+    np.savez(path, **{k: v.astype(np.float32) for k, v in golden_rollout(run).items()})
     return path
 
 

@@ -338,11 +338,13 @@ def test_every_shipped_model_reproduces_its_reference_rollout(name):
     """Each shipped model rolls its family's example scene out as it did when it was shipped
     (RUN/golden.npz, written by `--pack`): a change to what the shipped weights compute (a
     feature, an aggregation, a normalisation) fails here, and the model is then re-trained and
-    re-shipped in the same change. Tolerance: float32 round-off of other CPUs and XLA builds
-    over 20 steps, far below the model's own error (~0.1 mm)."""
+    re-shipped in the same change. Tolerance 1 µm over 10 steps: the tests compile without
+    XLA's optimisations (tests/conftest.py), which rounds differently from the run that wrote
+    the reference (MGN: 0.15 µm apart by step 15), and still 100x below the models' own error
+    (~0.1 mm)."""
     run = shipped.open_run(shipped.PRETRAINED + name)
     want = np.load(run.path / sim_mod.GOLDEN_NAME)
     got = sim_mod.golden_rollout(run)
-    np.testing.assert_allclose(got["pos"], want["pos"], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(got["pos"], want["pos"], rtol=0, atol=1e-3)
     scale = np.abs(want["fields"]).max(axis=(0, 1), keepdims=True) + 1e-12
-    np.testing.assert_allclose(got["fields"] / scale, want["fields"] / scale, rtol=0, atol=1e-4)
+    np.testing.assert_allclose(got["fields"] / scale, want["fields"] / scale, rtol=0, atol=1e-3)
