@@ -16,8 +16,9 @@ import meshio
 import numpy as np
 import pytest
 from conftest import ROOT, train_env
+from scipy.spatial.transform import Rotation
 
-from experiments import evaluate, rollouts, scene_file, shipped
+from experiments import evaluate, ood, rollouts, scene_file, shipped
 from experiments import simulate as sim_mod
 from experiments.checkpoint import CheckpointError
 from experiments.layout import RunError
@@ -348,3 +349,49 @@ def test_every_shipped_model_reproduces_its_reference_rollout(name):
     np.testing.assert_allclose(got["pos"], want["pos"], rtol=0, atol=1e-3)
     scale = np.abs(want["fields"]).max(axis=(0, 1), keepdims=True) + 1e-12
     np.testing.assert_allclose(got["fields"] / scale, want["fields"] / scale, rtol=0, atol=1e-3)
+
+
+def bend_variant(folder, turn_deg=0.0, length_factor=None, every=1):
+    """examples/bend copied to `folder`: turned `turn_deg` about z (mesh, die and motion),
+    with `units.length_factor`, or with the clamp's motion `every` times faster (the same
+    keyframed path in 1/every of the frames)."""
+    src = ROOT / "examples" / "bend"
+    folder.mkdir(parents=True, exist_ok=True)
+    turn = Rotation.from_euler("z", turn_deg, degrees=True)
+    lines = (src / "bar.inp").read_text().splitlines()
+    a = lines.index("*NODE") + 1
+    b = next(i for i, line in enumerate(lines) if line.startswith("*ELEMENT"))
+    for i in range(a, b):
+        node, *xyz = lines[i].split(",")
+        x = turn.apply([float(v) for v in xyz])
+        lines[i] = f"{node}, {x[0]:.9f}, {x[1]:.9f}, {x[2]:.9f}"
+    (folder / "bar.inp").write_text("\n".join(lines) + "\n")
+    die = meshio.read(src / "die.vtu")
+    meshio.write(folder / "die.vtu", meshio.Mesh(turn.apply(die.points), die.cells))
+    scene = json.loads((src / "scene.json").read_text())
+    clamp = next(h for h in scene["part"]["handles"] if h["set"] == "CLAMP")
+    keys = [k for k in clamp["motion"]["keyframes"] if k["frame"] % every == 0]
+    for k in keys:
+        k["frame"] //= every
+        k["translation"] = turn.apply(k["translation"]).tolist()
+        k["rotation"] = turn.apply(k["rotation"]).tolist()
+    clamp["motion"]["keyframes"] = keys
+    if length_factor:
+        scene["units"]["length_factor"] = length_factor
+    (folder / "scene.json").write_text(json.dumps(scene))
+    return folder / "scene.json"
+
+
+@pytest.mark.parametrize("change, flagged", [({}, False), ({"turn_deg": 90.0}, True),
+                                             ({"length_factor": 3.0}, True),
+                                             ({"every": 5}, True)])
+def test_the_shipped_model_says_when_a_scene_is_outside_its_training_data(tmp_path, change,
+                                                                          flagged):
+    """pretrained:mbd-maven on its example scene: no warning; the same scene turned 90°,
+    3x larger or with a 5x faster clamp: a warning line (its summary carries the report)."""
+    run = shipped.open_run(shipped.DEFAULT_RUN)
+    inp = scene_file.load_scene(bend_variant(tmp_path, **change), run, steps=30)
+    res = sim_mod.simulate(run, inp, progress=False)
+    assert bool(ood.warnings(res.ood)) == flagged, ood.warnings(res.ood)
+    summary = sim_mod.write_output(tmp_path / "out", run, inp, res)
+    assert summary["out_of_distribution"]["groups"] == res.ood["groups"]
