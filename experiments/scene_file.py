@@ -15,6 +15,7 @@ command (`experiments.simulate`), so that a scene can be read and checked from P
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -285,6 +286,25 @@ def _steps(scene: dict, motions: Sequence[Motion], steps: int | None, where: str
     return steps
 
 
+BYTES_PER_VERTEX_FRAME = 160  # what a rollout holds per vertex and frame: the scene's positions
+#   (float64 and float32 copies), the kinematic positions, the predicted frames and their output
+
+
+def check_memory(frames: int, vertices: int, where: str, source: str = "steps") -> None:
+    """Refuse in one line, before anything is allocated, a rollout whose frames would not fit in
+    the machine's available memory (`BYTES_PER_VERTEX_FRAME` x vertices x frames)."""
+    need = BYTES_PER_VERTEX_FRAME * vertices * frames
+    try:
+        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not a POSIX system: no check
+        return
+    if need > free:
+        most = max(free // (BYTES_PER_VERTEX_FRAME * vertices) - 2, 0)
+        raise fail(where, source, f"{frames - 2} steps of {vertices} vertices need about "
+                                  f"{need / 2**30:.1f} GiB of memory, {free / 2**30:.1f} GiB "
+                                  f"is free: at most {most} steps fit")
+
+
 def _initial_fields(mesh: dict, keep: np.ndarray, spec, notes: list, where: str) -> dict:
     """Per-vertex start values of the run's fields: a point field of the field's name in the
     part's mesh file, else 0 (a part at rest, unstressed), said in a note."""
@@ -367,6 +387,7 @@ def user_trajectory(path: str | Path, run: Run, steps: int | None = None,
     steps = _steps(scene, [m for _, m in groups] + [g[3] for g in body_groups], steps, where)
     frames = steps + 2
     rest = np.concatenate([mesh["mesh_pos"][keep]] + [g[1][g[2]] for g in body_groups])
+    check_memory(frames, len(rest), where)
     world = np.repeat(rest[None], frames, axis=0)
     for ids, motion in groups:
         kept = remap[ids]
@@ -422,6 +443,7 @@ def dataset_trajectory(source: str, run: Run, steps: int | None, kinematics: str
     steps = stored - 2 if steps is None else steps
     if steps < 1:
         raise DatasetError(f"--steps {steps}: expected a step count >= 1")
+    check_memory(steps + 2, len(traj["mesh_pos"]), source, "--steps")
     notes = []
     if steps + 2 > stored:
         notes.append(f"note: {source} stores {stored} frames; kinematic vertices {kinematics} "

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -120,6 +121,20 @@ def write_golden(run: Run) -> Path:
     return path
 
 
+def check_disk(out: Path, inp: SceneInput, num_fields: int) -> None:
+    """Refuse in one line, before the rollout, an output that would not fit on the disk of
+    `out`: float64 positions and displacements, the fields and the contact count per vertex and
+    frame, as `write_output` writes them."""
+    frames = len(inp.kinematic_positions) + 2
+    need = frames * inp.trajectory["mesh_pos"].shape[0] * (6 + num_fields + 1) * 8
+    where = next(p for p in [out, *out.parents] if p.exists())
+    free = shutil.disk_usage(where).free
+    if need > free:
+        raise RunError(f"{out}: the rollout's output needs about {need / 2**30:.2f} GiB, "
+                       f"{free / 2**30:.2f} GiB is free on that disk; give fewer --steps or "
+                       f"another --out")
+
+
 def write_output(out: str | Path, run: Run, inp: SceneInput, res: Result) -> dict:
     """OUT/rollout.xdmf (+ .h5) and OUT/summary.json; returns the summary. Frames 0 and 1 are
     the input frames, then the predictions up to the first non-finite step (excluded), in the
@@ -202,10 +217,12 @@ def main(argv=None) -> None:
         source = args.source or args.scene or str(DEFAULT_SCENE)
         run = open_run(args.run, args.step)
         inp = load_scene(source, run, args.steps, args.kinematics)
+        out = Path(args.out or default_out(source))
+        check_disk(out, inp, len(run.spec.fields))
         for note in inp.notes:
             print(note)
         res = simulate(run, inp, progress=not args.quiet)
-        summary = write_output(args.out or default_out(source), run, inp, res)
+        summary = write_output(out, run, inp, res)
     except (DatasetError, CheckpointError, ConfigMismatch, RunError) as e:
         raise SystemExit(f"error: {e}") from None
     bad = summary["first_nonfinite_step"]

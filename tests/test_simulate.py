@@ -395,3 +395,24 @@ def test_the_shipped_model_says_when_a_scene_is_outside_its_training_data(tmp_pa
     assert bool(ood.warnings(res.ood)) == flagged, ood.warnings(res.ood)
     summary = sim_mod.write_output(tmp_path / "out", run, inp, res)
     assert summary["out_of_distribution"]["groups"] == res.ood["groups"]
+
+
+def test_a_rollout_too_long_for_memory_or_disk_is_refused_before_it_starts(run, tmp_path,
+                                                                          monkeypatch):
+    scene = write_scene(tmp_path / "s", "inp")
+    with pytest.raises(DatasetError, match=r"steps: 20000000 steps of \d+ vertices need about "
+                                           r"[\d.]+ GiB of memory, [\d.]+ GiB is free: at most "
+                                           r"\d+ steps fit$"):
+        scene_file.load_scene(scene, run, steps=20_000_000)
+    inp = scene_file.load_scene(scene, run)
+    frames, verts = STEPS + 2, inp.trajectory["mesh_pos"].shape[0]
+    need = frames * verts * (6 + len(run.spec.fields) + 1) * 8  # what write_output writes
+    monkeypatch.setattr(sim_mod.shutil, "disk_usage", lambda p: type("U", (), {"free": need})())
+    sim_mod.check_disk(tmp_path / "out", inp, len(run.spec.fields))  # exactly fits
+    monkeypatch.setattr(sim_mod.shutil, "disk_usage",
+                        lambda p: type("U", (), {"free": need - 1})())
+    with pytest.raises(RunError, match="output needs about .* GiB is free on that disk"):
+        sim_mod.check_disk(tmp_path / "out", inp, len(run.spec.fields))
+    out = sim_mod.write_output(tmp_path / "real", run, inp, sim_mod.simulate(run, inp, False))
+    written = sum(p.stat().st_size for p in (tmp_path / "real").iterdir())
+    assert written <= need + 200_000 and out["frames_written"] == frames  # the estimate holds
