@@ -192,3 +192,24 @@ def test_capacity_fitted_to_the_data(two_bucket_dataset, node_based):
     assert ip.max_contacts(tight, sim, progress=False)[2] > 0
     assert ip.fit_capacity(tight, sim, progress=False) == cap
     assert ip.fit_capacity(tight, sim, progress=False, minimum=4 * cap) == 4 * cap
+
+
+@pytest.mark.parametrize("model", ["maven", "mgn"])
+def test_every_contact_of_a_generated_cg_grasp_fits(fem_generate, model):
+    """A generated cg grasp (the cone in the jaws: thousands of facet pairs and world edges a
+    frame) overflows the scene's default slots; the fitted capacity holds every pair of every
+    frame, the same count as a search with 4x the slots (no frame loses a pair)."""
+    from experiments.configs import get_config
+    from experiments.factory import make_simulator
+
+    traj, _, failures = fem_generate.make_trajectory("cg", "tiny", 0, "train", 0, steps=8)
+    assert failures == []
+    config = get_config("cg", model, "tiny")
+    spec = ip.data_spec(config, ())
+    sim = make_simulator(config, spec)
+    ep = ip.make_episode(traj, spec)
+    assert ip.max_contacts([ep], sim, progress=False)[2] > 0  # the default overflows
+    cap = ip.fit_capacity([ep], sim, progress=False)
+    pairs, _, over = ip.max_contacts(ip.with_capacity([ep], cap), sim, progress=False)
+    assert over == 0 and pairs <= cap
+    assert ip.max_contacts(ip.with_capacity([ep], 4 * cap), sim, progress=False)[0] == pairs
