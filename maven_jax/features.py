@@ -28,15 +28,15 @@ class StepGeometry(NamedTuple):
 
     cell: jnp.ndarray  # [C,4] volume, surface area (current), volume, surface area (rest)
     facet: jnp.ndarray  # [F,4] area, perimeter (current), area, perimeter (rest)
-    cell_idx: jnp.ndarray  # [C,8] vertex ids, sorted slots
-    cell_vmask: jnp.ndarray  # [C,8]
-    cell_vec: jnp.ndarray  # [C,8,3] centroid -> vertex, sorted, 0 on padded slots
+    cell_idx: jnp.ndarray  # [C,W] vertex ids, sorted slots (W: the scene's cell width)
+    cell_vmask: jnp.ndarray  # [C,W]
+    cell_vec: jnp.ndarray  # [C,W,3] centroid -> vertex, sorted, 0 on padded slots
     facet_idx: jnp.ndarray  # [F,4]
     facet_vmask: jnp.ndarray  # [F,4]
     facet_vec: jnp.ndarray  # [F,4,3]
     facet_centroid: jnp.ndarray  # [F,3]
     facet_normal: jnp.ndarray  # [F,3] unit (0 for a degenerate facet)
-    cell_facet: jnp.ndarray  # [C,6,6] cell centroid -> facet centroid, facet normal (outward)
+    cell_facet: jnp.ndarray  # [C,6|4,6] cell centroid -> facet centroid, facet normal (outward)
     facet_cell_slot: jnp.ndarray  # [F,2] slot of facet f in cell facet_cells[f,k]
 
 
@@ -85,11 +85,13 @@ def step_geometry(scene: Scene, pos: jnp.ndarray) -> StepGeometry:
                            facet_vec, facet_c, normal, cell_facet, slot)
 
 
-def element_vectors(vec, idx, vmask, scene: Scene) -> jnp.ndarray:
-    """[N,6K]: an element's centroid->vertex vectors at the current positions (vec [N,K,3], in
-    its canonical slot order idx [N,K]) and at rest, flattened; 0 on padded slots."""
+def element_vectors(vec, idx, vmask, scene: Scene, slots: int) -> jnp.ndarray:
+    """[N,6 slots]: an element's centroid->vertex vectors at the current positions (vec [N,K,3],
+    in its canonical slot order idx [N,K]) and at rest, each zero-padded to `slots` slots and
+    flattened; 0 on padded slots (so 4-slot tet rows give the inputs of 8-slot ones)."""
     _, rest = geometry.centroid_vectors(scene.mesh_pos[idx], vmask)
-    return jnp.concatenate([vec.reshape(vec.shape[0], -1), rest.reshape(rest.shape[0], -1)], -1)
+    pad = lambda a: jnp.pad(a, ((0, 0), (0, slots - a.shape[1]), (0, 0))).reshape(a.shape[0], -1)
+    return jnp.concatenate([pad(vec), pad(rest)], -1)
 
 
 FIT_RCOND = 1e-6  # spread (eigenvalue) below this share of a body's largest counts as none
@@ -216,7 +218,7 @@ def world_edge_features(pos, pairs: ContactPairs) -> jnp.ndarray:
 def vertex_geometry(scene: Scene, cell, facet) -> jnp.ndarray:
     """[V,8]: cell and facet features averaged onto their vertices (Model C's inputs)."""
     v = scene.node_type.shape[0]
-    c = segment_mean(jnp.repeat(cell, 8, axis=0), scene.cells.reshape(-1), v,
+    c = segment_mean(jnp.repeat(cell, scene.cells.shape[-1], axis=0), scene.cells.reshape(-1), v,
                      (scene.cell_vmask & scene.cell_mask[:, None]).reshape(-1))
     f = segment_mean(jnp.repeat(facet, 4, axis=0), scene.facets.reshape(-1), v,
                      (scene.facet_vmask & scene.facet_mask[:, None]).reshape(-1))

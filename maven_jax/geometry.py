@@ -162,12 +162,18 @@ def canonical_order(vectors: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
 
 
 def cell_volume(x: jnp.ndarray, nverts: jnp.ndarray) -> jnp.ndarray:
-    """Signed volume of cells stored in width-8 rows, x [...,8,3], nverts [...] (4 | 8)."""
+    """Signed volume of cells stored in width-8 rows, x [...,8,3], nverts [...] (4 | 8), or
+    of tets in width-4 rows, x [...,4,3] (a tet-only scene)."""
+    if x.shape[-2] == 4:
+        return tet_volume(x)
     return jnp.where(nverts == 4, tet_volume(x[..., :4, :]), hex_volume(x))
 
 
 def cell_surface_area(x: jnp.ndarray, nverts: jnp.ndarray) -> jnp.ndarray:
-    """Total surface area of cells, x [...,8,3], nverts [...] (4 | 8)."""
+    """Total surface area of cells, x [...,8,3], nverts [...] (4 | 8), or of tets in width-4
+    rows, x [...,4,3]."""
     tet = jnp.sum(facet_area(x[..., TET_FACES, :]), axis=-1)
+    if x.shape[-2] == 4:
+        return tet
     hex_ = jnp.sum(facet_area(x[..., HEX_FACES, :]), axis=-1)
     return jnp.where(nverts == 4, tet, hex_)

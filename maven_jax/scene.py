@@ -27,8 +27,9 @@ from maven_jax.types import NodeType
 
 class Bucket(NamedTuple):
     """Padded sizes: vertices, cells, facets, mesh edges, facet contact pairs, world edges, the
-    contact search tables (receiver / sender facets and vertices; 0 when nothing can touch) and
-    the edge slots of each coarse hierarchy level (0: the scene carries no hierarchy)."""
+    contact search tables (receiver / sender facets and vertices; 0 when nothing can touch),
+    the edge slots of each coarse hierarchy level (0: the scene carries no hierarchy) and the
+    width of a cell row (8, or 4 where every cell is a tet: no slot is padding)."""
 
     vertices: int
     cells: int
@@ -41,6 +42,7 @@ class Bucket(NamedTuple):
     world_receivers: int = 0
     world_senders: int = 0
     coarse_edges: int = 0
+    cell_width: int = 8  # vertex slots per cell row: 4 for a tet-only scene (and 4 facet slots)
 
 
 def bucket_size(n: int, minimum: int = 8) -> int:
@@ -153,6 +155,7 @@ def _bucket(topology: Topology, num_vertices: int, tables: dict[str, np.ndarray]
         world_edges=cap,
         **{k: bucket_size(len(v)) if cap else 0 for k, v in tables.items()},
         coarse_edges=bucket_size(max(len(e) for e in levels.edges)) if levels else 0,
+        cell_width=4 if topology.num_cells and np.all(topology.cell_nverts == 4) else 8,
     )
 
 
@@ -165,11 +168,11 @@ class Scene:
     vertex_contact: np.ndarray  # [V] bool: on a contact-eligible facet
     vertex_body: np.ndarray  # [V] int32
     mesh_pos: np.ndarray  # [V,3] float32 rest positions
-    cells: np.ndarray  # [C,8] int32
-    cell_vmask: np.ndarray  # [C,8] bool
+    cells: np.ndarray  # [C,W] int32, W = Bucket.cell_width (8, or 4 for a tet-only scene)
+    cell_vmask: np.ndarray  # [C,W] bool
     cell_nverts: np.ndarray  # [C] int32 (4 | 8; 8 on padding)
     cell_mask: np.ndarray  # [C] bool
-    cell_facets: np.ndarray  # [C,6] int32
+    cell_facets: np.ndarray  # [C,6] int32 ([C,4] for a tet-only scene)
     cell_facet_mask: np.ndarray  # [C,6] bool
     facets: np.ndarray  # [F,4] int32
     facet_vmask: np.ndarray  # [F,4] bool
@@ -214,6 +217,7 @@ class Scene:
             self.world_receivers.shape[-1],
             self.world_senders.shape[-1],
             0 if self.hierarchy is None else self.hierarchy.edges.shape[-2],
+            self.cells.shape[-1],
         )
 
 
@@ -257,23 +261,26 @@ def make_scene(
     bucket = bucket or own
     if own.contacts and not bucket.contacts:
         raise ValueError("bucket has no contact capacity but the scene can touch")
+    if bucket.cell_width < own.cell_width:
+        raise ValueError(f"bucket has {bucket.cell_width}-slot cell rows but the scene has hexes")
     tables = {}
     for name in ("contact_receiver", "contact_sender", "world_receiver", "world_sender"):
         found = ids[name + "s"] if bucket.contacts else np.zeros(0, np.int32)
         size = getattr(bucket, name + "s") if bucket.contacts else 0
         tables[name + "s"] = _pad(found, size, 0, name + "s")
         tables[name + "_mask"] = _pad(np.ones(len(found), bool), size, False, name + "s")
+    width = bucket.cell_width  # 4: tet rows without their 4 padded slots
     cells, cell_vmask = (
-        _fill_slots(topo.cells)
+        _fill_slots(topo.cells[:, :width])
         if topo.num_cells
-        else (np.zeros((0, 8), np.int32), np.zeros((0, 8), bool))
+        else (np.zeros((0, width), np.int32), np.zeros((0, width), bool))
     )
     facets, facet_vmask = (
         _fill_slots(topo.facets)
         if topo.num_facets
         else (np.zeros((0, 4), np.int32), np.zeros((0, 4), bool))
     )
-    cell_facets = topo.cell_facets.reshape(-1, MAX_CELL_FACETS)
+    cell_facets = topo.cell_facets.reshape(-1, MAX_CELL_FACETS)[:, :4 if width == 4 else None]
     facet_cells = topo.facet_cells.reshape(-1, 2)
     V, C, F, E = bucket.vertices, bucket.cells, bucket.facets, bucket.edges
     return Scene(

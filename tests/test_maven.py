@@ -14,6 +14,7 @@ from test_simulator import (
     _state,
     jitted,
     make_case,
+    random_variables,
     relabelled_steps,
     scanned_and_unrolled_steps,
     tiny_trajectory,
@@ -21,8 +22,11 @@ from test_simulator import (
 )
 
 from maven_jax import features
+from maven_jax.meshgen import tet_box
 from maven_jax.models.maven import WEIGHTS, ElementWeights
+from maven_jax.scene import pad_vertices
 from maven_jax.simulator import Simulator, model_config
+from maven_jax.types import NodeType
 
 
 @pytest.mark.parametrize("normalisation", WEIGHTS)
@@ -110,3 +114,47 @@ def test_slot_order_ignores_noise_and_the_cells_local_numbering():
     preds = [jitted(sim, "step")(variables, sc, _state(sample), sample.world_pos[2])[0].pos
              for sc in (scene, other)]
     np.testing.assert_allclose(preds[1], preds[0], atol=2e-5)
+
+
+def _tet_trajectory(frames: int = 5) -> dict:
+    """A 2x2x1 Kuhn-tet box (jittered) over a kinematic quad plate that rises: no hexes."""
+    rng = np.random.default_rng(7)
+    pts, tets = tet_box((2, 2, 1), size=(1.0, 1.0, 0.5))
+    pts = pts + 0.03 * rng.uniform(-1, 1, pts.shape)
+    plate = np.array([[-0.5, -0.5, -0.05], [1.5, -0.5, -0.05], [1.5, 1.5, -0.05],
+                      [-0.5, 1.5, -0.05]])
+    n = len(pts)
+    rest = np.concatenate([pts, plate])
+    world = np.repeat(rest[None], frames, 0)
+    world[:, :n] += 0.01 * rng.standard_normal((frames, n, 3)).cumsum(0)
+    world[:, n:, 2] += 0.01 * np.arange(frames)[:, None]
+    node_type = np.r_[np.zeros(n), np.full(4, int(NodeType.OBSTACLE))].astype(np.int32)
+    return {"mesh_pos": rest.astype(np.float32), "world_pos": world.astype(np.float32),
+            "node_type": node_type, "cells_tet": tets.astype(np.int32),
+            "cells_hex": np.zeros((0, 8), np.int32),
+            "obstacle_facets": (n + np.arange(4))[None].astype(np.int32),
+            "stress": rng.uniform(0, 1, (frames, len(rest), 1)).astype(np.float32)}
+
+
+@pytest.mark.parametrize("element_vectors", [False, True])
+def test_a_tet_only_scene_has_4_slot_cells_and_the_same_rollout_as_8(element_vectors):
+    """Tets carry 4 vertex slots and 4 facet slots, not 8 and 6 with half of them padding; the
+    same parameters roll the scene out as on 8-slot rows (bucket cell_width 8), to float32
+    round-off (the sums skip the zero-weight padded terms)."""
+    traj = _tet_trajectory()
+    four, sample = make_case(traj)
+    assert four.cells.shape[1] == 4 and four.cell_facets.shape[1] == 4
+    assert four.bucket.cell_width == 4
+    eight, _ = make_case(traj, bucket=four.bucket._replace(cell_width=8))
+    assert eight.cells.shape[1] == 8 and eight.cell_facets.shape[1] == 6
+    sim = Simulator(model_config("maven", **SMALL, element_vectors=element_vectors), TINY_DATA)
+    variables = random_variables(sim, eight, sample)
+    norm = variables["norm"]
+    for t in range(1, 4):
+        norm = jitted(sim, "update_normalizers")(norm, *make_case(traj, t, bucket=eight.bucket),
+                                                 jax.random.PRNGKey(t))
+    variables = {"params": variables["params"], "norm": norm}
+    kin = jnp.asarray(pad_vertices(traj["world_pos"][2:], four.node_type.shape[0], axis=1))
+    outs = [jitted(sim, "rollout")(variables, sc, _state(sample), kin)[0] for sc in (four, eight)]
+    np.testing.assert_allclose(outs[0].pos, outs[1].pos, atol=1e-5)
+    np.testing.assert_allclose(outs[0].fields, outs[1].fields, atol=1e-4)

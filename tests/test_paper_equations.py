@@ -186,7 +186,7 @@ def test_element_vectors_current_then_rest_in_canonical_order():
     pos = jnp.asarray(np.pad(BOX * [2, 1, 1], ((0, scene.node_type.shape[0] - 8), (0, 0))),
                       jnp.float32)
     geom = feat.step_geometry(scene, pos)
-    got = np.asarray(feat.element_vectors(geom.cell_vec, geom.cell_idx, geom.cell_vmask, scene))
+    got = np.asarray(feat.element_vectors(geom.cell_vec, geom.cell_idx, geom.cell_vmask, scene, 8))
     order = [0, 4, 3, 1, 7, 5, 2, 6]
     rest = BOX[order] - 0.5
     np.testing.assert_allclose(got[0], np.r_[np.ravel(rest * [2, 1, 1]), np.ravel(rest)],

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from maven_jax import features as feat
 from maven_jax.contact import ContactPairs
 from maven_jax.features import StepGeometry
+from maven_jax.mesh import MAX_CELL_VERTS, MAX_FACET_VERTS
 from maven_jax.models.base import Model, ModelConfig, Raw, Step, network_settings
 from maven_jax.models.mgn import MeshGraphNetModel
 from maven_jax.nn import (
@@ -55,7 +56,7 @@ class MavenInputs(NamedTuple):
     """Normalised per-step inputs of MAVEN (masked rows are 0)."""
 
     vertex: jnp.ndarray  # [V,dv]
-    cell: jnp.ndarray  # [C,4] (+ [C,48] with ModelConfig.element_vectors)
+    cell: jnp.ndarray  # [C,4] (+ [C,48] with ModelConfig.element_vectors, 8 slots padded)
     facet: jnp.ndarray  # [F,4] (+ [F,24])
     facet_scripted: jnp.ndarray  # [F,16]
     geom: StepGeometry  # index tables + scale-normalised element vectors
@@ -112,6 +113,16 @@ class ElementWeights(nn.Module):
         if self.normalisation == "centred":
             return centred_weights(logits, mask)
         return masked_softmax(logits, mask)
+
+
+def cell_weights(module: ElementWeights, vec: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """[C,W] `module`'s weights of cells with W slots, computed on rows padded to
+    MAX_CELL_VERTS slots: a tet-only scene's 4-slot rows get the weights (and use the
+    parameters) of the same tets in 8-slot rows."""
+    k = vec.shape[1]
+    pad = MAX_CELL_VERTS - k
+    padded = module(jnp.pad(vec, ((0, 0), (0, pad), (0, 0))), jnp.pad(mask, ((0, 0), (0, pad))))
+    return padded[:, :k]
 
 
 def centred_weights(logits: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
@@ -230,8 +241,8 @@ class Maven(nn.Module):
         h_cell = a_cv = a_cf = a_fc = None
         if self.use_cells:
             cmask = g.cell_vmask & scene.cell_mask[:, None]
-            a_cv = weights("cell_weights")(g.cell_vec, cmask) if self.geometric_weights \
-                else _uniform(cmask)
+            a_cv = cell_weights(weights("cell_weights"), g.cell_vec, cmask) \
+                if self.geometric_weights else _uniform(cmask)
             cf_mask = scene.cell_facet_mask & scene.cell_mask[:, None]
             a_cf = masked_softmax(MLP(1, self.latent, self.mlp_layers, layer_norm=False,
                                       name="cell_facet_weights")(g.cell_facet)[..., 0], cf_mask) \
@@ -294,9 +305,11 @@ class MavenModel(Model):
         }
         if config.element_vectors:
             raw["cell_shape"] = (feat.element_vectors(geom.cell_vec, geom.cell_idx,
-                                                      geom.cell_vmask, scene), scene.cell_mask)
+                                                      geom.cell_vmask, scene, MAX_CELL_VERTS),
+                                 scene.cell_mask)
             raw["facet_shape"] = (feat.element_vectors(geom.facet_vec, geom.facet_idx,
-                                                       geom.facet_vmask, scene), scene.facet_mask)
+                                                       geom.facet_vmask, scene, MAX_FACET_VERTS),
+                                  scene.facet_mask)
         if pairs is not None:
             raw["contact"] = (feat.contact_features(geom, pairs), pairs.mask)
         return raw, geom
