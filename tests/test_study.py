@@ -16,7 +16,8 @@ from conftest import ROOT, run_train, train_env
 from data_tools.generate import generate
 from experiments import layout
 from experiments.checkpoint import Checkpointer
-from experiments.research import study
+from experiments.configs import DEFAULTS, SCRIPTED_FIT
+from experiments.research import provenance, study
 
 STUDIES = {"mbd": {"commands": ["python -m experiments.research.study ..."], "preset": "small",
                    "steps": 10}}
@@ -57,7 +58,9 @@ def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
     assert "- maven: 50 steps 1.67, whole rollout 0.50 (does not earn its keep)" in page
     assert "- maven+fit: 50 steps 0.67, whole rollout 0.15 (earns its keep)" in page
     saved = json.loads((tmp_path / "study.json").read_text())
-    assert set(saved) == {"runs", "constant_velocity", "model_free", "studies"}
+    assert set(saved) == {"runs", "constant_velocity", "model_free", "studies", "provenance"}
+    assert saved["provenance"]["code"] == {"patterns": list(study.CODE),
+                                           "sha256": provenance.code_hash(study.CODE)}
     assert saved["studies"] == STUDIES
     cv = {"rmse_50": {"pos": 100.0}, "rmse_all": {"pos": 400.0}}
     assert saved["constant_velocity"] == {"mbd": cv}
@@ -104,6 +107,39 @@ def test_families_side_by_side_take_the_best_validated_row_with_three_seeds(tmp_
     assert "Rows chosen: mgn: mbd `mgn`; maven: dp `maven+n1`." in page
     assert page.index("## mbd: 10 training steps") < page.index("## dp: 10 training steps")
     assert json.loads((tmp_path / "study.json").read_text())["studies"] == studies
+
+
+def test_the_page_opens_with_each_familys_default_row_and_its_command(tmp_path):
+    """The first screen: per family the row of DEFAULT_ROWS, its mean ± std next to the better
+    model-free predictor (named; both when they tie), the recorded study command that trained
+    it (its model, variant and fit), the commit its runs recorded; a family without the row
+    says so."""
+    def rec(dataset, seed, pos50, variant, fit, commit=None):
+        return dict(_record("maven", seed, pos50, 2 * pos50), dataset=dataset, variant=variant,
+                    overrides=["a=1"], scripted_fit=fit, scripted_fit_rmse_50={"pos": 50.0},
+                    scripted_fit_rmse_all={"pos": 400.0}, command=f"train {dataset}",
+                    provenance={"commit": commit} if commit else None)
+    records = ([rec("mbd", s, 30.0 + 10 * s, "corrpf2", True, "abcdef0123") for s in range(3)]
+               + [rec("mbd", 0, 1.0, "other", True)] + [rec("dp", 0, 80.0, "noise01mm", False)])
+    studies = {"mbd": dict(STUDIES["mbd"], commands=[
+        "python -m experiments.research.study --dataset mbd --models maven --scripted-fit off "
+        "--variant corrpf2 --overrides a=1",  # without the fit: another row
+        "python -m experiments.research.study --dataset mbd --models mgn,maven --scripted-fit on "
+        "--variant corrpf2 --overrides a=1"]),
+        "dp": dict(STUDIES["mbd"], commands=[]), "cg": dict(STUDIES["mbd"], commands=[])}
+    study.write_report(records, tmp_path, studies)
+    page = (tmp_path / "study.md").read_text()
+    first = page[:page.index("## The families side by side")]
+    assert "| mbd | `maven+fit+corrpf2` | 3 | 40.0 ± 10.0 | 80.0 ± 20.0 | 50.0 (scripted fit " \
+           "alone) / 400 (constant velocity = scripted fit alone) | 0.80 / 0.20 | `abcdef0` |" \
+           in first
+    assert "| dp | `maven+noise01mm` | 1 | 80.0 | 160 | 50.0 (scripted fit alone) / 400 " \
+           "(constant velocity = scripted fit alone) | 1.60 / 0.40 | not recorded |" in first
+    assert "| cg | `maven+noise005mm`: no runs yet |" in first
+    assert "\n" + studies["mbd"]["commands"][1] + "\ntrain dp\n```" in first
+    assert len(first.splitlines()) < 40
+    for dataset, row in study.DEFAULT_ROWS.items():  # the configs' model and inputs
+        assert row.startswith(study.label(DEFAULTS["model"], SCRIPTED_FIT[dataset]) + "+")
 
 
 def test_paired_comparison_over_seeds_and_trajectories(tmp_path):
@@ -279,6 +315,9 @@ def test_study_trains_each_run_once_and_writes_the_pages(reference, tmp_path):
     assert [(r["model"], r["seed"], r["train_steps"], r["scripted_fit"], r["variant"])
             for r in saved["runs"]] == [("maven", s, 3, True, "pmlp2") for s in (0, 1)]
     assert "| maven+fit+pmlp2 | 2 | 16 x 2 |" in (docs / "study.md").read_text()
+    # each run's file records the code it was trained with (docs_check's provenance)
+    run = json.loads((docs / "study" / results[0]).read_text())["provenance"]
+    assert run["code"]["sha256"] == provenance.code_hash(study.CODE) and run["commit"]
     # one more hidden layer (16 x 16 weights + 16 biases) in each processor MLP of each layer
     # than the reference run (the same tiny MAVEN on mbd without the overrides)
     plain = json.loads((reference["run"] / "metrics.json").read_text())["num_params"]

@@ -51,6 +51,16 @@ from experiments.layout import (  # noqa: E402
     default_data_dir,
     read_log,
 )
+from experiments.research import provenance  # noqa: E402
+
+# The source files the study's rows describe: docs/study.json and each run's result file record
+# their hash (`provenance`); `experiments.research.docs_check` reports study.json as stale once
+# they change.
+CODE = ("maven_jax/models/*.py", "maven_jax/features.py", "maven_jax/simulator.py")
+# The study row that measured each family's default configuration (`make train DATASET=...`:
+# DEFAULTS["model"] at the `small` preset, `experiments.configs`): its variant pins the settings
+# that became the default (docs/training.md).
+DEFAULT_ROWS = {"mbd": "maven+fit+corrpf2", "dp": "maven+noise01mm", "cg": "maven+noise005mm"}
 
 CURVE_MODELS = ("maven", "maven+fit", "mgn", "mgn+fit")  # rows drawn in the learning-curve plot
 # Paper Table 1: rollout RMSE x10³ on the paper's own datasets, its columns (family, field) in
@@ -141,6 +151,7 @@ def result_record(run: Path, seed: int, preset: str, command: str, variant: str 
         "score_curve": [[e["step"], e["valid_score"]] for e in log if "valid_score" in e],
         "command": command,
         "per_trajectory_pos_all": [None if t is None else t["pos"] for t in m["per_trajectory"]],
+        "provenance": provenance.record(CODE, command),
     }
 
 
@@ -322,15 +333,25 @@ def family_section(records: Sequence[dict], commands: Sequence[str]) -> list[str
     return lines
 
 
-def plot_curves(records: Sequence[dict], out: Path) -> Path | None:
-    """Validation rollout error vs training minutes for the CURVE_MODELS runs (label before
-    the first `+variant` part), one panel per family."""
+CURVE_PLOT = "study_curve.png"
+
+
+def curve_panels(records: Sequence[dict]) -> dict[str, dict[str, list[dict]]]:
+    """{family: {row: records}} of the CURVE_MODELS runs with a curve (label before the first
+    `+variant` part): the panels of the learning-curve plot (none: no plot)."""
     panels: dict[str, dict] = {}
     for r in records:
         if label(r["model"], r.get("scripted_fit", False)) in CURVE_MODELS and r["curve"]:
             panels.setdefault(r["dataset"], {}).setdefault(
                 label(r["model"], r.get("scripted_fit", False), r.get("variant", "")),
                 []).append(r)
+    return panels
+
+
+def plot_curves(records: Sequence[dict], out: Path) -> Path | None:
+    """Validation rollout error vs training minutes for the CURVE_MODELS runs, one panel per
+    family."""
+    panels = curve_panels(records)
     if not panels:
         return None
     fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
@@ -431,12 +452,68 @@ def table1_section(records: Sequence[dict]) -> list[str]:
     return lines
 
 
+def row_command(rs: Sequence[dict], commands: Sequence[str]) -> str:
+    """The recorded study command that trained a row (its model among `--models`, its variant,
+    its scripted fit); else the `experiments.train` command of its first run."""
+    r = rs[0]
+    for command in commands:
+        words = shlex.split(command)
+        opt = {k: v for k, v in zip(words, words[1:]) if k.startswith("--")}
+        if (r["model"] in opt.get("--models", "").split(",")
+                and opt.get("--variant", "") == r.get("variant", "")
+                and opt.get("--scripted-fit") == ("on" if r.get("scripted_fit") else "off")):
+            return command
+    return r["command"]
+
+
+def current_section(records: Sequence[dict], studies: dict[str, dict]) -> list[str]:
+    """The page's first screen: per family the row of its default configuration (DEFAULT_ROWS),
+    its position error next to the better model-free predictor, the command that reproduces it."""
+    lines = ["## Current state: each family's default", "",
+             "The row that measured each family's default configuration (`make train "
+             "DATASET=<family>`: MAVEN at the `small` preset, `experiments.configs`), mean ± std "
+             "over seeds, next to the better model-free predictor of the same test frames; "
+             "position RMSE x10³ (mbd mm, dp and cg m). `trained at`: the commit its runs "
+             "recorded (`provenance` in docs/study/<run>.json; runs from before that record "
+             "have none).", "",
+             "| family | default row | seeds | pos 50 | pos ALL | best model-free, 50 / ALL | "
+             "ratio 50 / ALL | trained at |", "| --- " * 8 + "|"]
+    commands = []
+    for dataset, study in studies.items():
+        row = DEFAULT_ROWS.get(dataset)
+        rs = by_model([r for r in records if r["dataset"] == dataset]).get(row)
+        if not rs:
+            lines.append(f"| {dataset} | `{row}`: no runs yet | | | | | | |")
+            continue
+        free = model_free(rs)[dataset]
+        cells = []
+        for key in ("rmse_50", "rmse_all"):
+            best = best_of(free, key, "pos")
+            names = " = ".join(FREE_LABELS[p] for p, v in free.items() if v[key]["pos"] == best)
+            cells.append((_sig([best]), names, np.mean([r[key]["pos"] for r in rs]) / best))
+        (b50, n50, r50), (ball, nall, rall) = cells
+        free_cell = (f"{b50} / {ball} ({n50})" if n50 == nall
+                     else f"{b50} ({n50}) / {ball} ({nall})")
+        commits = sorted({(r.get("provenance") or {}).get("commit") or "" for r in rs})
+        at = ", ".join(f"`{c[:7]}`" for c in commits if c) or "not recorded"
+        lines.append(f"| {dataset} | `{row}` | {len(rs)} | "
+                     f"{_sig([r['rmse_50']['pos'] for r in rs])} | "
+                     f"{_sig([r['rmse_all']['pos'] for r in rs])} | {free_cell} | "
+                     f"{r50:.2f} / {rall:.2f} | {at} |")
+        commands.append(row_command(rs, study["commands"]))
+    return lines + ["", "The commands that train these rows (one run per seed; `make train "
+                    "DATASET=<family>` trains seed 0's configuration):", "", "```sh",
+                    *commands, "```"]
+
+
 def markdown(records: Sequence[dict], studies: dict[str, dict], plot: str | None) -> str:
-    """docs/study.md: the families side by side, then one section per family (`studies`:
-    {family: {"commands", "preset", "steps"}}, the budget and commands of each family's study)."""
+    """docs/study.md: each family's default, the families side by side, then one section per
+    family (`studies`: {family: {"commands", "preset", "steps"}}, the budget and commands of
+    each family's study)."""
     lines = ["# Seeded study", "",
              "Generated by `python -m experiments.research.study` from `docs/study/*.json`; do "
-             "not edit by hand.", "", *table1_section(records)]
+             "not edit by hand.", "", *current_section(records, studies), "",
+             *table1_section(records)]
     if plot:
         lines += ["", f"![validation rollout error vs training minutes, per family]({plot})"]
     for dataset, study in studies.items():
@@ -446,17 +523,30 @@ def markdown(records: Sequence[dict], studies: dict[str, dict], plot: str | None
     return "\n".join(lines) + "\n"
 
 
-def write_report(records: Sequence[dict], docs: Path, studies: dict[str, dict]) -> None:
-    """docs/study.json (schema: docs/metrics.md) and docs/study.md (+ docs/study_curve.png)."""
+def study_json(records: Sequence[dict], studies: dict[str, dict]) -> dict:
+    """docs/study.json (schema: docs/metrics.md) without its `provenance`."""
     keys = ("model", "dataset", "seed", "latent", "layers", "num_params", "train_steps",
             "train_minutes", "ms_per_step", "rmse_50", "rmse_all")
     free = model_free(records)
-    study = {"runs": [{**{k: r[k] for k in keys}, "scripted_fit": r.get("scripted_fit", False),
-                       "variant": r.get("variant", "")} for r in records],
-             "constant_velocity": {d: p["constant_velocity"] for d, p in free.items()},
-             "model_free": free, "studies": studies}
+    return {"runs": [{**{k: r[k] for k in keys}, "scripted_fit": r.get("scripted_fit", False),
+                      "variant": r.get("variant", "")} for r in records],
+            "constant_velocity": {d: p["constant_velocity"] for d, p in free.items()},
+            "model_free": free, "studies": studies}
+
+
+def studied_records(results: Path, studies: dict[str, dict]) -> list[dict]:
+    """The result records of every family's study budget (`studies`), in the families' order."""
+    return [r for d, st in studies.items()
+            for r in load_results(results, d, st["preset"], st["steps"])]
+
+
+def write_report(records: Sequence[dict], docs: Path, studies: dict[str, dict],
+                 command: str = "python -m experiments.research.study") -> None:
+    """docs/study.json (schema: docs/metrics.md; `provenance`: the command, commit and the hash
+    of the CODE the page describes) and docs/study.md (+ docs/study_curve.png)."""
+    study = {**study_json(records, studies), "provenance": provenance.record(CODE, command)}
     (docs / "study.json").write_text(json.dumps(study, indent=1) + "\n")
-    plot = plot_curves(records, docs / "study_curve.png")
+    plot = plot_curves(records, docs / CURVE_PLOT)
     (docs / "study.md").write_text(markdown(records, studies, plot.name if plot else None))
 
 
@@ -539,9 +629,10 @@ def main(argv=None) -> None:
                               a.preset, steps)
     studies = {**recorded, a.dataset: {"commands": commands, "preset": a.preset, "steps": steps}}
     studies = {d: studies[d] for d in known("dataset") if d in studies}
-    records = [r for d, st in studies.items()
-               for r in load_results(results, d, st["preset"], st["steps"])]
-    write_report(records, a.docs, studies)
+    records = studied_records(results, studies)
+    write_report(records, a.docs, studies,
+                 shlex.join(["python", "-m", "experiments.research.study",
+                             *(sys.argv[1:] if argv is None else argv)]))
     print(f"study: {a.docs / 'study.md'} ({len(records)} runs)")
 
 

@@ -22,6 +22,7 @@ from experiments import factory, train
 from experiments import input_pipeline as ip
 from experiments.configs import SCRIPTED_FIT, TARGET, get_config
 from experiments.device import device_name
+from experiments.research import provenance
 from experiments.research.benchmark import report
 from experiments.research.benchmark.scenes import (
     SCENES,
@@ -240,6 +241,8 @@ def run(opts: Options, out_json: Path, out_md: Path, command: str,
         "fem": {},
         "records": [],
         "targets": {},
+        # the commit and the hash of the code timed (docs_check: stale when the code changed)
+        "provenance": provenance.record(report.CODE, command),
     }
     frames = opts.rollout_steps + 2
     names = tuple(dict.fromkeys(s for _, s in opts.jobs))
