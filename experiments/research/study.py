@@ -528,8 +528,10 @@ def study_json(records: Sequence[dict], studies: dict[str, dict]) -> dict:
     keys = ("model", "dataset", "seed", "latent", "layers", "num_params", "train_steps",
             "train_minutes", "ms_per_step", "rmse_50", "rmse_all")
     free = model_free(records)
+    extra = ("contact_capacity", "contact_overflow_steps", "contact_overflow_pairs")
     return {"runs": [{**{k: r[k] for k in keys}, "scripted_fit": r.get("scripted_fit", False),
-                      "variant": r.get("variant", "")} for r in records],
+                      "variant": r.get("variant", ""), **{k: r.get(k) for k in extra}}
+                     for r in records],
             "constant_velocity": {d: p["constant_velocity"] for d, p in free.items()},
             "model_free": free, "studies": studies}
 
