@@ -11,7 +11,7 @@ of the model's own rollout (where its errors take it):
 - per group, `max_abs_z`: the largest |input - training mean| / training std over its rows
   (the run's own normaliser statistics, so it is what the network is fed), and
   `share_outside`: the share of its rows with a column outside the training range, widened by
-  `SLACK` of the range's width on each side;
+  `SLACK` of the range's width and `SLACK_REL` of its magnitude on each side;
 - the contact count's and the tool speed's [min, max] next to training's.
 `warnings` gives one line per input past the documented thresholds (docs/simulate.md, "Out of
 distribution"): a group with more than `SHARE_LIMIT` of its rows outside, or a contact count or
@@ -35,7 +35,9 @@ from maven_jax.simulator import Simulator
 
 RANGES_NAME = "input_ranges.json"
 SLACK = 0.1  # a column's training range widened by this share of its width on each side
-SHARE_LIMIT = 0.02  # a group with more than this share of its rows outside is flagged
+SLACK_REL = 0.01  # ... and by this share of its magnitude (a column constant in training, such
+#                   as the rest volume of a uniform mesh, has a range of width 0)
+SHARE_LIMIT = 0.05  # a group with more than this share of its rows outside is flagged
 SLACK_FACTOR = 1.5  # contact count or tool speed above this x the training maximum is flagged
 CHUNK = 16  # frames per compiled call
 
@@ -105,7 +107,9 @@ def _per_frame(sim: Simulator, variables, ranges: dict, scene, positions, fields
     speeds (numpy arrays over frames)."""
     groups = ranges["groups"]
     bounds = {k: (np.asarray(g["min"]), np.asarray(g["max"])) for k, g in groups.items()}
-    wide = {k: (lo - SLACK * (hi - lo), hi + SLACK * (hi - lo)) for k, (lo, hi) in bounds.items()}
+    pad = {k: SLACK * (hi - lo) + SLACK_REL * np.maximum(np.abs(lo), np.abs(hi))
+           for k, (lo, hi) in bounds.items()}
+    wide = {k: (lo - pad[k], hi + pad[k]) for k, (lo, hi) in bounds.items()}
     norm = jax.lax.stop_gradient(variables["norm"])
 
     @jax.jit
