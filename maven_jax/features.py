@@ -23,8 +23,8 @@ from maven_jax.types import NodeType
 class StepGeometry(NamedTuple):
     """Geometry of cells and facets at the current positions; element slots in their rest
     shape's canonical order (`geometry.canonical_order` of the rest centroid->vertex vectors:
-    by distance to the centroid, padded slots last), which neither training noise, the motion
-    nor the file's vertex numbering can change."""
+    by their projection on a fixed generic direction, padded slots last), which neither
+    training noise, the motion nor the file's vertex numbering can change."""
 
     cell: jnp.ndarray  # [C,4] volume, surface area (current), volume, surface area (rest)
     facet: jnp.ndarray  # [F,4] area, perimeter (current), area, perimeter (rest)

@@ -129,35 +129,33 @@ def centroid_vectors(x: jnp.ndarray, mask: jnp.ndarray) -> tuple[jnp.ndarray, jn
     return c, jnp.where(mask[..., None], x - c[..., None, :], 0.0)
 
 
-# A fixed direction with no rational relation between its components: the tie-break of
-# `canonical_order`, so that two vertices of an element tie only when they coincide.
+# A fixed direction with no rational relation between its components: `canonical_order` sorts
+# an element's vertices by their projection on it, so two vertices tie only when they coincide.
 _TIE_DIRECTION = np.array([1.0, 0.6180339887, 0.4142135624]) / np.sqrt(1 + 0.6180339887**2
                                                                           + 0.4142135624**2)
-DISTANCE_BINS = 256  # `canonical_order`: squared distances in 1/256 of the element's largest
 
 
 def canonical_order(vectors: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
-    """Permutation [...,K] ordering an element's real slots by distance to its centroid, padded
-    (or non-finite) slots last; `vectors` [...,K,3] are centroid->vertex vectors.
+    """Permutation [...,K] ordering an element's real slots by the projection of their
+    centroid->vertex vectors [...,K,3] on a fixed generic direction, padded (or non-finite)
+    slots last, ties by index.
 
-    Distances are compared in `DISTANCE_BINS` bins of the element's largest squared distance,
-    and slots in one bin by their projection on a fixed generic direction, then by index: the
-    order is a function of the element's shape alone (not of the file's vertex order within it,
-    except for coincident vertices), and float rounding (a translated or noisy copy) cannot
-    reorder the nearly equidistant vertices of a regular element. Ranks come from all K x K
-    comparisons instead of a sort: K is 4 or 8, and this is elementwise work XLA fuses, where a
-    sort of short rows is a slow serial loop on CPU.
+    The order is a function of the element's shape alone (not of the file's vertex order within
+    it), and float rounding (a translated or noisy copy) reorders two vertices only when their
+    projections are within rounding of each other. The paper sorts by distance to the
+    centroid, but on the coarse structured meshes of mbd every vertex of a hex is equidistant,
+    and distances compared in bins flipped at bin edges under rounding (2 of 55 facets of a
+    unit-size scene shifted by 1e3). Ranks come from all K x K comparisons instead of a sort: K
+    is 4 or 8, and this is elementwise work XLA fuses, where a sort of short rows is a slow
+    serial loop on CPU.
     """
     d = jnp.sum(vectors * vectors, axis=-1)
     ok = mask & jnp.isfinite(d)
-    top = jnp.max(jnp.where(ok, d, 0.0), axis=-1, keepdims=True)
-    q = jnp.where(ok, jnp.round(d / jnp.where(top > 0, top, 1.0) * DISTANCE_BINS), jnp.inf)
-    p = jnp.where(ok, jnp.sum(vectors * jnp.asarray(_TIE_DIRECTION, vectors.dtype), -1), 0.0)
+    p = jnp.where(ok, jnp.sum(vectors * jnp.asarray(_TIE_DIRECTION, vectors.dtype), -1), jnp.inf)
     i = jnp.arange(d.shape[-1])
-    qi, qj, pi, pj = q[..., :, None], q[..., None, :], p[..., :, None], p[..., None, :]
-    # [...,i,j]: slot j sorts before slot i; (q, p, index) is a strict order
-    before = (qj < qi) | ((qj == qi) & ((pj < pi) | ((pj == pi) & (i < i[:, None]))))
-    rank = jnp.sum(before, axis=-1)
+    pi, pj = p[..., :, None], p[..., None, :]
+    before = (pj < pi) | ((pj == pi) & (i < i[:, None]))  # [...,i,j]: slot j sorts before i
+    rank = jnp.sum(before, axis=-1)  # a permutation of 0..K-1: (p, index) is a strict order
     return jnp.sum(jnp.where(rank[..., None, :] == i[:, None], i, 0), axis=-1).astype(jnp.int32)
 
 

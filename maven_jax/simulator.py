@@ -122,11 +122,11 @@ def first_nonfinite(info: RolloutInfo) -> tuple[int, int] | None:
     return step, int(np.asarray(info.first_bad_vertex)[step])
 
 
-def rest_centroid(scene: Scene) -> jnp.ndarray:
-    """[3] mean rest position of the scene's real vertices: the origin `Simulator.loss` and
-    `Simulator.rollout` compute in."""
-    m = jnp.asarray(scene.vertex_mask)[:, None]
-    return jnp.sum(jnp.where(m, scene.mesh_pos, 0.0), 0) / jnp.maximum(jnp.sum(m), 1)
+def scene_origin(scene: Scene) -> jnp.ndarray:
+    """[3] the rest position of vertex 0 (real in every scene with vertices): the origin
+    `Simulator.loss` and `Simulator.rollout` compute in. A vertex, not a mean: no reduction,
+    so every compiled layout (one device or several) gets the same bits."""
+    return jnp.asarray(scene.mesh_pos)[0]
 
 
 def _shift(scene: Scene, x: jnp.ndarray, by: jnp.ndarray) -> jnp.ndarray:
@@ -135,11 +135,12 @@ def _shift(scene: Scene, x: jnp.ndarray, by: jnp.ndarray) -> jnp.ndarray:
 
 
 def centred(scene: Scene, positions: jnp.ndarray) -> tuple[Scene, jnp.ndarray, jnp.ndarray]:
-    """(scene with rest positions, positions [...,V,3], origin [3]) in coordinates centred on
-    the rest centroid. Features are differences of positions, so this changes no result; but a
-    part placed far from the origin (assembly coordinates a metre off) keeps float32's precision
-    in what is integrated step after step, so it gives the answer it gives at the origin."""
-    origin = jax.lax.stop_gradient(rest_centroid(scene))
+    """(scene with rest positions, positions [...,V,3], origin [3]) in coordinates relative to
+    the scene's own rest vertex 0 (`scene_origin`). Features are differences of positions, so
+    this changes no result; but a part placed far from the origin (assembly coordinates a metre
+    off) keeps float32's precision in what is integrated step after step, so it gives the
+    answer it gives at the origin."""
+    origin = jax.lax.stop_gradient(scene_origin(scene))
     scene = jax.tree_util.tree_map(jnp.asarray, scene)
     return (scene.replace(mesh_pos=_shift(scene, scene.mesh_pos, -origin)),
             _shift(scene, positions, -origin), origin)
@@ -334,8 +335,8 @@ class Simulator:
                 kinematic_positions: jnp.ndarray) -> tuple[Trajectory, RolloutInfo]:
         """Pure rollout through `lax.scan`: kinematic_positions [T,V,3] are the positions of
         frames 1..T (only kinematic rows are read); returns predicted frames 1..T and per-step
-        `RolloutInfo`. jit- and vmap-able. Computed in coordinates centred on the scene's rest
-        centroid (`centred`): the same trajectory wherever the scene sits."""
+        `RolloutInfo`. jit- and vmap-able. Computed in coordinates relative to the scene's rest
+        vertex 0 (`centred`): the same trajectory wherever the scene sits."""
         chex.assert_equal_shape((initial_state.pos, initial_state.prev_pos))
         chex.assert_shape(kinematic_positions, (None, *initial_state.pos.shape))
         scene, start, origin = centred(scene, jnp.stack([initial_state.prev_pos,

@@ -150,10 +150,10 @@ def test_degenerate_and_inverted_elements_are_finite():
     assert np.all(np.isfinite(out))
 
 
-def test_canonical_order_by_distance_then_direction_padding_last():
+def test_canonical_order_by_direction_padding_last():
     vec = jnp.array([[2.0, 0, 0], [0, 1.0, 0], [1.0, 0, 0], [0, 0, 0.5]])
     mask = jnp.array([True, True, True, False])
-    # slots 1 and 2 are equidistant: (0,1,0) projects to 0.618/|u|, (1,0,0) to 1/|u|
+    # by the projection on u = (1, 0.618, 0.414)/|u|: (0,1,0) 0.618, (1,0,0) 1, (2,0,0) 2
     assert geometry.canonical_order(vec, mask).tolist() == [1, 2, 0, 3]
     # the 8 corners of a box about its centroid are equidistant: ordered by the projection on
     # (1, 0.618, 0.414); by hand, corner 1 (+,-,-) at 1 - 0.618 - 0.414 < 0 comes before 7

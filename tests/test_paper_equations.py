@@ -80,8 +80,9 @@ def test_eq3_face_face_features_of_two_facing_facets():
     geom = feat.step_geometry(scene, pos)
     got = np.asarray(feat.contact_features(geom, pairs))[0]
     d = np.array([0.5, 0.5, 1.0]) - np.array([0.4, 0.4, 1.1])  # receiver - sender centroid
-    # vertex -> own centroid vectors in canonical order: by distance, ties by the projection on
-    # (1, 0.618, 0.414); the triangle's slot 3 is padding
+    # vertex -> own centroid vectors in canonical order, by their projection on (1, 0.618,
+    # 0.414): -0.32, 0.05, 0.28 for the triangle, -0.81, -0.19, 0.19, 0.81 for the quad; the
+    # triangle's slot 3 is padding
     sender = [[-0.2, -0.2, 0], [-0.2, 0.4, 0], [0.4, -0.2, 0], [0, 0, 0]]
     receiver = [[-0.5, -0.5, 0], [-0.5, 0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0]]
     want = np.concatenate([d, [np.linalg.norm(d)], np.ravel(sender), np.ravel(receiver),
@@ -180,8 +181,8 @@ def test_eq10_disaggregation_sum_and_mean(mode):
 
 def test_element_vectors_current_then_rest_in_canonical_order():
     """`model.element_vectors` (not in the paper): a unit box stretched 2x along x carries its
-    centroid->vertex vectors, current then rest, in the rest shape's order (equidistant corners
-    by the projection on (1, 0.618, 0.414): vertices 0, 4, 3, 1, 7, 5, 2, 6)."""
+    centroid->vertex vectors, current then rest, in the rest shape's order (the corners by their
+    projection on (1, 0.618, 0.414): vertices 0, 4, 3, 1, 7, 5, 2, 6)."""
     scene = make_scene(BOX, np.zeros(8, np.int32), None, np.arange(8)[None])
     pos = jnp.asarray(np.pad(BOX * [2, 1, 1], ((0, scene.node_type.shape[0] - 8), (0, 0))),
                       jnp.float32)

@@ -69,7 +69,8 @@ def test_study_report_gives_mean_and_sample_std_over_seeds(tmp_path):
         "rmse_all_std": {"pos": 8.0}}}}
     assert {k for r in saved["runs"] for k in r} == {
         "model", "dataset", "seed", "latent", "layers", "num_params", "train_steps",
-        "train_minutes", "ms_per_step", "rmse_50", "rmse_all", "scripted_fit", "variant"}
+        "train_minutes", "ms_per_step", "rmse_50", "rmse_all", "scripted_fit", "variant",
+        "contact_capacity", "contact_overflow_steps", "contact_overflow_pairs"}
     assert [r["scripted_fit"] for r in saved["runs"]] == [True, False, False, False]
     assert (tmp_path / "study_curve.png").stat().st_size > 0
 
