@@ -24,6 +24,7 @@ import logging
 import re
 import sys
 import threading
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -126,6 +127,7 @@ def _silence_failed_writes() -> None:
         logging.getLogger(name).setLevel(logging.CRITICAL + 1)
     sys.unraisablehook = lambda *_: None
     threading.excepthook = lambda *_: None
+    warnings.filterwarnings("ignore", message="coroutine .* was never awaited")
 
 
 def config_differences(saved: dict, current: dict, ignore=RESUMABLE_KEYS) -> list[str]:

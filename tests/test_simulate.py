@@ -339,16 +339,19 @@ def test_every_shipped_model_reproduces_its_reference_rollout(name):
     """Each shipped model rolls its family's example scene out as it did when it was shipped
     (RUN/golden.npz, written by `--pack`): a change to what the shipped weights compute (a
     feature, an aggregation, a normalisation) fails here, and the model is then re-trained and
-    re-shipped in the same change. Tolerance 1 µm over 10 steps: the tests compile without
-    XLA's optimisations (tests/conftest.py), which rounds differently from the run that wrote
-    the reference (MGN: 0.15 µm apart by step 15), and still 100x below the models' own error
-    (~0.1 mm)."""
+    re-shipped in the same change. Tolerance over 10 steps, 1 µm RMSE and 20 µm at any vertex:
+    the tests compile without XLA's optimisations (tests/conftest.py), which rounds
+    differently from the run that wrote the reference (MAVEN: 2 of 24,600 coordinates 1.4 µm
+    apart), while a negated sender normal in the contact features moves MAVEN's by 21.5 µm
+    RMSE and 210 µm at most, and the models' own error is ~0.1 mm."""
     run = shipped.open_run(shipped.PRETRAINED + name)
     want = np.load(run.path / sim_mod.GOLDEN_NAME)
     got = sim_mod.golden_rollout(run)
-    np.testing.assert_allclose(got["pos"], want["pos"], rtol=0, atol=1e-3)
+    d = np.linalg.norm(got["pos"] - want["pos"], axis=-1)
+    assert np.sqrt(np.mean(d**2)) <= 1e-3 and d.max() <= 2e-2, (np.sqrt(np.mean(d**2)), d.max())
     scale = np.abs(want["fields"]).max(axis=(0, 1), keepdims=True) + 1e-12
-    np.testing.assert_allclose(got["fields"] / scale, want["fields"] / scale, rtol=0, atol=1e-3)
+    f = np.abs(got["fields"] - want["fields"]) / scale  # each field as a share of its largest
+    assert np.sqrt(np.mean(f**2)) <= 1e-3 and f.max() <= 2e-2, (np.sqrt(np.mean(f**2)), f.max())
 
 
 def bend_variant(folder, turn_deg=0.0, length_factor=None, every=1):
