@@ -172,6 +172,12 @@ def max_contacts(episodes: Sequence[Episode], sim: Simulator, progress: bool = T
     return pairs, cands, int(over)
 
 
+def most_pairs(scene) -> int:
+    """Every (receiver, sender) pair of the scene's search tables: more slots cannot help."""
+    return max(scene.contact_receivers.shape[-1] * scene.contact_senders.shape[-1],
+               scene.world_receivers.shape[-1] * scene.world_senders.shape[-1])
+
+
 def fit_capacity(episodes: Sequence[Episode], sim: Simulator, margin: float = CAPACITY_MARGIN,
                  progress: bool = True, minimum: int = 0) -> int:
     """Contact pair slots sized from the data: `margin` x the most pairs (and x the most
@@ -185,10 +191,7 @@ def fit_capacity(episodes: Sequence[Episode], sim: Simulator, margin: float = CA
         return minimum
     pairs, cands, over = max_contacts(episodes, sim, progress)
     while over:
-        biggest = max(ep.scene.contact_receivers.shape[-1] * ep.scene.contact_senders.shape[-1] +
-                      ep.scene.world_receivers.shape[-1] * ep.scene.world_senders.shape[-1]
-                      for ep in episodes)
-        if capacity >= biggest:
+        if capacity >= max(most_pairs(ep.scene) for ep in episodes):
             raise ValueError(f"the contact search overflows at {capacity} pair slots, more than "
                              "every (receiver, sender) pair: raise model.contact.cell_slots")
         capacity = bucket_size(2 * capacity)

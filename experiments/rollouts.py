@@ -125,10 +125,10 @@ def _more_slots(episodes: Sequence[ip.Episode]) -> list[ip.Episode] | None:
     """The episodes with twice their contact pair slots; None where the slots already hold
     every (receiver, sender) pair of the search tables (more cannot help)."""
     s = episodes[0].scene
-    most = max(s.contact_receivers.shape[-1] * s.contact_senders.shape[-1],
-               s.world_receivers.shape[-1] * s.world_senders.shape[-1])
     capacity = max(s.contact_capacity, s.world_capacity)
-    return None if capacity >= most else ip.with_capacity(episodes, bucket_size(2 * capacity))
+    if capacity >= ip.most_pairs(s):
+        return None
+    return ip.with_capacity(episodes, bucket_size(2 * capacity))
 
 
 def run_rollouts(sim: Simulator, variables, episodes: Sequence[ip.Episode],
