@@ -141,13 +141,14 @@ def make_episode(traj: dict, spec: DataSpec, contact_factor: float = 2.0,
     )
 
 
-def max_contacts(episodes: Sequence[Episode], sim: Simulator, progress: bool = True,
-                 chunk: int = 16) -> tuple[int, int, int]:
-    """(most pairs, most broad-phase candidates of any frame, searches that overflowed) of the
-    model's own contact search (`Simulator.contacts`) at each scene's capacity; frames go
-    through in chunks of `chunk` (the last one repeats the final frame). In a multi-process run
-    each process searches every `jax.process_count()`-th episode and the counts are combined
-    over the processes (the same numbers, 1/N of the work each)."""
+def episode_contacts(episodes: Sequence[Episode], sim: Simulator, progress: bool = True,
+                     chunk: int = 16) -> np.ndarray:
+    """[E, 3] int64 per episode: most pairs, most broad-phase candidates of any frame, and the
+    searches that overflowed, of the model's own contact search (`Simulator.contacts`) at the
+    episode's capacity (zeros where its scene cannot touch); frames go through in chunks of
+    `chunk` (the last one repeats the final frame). In a multi-process run each process searches
+    every `jax.process_count()`-th episode and the rows are combined over the processes (the same
+    numbers, 1/N of the work each)."""
 
     @jax.jit
     def counts(scene, frames):
@@ -156,20 +157,28 @@ def max_contacts(episodes: Sequence[Episode], sim: Simulator, progress: bool = T
             return c.count, c.candidates, c.overflow > 0
         return jax.lax.map(one, frames)
 
-    pairs, cands, over = 0, 0, 0
-    mine = episodes[jax.process_index()::jax.process_count()]
-    for ep in tqdm.tqdm(mine, desc="contact pairs", disable=not progress, leave=False):
+    rows = np.zeros((len(episodes), 3), np.int64)
+    mine = range(jax.process_index(), len(episodes), jax.process_count())
+    for i in tqdm.tqdm(mine, desc="contact pairs", disable=not progress, leave=False):
+        ep = episodes[i]
         if not sim.capacity(ep.scene):
             continue
         frames = ep.world_pos[np.minimum(np.arange(-(-ep.num_frames // chunk) * chunk),
                                          ep.num_frames - 1)]  # whole chunks: one compile
         for part in frames.reshape(-1, chunk, *frames.shape[1:]):
             n, c, o = jax.device_get(counts(ep.scene, part))
-            pairs, cands, over = max(pairs, int(n.max())), max(cands, int(c.max())), over + o.sum()
-    if jax.process_count() > 1:
-        every = multihost_utils.process_allgather(np.array([pairs, cands, over], np.int64))
-        pairs, cands, over = int(every[:, 0].max()), int(every[:, 1].max()), every[:, 2].sum()
-    return pairs, cands, int(over)
+            rows[i] = max(rows[i, 0], n.max()), max(rows[i, 1], c.max()), rows[i, 2] + o.sum()
+    if jax.process_count() > 1:  # every other process's rows are zero here
+        rows = multihost_utils.process_allgather(rows).sum(axis=0)
+    return rows
+
+
+def max_contacts(episodes: Sequence[Episode], sim: Simulator,
+                 progress: bool = True) -> tuple[int, int, int]:
+    """(most pairs, most broad-phase candidates of any frame, searches that overflowed) over
+    `episodes` (`episode_contacts`)."""
+    rows = episode_contacts(episodes, sim, progress)
+    return int(rows[:, 0].max(initial=0)), int(rows[:, 1].max(initial=0)), int(rows[:, 2].sum())
 
 
 def most_pairs(scene) -> int:
@@ -184,18 +193,21 @@ def fit_capacity(episodes: Sequence[Episode], sim: Simulator, margin: float = CA
     broad-phase candidates / `candidate_factor`) of any frame of `episodes`, bucketed, and at
     least `minimum`. The default capacity is 1.3-60x the real count, and every processor layer
     pays for every slot. Where a search at the scenes' capacity overflows, the counts are only
-    lower bounds: the search is repeated at twice the capacity until no frame overflows, so the
-    slots always hold every pair of the data. 0 when no frame of `episodes` has a pair."""
+    lower bounds: the episodes that overflowed are searched again at twice the capacity until
+    none does, so the slots always hold every pair of the data. 0 when no frame of `episodes`
+    has a pair."""
     capacity = max((sim.capacity(ep.scene) for ep in episodes), default=0)
     if not capacity:
         return minimum
-    pairs, cands, over = max_contacts(episodes, sim, progress)
-    while over:
-        if capacity >= max(most_pairs(ep.scene) for ep in episodes):
+    rows = episode_contacts(episodes, sim, progress)
+    while (redo := np.flatnonzero(rows[:, 2])).size:  # only these counts are lower bounds
+        if capacity >= max(most_pairs(episodes[i].scene) for i in redo):
             raise ValueError(f"the contact search overflows at {capacity} pair slots, more than "
                              "every (receiver, sender) pair: raise model.contact.cell_slots")
         capacity = bucket_size(2 * capacity)
-        pairs, cands, over = max_contacts(with_capacity(episodes, capacity), sim, progress)
+        rows[redo] = episode_contacts(with_capacity([episodes[i] for i in redo], capacity), sim,
+                                      progress)
+    pairs, cands = int(rows[:, 0].max()), int(rows[:, 1].max())
     need = max(pairs, cands / sim.config.contact.candidate_factor)
     return max(bucket_size(math.ceil(margin * need)) if pairs else 0, minimum)
 

@@ -194,6 +194,24 @@ def test_capacity_fitted_to_the_data(two_bucket_dataset, node_based):
     assert ip.fit_capacity(tight, sim, progress=False, minimum=4 * cap) == 4 * cap
 
 
+def test_only_the_episodes_that_overflowed_are_searched_again(two_bucket_dataset, monkeypatch):
+    spec, episodes = _episodes(two_bucket_dataset)
+    sim = Simulator(model_config("maven", latent=8, layers=1), spec)
+    cap = ip.fit_capacity(episodes, sim, progress=False)
+    rows = ip.episode_contacts(episodes, sim, progress=False)
+    touching = np.flatnonzero(rows[:, 0])
+    assert len(touching) >= 2 and not rows[:, 2].any()
+    tight = list(episodes)
+    tight[touching[0]] = ip.with_capacity([episodes[touching[0]]], max(rows[touching[0], 0] // 4,
+                                                                       1))[0]
+    searched = []
+    real = ip.episode_contacts
+    monkeypatch.setattr(ip, "episode_contacts",
+                        lambda eps, *a: searched.append(len(eps)) or real(eps, *a))
+    assert ip.fit_capacity(tight, sim, progress=False) == cap  # as from ample slots
+    assert searched[0] == len(episodes) and set(searched[1:]) == {1}
+
+
 @pytest.mark.parametrize("model", ["maven", "mgn"])
 def test_every_contact_of_a_generated_cg_grasp_fits(fem_generate, model):
     """A generated cg grasp (the cone in the jaws: thousands of facet pairs and world edges a
