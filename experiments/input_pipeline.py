@@ -70,6 +70,7 @@ def data_spec(config, dataset_fields: Sequence[str] | None = None) -> DataSpec:
         noise_std=float(config.data.noise_std),
         noise_history=float(config.data.noise_history),
         noise_random_scale=bool(config.data.noise_random_scale),
+        augment_rotation=bool(config.data.augment_rotation),
     )
 
 

@@ -65,6 +65,9 @@ class DataSpec:
     noise_random_scale: bool = False  # each sample's std is noise_std x u, u ~ U(0, 1): the
     #                                   model also sees nearly clean inputs and can learn, from
     #                                   how rough the geometry is, how far to trust the velocity
+    augment_rotation: bool = False  # each training sample's scene turned by a uniformly random
+    #                                 rotation: a model that reads world-frame vectors then sees
+    #                                 every orientation, not only the dataset's
 
     def __post_init__(self):
         if tuple(f for f in PHYSICAL_FIELDS if f in self.fields) != tuple(self.fields):
@@ -144,6 +147,17 @@ def centred(scene: Scene, positions: jnp.ndarray) -> tuple[Scene, jnp.ndarray, j
     scene = jax.tree_util.tree_map(jnp.asarray, scene)
     return (scene.replace(mesh_pos=_shift(scene, scene.mesh_pos, -origin)),
             _shift(scene, positions, -origin), origin)
+
+
+def random_rotation(rng: jax.Array) -> jnp.ndarray:
+    """[3,3] a rotation drawn uniformly from SO(3): the matrix of a unit quaternion whose four
+    components are standard normal before normalising (Shoemake 1992)."""
+    q = jax.random.normal(rng, (4,))
+    w, x, y, z = q / jnp.linalg.norm(q)
+    return jnp.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
 def _normal(scene: Scene) -> jnp.ndarray:
@@ -236,6 +250,16 @@ class Simulator:
         params = self.network.init(rng, *self._network_args(norm, step, raw, structure))["params"]
         return {"params": params, "norm": norm}
 
+    def _augmented(self, scene: Scene, sample: Sample, rng) -> tuple[Scene, Sample]:
+        """The scene and its frames turned together by `random_rotation` of `rng`'s third
+        stream about the coordinate origin, with `DataSpec.augment_rotation`; else as given."""
+        if not self.spec.augment_rotation:
+            return scene, sample
+        r = random_rotation(jax.random.fold_in(rng, 2))
+        scene = jax.tree_util.tree_map(jnp.asarray, scene)
+        return (scene.replace(mesh_pos=scene.mesh_pos @ r.T),
+                sample._replace(world_pos=sample.world_pos @ r.T))
+
     def _training_step_inputs(self, scene: Scene, sample: Sample, rng):
         normal = _normal(scene)
         noise = position_noise(rng, sample.world_pos[1], normal, self.spec.noise_std)
@@ -260,7 +284,8 @@ class Simulator:
         """Accumulate every normaliser on this (noisy) sample, as MGN does while training (the
         last window of a pushforward sample: true frames only)."""
         self._check(scene, sample)
-        sample = Sample(sample.world_pos[-3:], sample.fields[-2:])
+        scene, sample = self._augmented(scene, Sample(sample.world_pos[-3:], sample.fields[-2:]),
+                                        rng)
         frames, target, normal = self._training_step_inputs(scene, sample, rng)
         _, raw, _ = self._raw(scene, frames[0], frames[1], frames[2], sample.fields[0])
         new = {k: norm_update(norm[k], x, m) for k, (x, m) in raw.items()}
@@ -292,10 +317,12 @@ class Simulator:
     def loss(self, variables, scene: Scene, sample: Sample, rng) -> tuple[jnp.ndarray, dict]:
         """One-step MSE on normalised targets over NORMAL vertices (sum over components, mean
         over vertices), with training noise and the MGN target correction, after `pushforward`
-        when the sample holds earlier frames."""
+        when the sample holds earlier frames, on the scene turned at random with
+        `DataSpec.augment_rotation`."""
         self._check(scene, sample)
         scene, world_pos, _ = centred(scene, sample.world_pos)
-        sample = self.pushforward(variables, scene, sample._replace(world_pos=world_pos))
+        scene, sample = self._augmented(scene, sample._replace(world_pos=world_pos), rng)
+        sample = self.pushforward(variables, scene, sample)
         frames, target, normal = self._training_step_inputs(scene, sample, rng)
         pred, pairs = self._forward(variables, scene, frames[0], frames[1], frames[2],
                                     sample.fields[0])

@@ -20,7 +20,15 @@ from maven_jax.data import NodeType
 from maven_jax.meshgen import hex_box, tet_box
 from maven_jax.models import REGISTRY
 from maven_jax.scene import Bucket, make_scene, pad_vertices, stack_scenes
-from maven_jax.simulator import DataSpec, Sample, Simulator, State, model_config
+from maven_jax.simulator import (
+    DataSpec,
+    Sample,
+    Simulator,
+    State,
+    centred,
+    model_config,
+    random_rotation,
+)
 
 TINY_DATA = DataSpec(fields=("stress",), input_fields=("stress",), r_facet=0.1, r_world=0.25,
                 noise_std=0.01)
@@ -204,6 +212,40 @@ def test_scripted_fit_is_three_more_vertex_inputs():
         np.testing.assert_array_equal(np.delete(raw[True], block, axis=1), raw[False])
         np.testing.assert_allclose(raw[True][:, block], expected, atol=1e-7)
         assert float(jnp.abs(expected).max()) > 0  # the HANDLE vertex moves: a real signal
+
+
+def test_random_rotation_is_a_rotation_and_covers_every_orientation():
+    """Each draw is orthonormal with det +1; over many draws the mean matrix goes to 0, as for
+    the uniform (Haar) distribution on SO(3), whose E[R] = 0."""
+    rs = np.asarray(jax.vmap(random_rotation)(jax.random.split(jax.random.PRNGKey(0), 4000)))
+    np.testing.assert_allclose(rs @ rs.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rs.shape),
+                               atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(rs), 1.0, atol=1e-5)
+    assert np.abs(rs.mean(0)).max() < 0.05  # 4,000 draws: std of each entry's mean ~0.009
+    assert np.abs(rs[:, 2, 2]).min() < 0.05 and rs[:, 2, 2].max() > 0.99  # z anywhere
+
+
+@pytest.mark.parametrize("model", ["maven", "mgn"])
+def test_augment_rotation_trains_on_the_scene_turned_by_the_drawn_rotation(model):
+    """With `augment_rotation` the loss (and each normaliser update) of a sample is the loss
+    without it of the same scene and frames turned by `random_rotation` of the key's third
+    stream about the rest vertex 0; the rotation changes the loss, so it is applied."""
+    scene, sample = make_case(tiny_trajectory())
+    plain = Simulator(model_config(model, **SMALL), TINY_DATA)
+    turned = Simulator(plain.config, DataSpec(**{**TINY_DATA.__dict__, "augment_rotation": True}))
+    variables = plain.init(jax.random.PRNGKey(0), scene, sample)
+    rng = jax.random.PRNGKey(3)
+    r = np.asarray(random_rotation(jax.random.fold_in(rng, 2)))
+    c_scene, c_pos, _ = centred(scene, sample.world_pos)
+    by_hand_scene = c_scene.replace(mesh_pos=jnp.asarray(np.asarray(c_scene.mesh_pos) @ r.T))
+    by_hand = sample._replace(world_pos=jnp.asarray(np.asarray(c_pos) @ r.T))
+    loss = float(turned.loss(variables, scene, sample, rng)[0])
+    np.testing.assert_allclose(loss, float(plain.loss(variables, by_hand_scene, by_hand, rng)[0]),
+                               rtol=1e-4)
+    assert abs(loss - float(plain.loss(variables, scene, sample, rng)[0])) > 1e-3 * loss
+    norm = turned.update_normalizers(variables["norm"], scene, sample, rng)
+    want = plain.update_normalizers(variables["norm"], by_hand_scene, by_hand, rng)
+    chex.assert_trees_all_close(norm, want, rtol=1e-4, atol=1e-6)
 
 
 def test_random_noise_scale_scales_the_fixed_noise():

@@ -155,8 +155,8 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "scripted_fit": SCRIPTED_FIT[dataset],
             "contact": DEFAULT_SEARCH._asdict(),
         },
-        "data": dict(spec, noise_history=0.0, noise_random_scale=False, contact_factor=2.0,
-                     contact_capacity=0, max_buckets=MAX_BUCKETS),
+        "data": dict(spec, noise_history=0.0, noise_random_scale=False, augment_rotation=False,
+                     contact_factor=2.0, contact_capacity=0, max_buckets=MAX_BUCKETS),
         "train": {
             "steps": _of_dataset(p["steps"], dataset),
             "batch_size": 8,
@@ -194,7 +194,7 @@ ADDED_KEYS = {"model.scripted_fit": False, "model.scan_unroll": 1,
               "model.matmul_dtype": "float32", "model.processor_mlp_layers": 1,
               "train.steps_changes": (), "data.max_buckets": 0,
               "train.microbatch": 0, "model.weights": "softmax", "model.disaggregation": "mean",
-              "model.element_vectors": False}
+              "model.element_vectors": False, "data.augment_rotation": False}
 
 # Keys that may change between a checkpoint and a resumed run: those that do not affect the
 # result beyond float round-off (`model.scan_unroll` and `train.microbatch` change the order of
