@@ -130,7 +130,7 @@ def test_the_page_opens_with_each_familys_default_row_and_its_command(tmp_path):
         "dp": dict(STUDIES["mbd"], commands=[]), "cg": dict(STUDIES["mbd"], commands=[])}
     study.write_report(records, tmp_path, studies)
     page = (tmp_path / "study.md").read_text()
-    first = page[:page.index("## The families side by side")]
+    first = page[:page.index("## MAVEN against MGN at one recipe")]
     assert "| mbd | `maven+fit+corrpf2` | 3 | 40.0 ± 10.0 | 80.0 ± 20.0 | 50.0 (scripted fit " \
            "alone) / 400 (constant velocity = scripted fit alone) | 0.80 / 0.20 | `abcdef0` |" \
            in first
@@ -167,6 +167,28 @@ def test_paired_comparison_over_seeds_and_trajectories(tmp_path):
     with_fit = page[page.index("maven+fit against each model with the fit"):]
     assert "- mgn+fit: lower in 1 of 2 pairs, ratio 1.41" in with_fit  # (100, 200), (400, 100)
     assert "- mgn: lower" not in with_fit
+
+
+def test_maven_against_mgn_takes_each_familys_recipe_rows(tmp_path):
+    """Per family the `maven<suffix>` and `mgn<suffix>` rows of RECIPE_ROWS: seeds, parameters,
+    mean ± std, MAVEN / MGN of the means on both horizons, the paired comparison; a family with
+    one of the two says so; rows of other variants are not taken."""
+    suffix = study.RECIPE_ROWS["mbd"]
+    variant, fit = suffix.removeprefix("+fit").lstrip("+"), suffix.startswith("+fit")
+
+    def rec(model, seed, pos50, pos_all, params, variant=variant):
+        return dict(_record(model, seed, pos50, pos_all), variant=variant, overrides=["a=1"],
+                    scripted_fit=fit, num_params=params, per_trajectory_pos_all=[pos_all])
+    records = ([rec("maven", s, 10.0 + s, 40.0 + 2 * s, 900) for s in range(3)]
+               + [rec("mgn", s, 20.0, 50.0 - 10 * s, 950) for s in range(3)]
+               + [rec("mgn", 0, 1.0, 1.0, 950, variant="other")])
+    section = "\n".join(study.recipe_section(records, {"mbd": {}, "dp": {}}))
+    # means: maven 11 / 42, mgn 20 / 40; paired (40, 50), (42, 40), (44, 30): 1 lower
+    ratio = ((40 / 50) * (42 / 40) * (44 / 30)) ** (1 / 3)
+    assert (f"| mbd | `maven{suffix}` | 0, 1, 2 | 900 | 11.0 ± 1.0 | 42.0 ± 2.0 | 0.55 / 1.05 | "
+            f"1 of 3, {ratio:.2f} |") in section
+    assert f"|  | `mgn{suffix}` | 0, 1, 2 | 950 | 20.0 ± 0.0 | 40.0 ± 10.0 |  |  |" in section
+    assert "| dp | `maven+recipe`, `mgn+recipe`: not both trained yet |" in section
 
 
 def test_a_variant_is_a_row_of_its_own_after_its_base_row(tmp_path):
