@@ -35,8 +35,8 @@ from maven_jax.io import error_text, read_mesh
 from maven_jax.mesh import canonical_numbering, renumbered_rows
 from maven_jax.simulator import State
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_SCENE = ROOT / "examples" / "bend" / "scene.json"
+EXAMPLES_DIR = Path(__file__).resolve().parent / "examples"  # package data (pyproject.toml)
+DEFAULT_SCENE = EXAMPLES_DIR / "bend" / "scene.json"
 EXAMPLE_SCENES = {"mbd": DEFAULT_SCENE}  # each family's example scene (its shipped runs' golden)
 # metres per unit of the length units a scene or dataset may name
 METRES = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "in": 0.0254, "ft": 0.3048}

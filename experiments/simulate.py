@@ -186,7 +186,7 @@ def main(argv=None) -> None:
                    help=f"run folder, or pretrained:NAME for a shipped one (default {DEFAULT_RUN})")
     p.add_argument("--scene", default=None,
                    help="scene file (JSON, docs/simulate.md); default: the example "
-                        "examples/bend/scene.json")
+                        "experiments/examples/bend/scene.json")
     p.add_argument("--from", dest="source", default=None,
                    help="DATA:split:k: start from dataset trajectory k (its first two frames and "
                         "kinematic motion) instead of a scene file")

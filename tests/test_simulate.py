@@ -188,7 +188,7 @@ def test_a_moved_or_renumbered_part_gives_the_same_rollout(run, tmp_path, shift,
     neither). The product's bound is 0.01 mm RMSE; the float64 centring and the canonical
     vertex order make it float64 round-off of the shift (1e-12 mm), and 1e-8 catches a lost
     canonical order (9e-7 mm here in 6 steps; 0.02 mm with the shipped mbd model on
-    examples/bend over 98 steps)."""
+    experiments/examples/bend over 98 steps)."""
     ref = sim_mod.simulate(
         run, scene_file.load_scene(write_scene(tmp_path / "ref", "inp"), run), progress=False)
     n = len(bar()[0])
@@ -355,10 +355,10 @@ def test_every_shipped_model_reproduces_its_reference_rollout(name):
 
 
 def bend_variant(folder, turn_deg=0.0, length_factor=None, every=1):
-    """examples/bend copied to `folder`: turned `turn_deg` about z (mesh, die and motion),
-    with `units.length_factor`, or with the clamp's motion `every` times faster (the same
-    keyframed path in 1/every of the frames)."""
-    src = ROOT / "examples" / "bend"
+    """experiments/examples/bend copied to `folder`: turned `turn_deg` about z (mesh, die and
+    motion), with `units.length_factor`, or with the clamp's motion `every` times faster (the
+    same keyframed path in 1/every of the frames)."""
+    src = scene_file.EXAMPLE_SCENES["mbd"].parent
     folder.mkdir(parents=True, exist_ok=True)
     turn = Rotation.from_euler("z", turn_deg, degrees=True)
     lines = (src / "bar.inp").read_text().splitlines()

@@ -3,12 +3,13 @@ bar (Abaqus deck with node sets), the die surface (VTU quads) and scene.json wit
 motion as keyframes. The geometry and clamp path are those of `data_tools.scenes.mbd` for one
 fixed draw of its parameters, so a model trained on mbd data can roll it out.
 
-    python examples/bend/make.py
+    python experiments/examples/bend/make.py [OUT]    # default: this folder
 """
 
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import meshio
@@ -45,16 +46,18 @@ def deck(points: np.ndarray, hexes: np.ndarray, sets: dict[str, np.ndarray]) -> 
     return "\n".join(lines) + "\n"
 
 
-def main() -> None:
+def main(out: Path = HERE) -> None:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     spec = mbd.build(PARAMS)
     pts, hexes = spec.problem.x0, spec.problem.hexes
     handles = spec.handle_nodes
     length = mbd.PRESETS["small"]["length"]
     fixed = handles[pts[handles, 0] < length / 2]
     clamp = handles[pts[handles, 0] > length / 2]
-    (HERE / "bar.inp").write_text(deck(pts, hexes, {"FIXED": fixed, "CLAMP": clamp}))
+    (out / "bar.inp").write_text(deck(pts, hexes, {"FIXED": fixed, "CLAMP": clamp}))
     die = spec.obstacle_pos(0.0)
-    meshio.write(HERE / "die.vtu", meshio.Mesh(die, [("quad", spec.obstacle_facets)]))
+    meshio.write(out / "die.vtu", meshio.Mesh(die, [("quad", spec.obstacle_facets)]))
     keys = []
     frames = PARAMS["frames"]
     for t in [*range(0, frames, KEY_EVERY), frames]:
@@ -72,8 +75,8 @@ def main() -> None:
     rows = ",\n".join(f"            {json.dumps(k)}" for k in keys)
     one_per_line = f"[\n{rows}\n          ]"
     text = json.dumps(scene, indent=2).replace('"KEYS"', one_per_line)
-    (HERE / "scene.json").write_text(text + "\n")
+    (out / "scene.json").write_text(text + "\n")
 
 
 if __name__ == "__main__":
-    main()
+    main(*sys.argv[1:2])
