@@ -36,8 +36,12 @@ from maven_jax.mesh import canonical_numbering, renumbered_rows
 from maven_jax.simulator import State
 
 EXAMPLES_DIR = Path(__file__).resolve().parent / "examples"  # package data (pyproject.toml)
-DEFAULT_SCENE = EXAMPLES_DIR / "bend" / "scene.json"
-EXAMPLE_SCENES = {"mbd": DEFAULT_SCENE}  # each family's example scene (its shipped runs' golden)
+# each family's example scene (its shipped runs' golden): the bar bent over a die (mbd), a plate
+# pressed by an actuator (dp), a cup grasped by two jaws (cg); docs/simulate.md
+EXAMPLE_SCENES = {"mbd": EXAMPLES_DIR / "bend" / "scene.json",
+                  "dp": EXAMPLES_DIR / "press" / "scene.json",
+                  "cg": EXAMPLES_DIR / "grasp" / "scene.json"}
+DEFAULT_SCENE = EXAMPLE_SCENES["mbd"]  # the default run's (pretrained:mbd-maven)
 # metres per unit of the length units a scene or dataset may name
 METRES = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "in": 0.0254, "ft": 0.3048}
 SIZE_FACTOR = 10.0  # a part more than this far outside the training sizes is refused

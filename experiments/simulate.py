@@ -185,8 +185,9 @@ def main(argv=None) -> None:
     p.add_argument("--run", default=DEFAULT_RUN,
                    help=f"run folder, or pretrained:NAME for a shipped one (default {DEFAULT_RUN})")
     p.add_argument("--scene", default=None,
-                   help="scene file (JSON, docs/simulate.md); default: the example "
-                        "experiments/examples/bend/scene.json")
+                   help="scene file (JSON, docs/simulate.md); default: the example scene of "
+                        "the run's family (experiments/examples/: bend for mbd, press for dp, "
+                        "grasp for cg)")
     p.add_argument("--from", dest="source", default=None,
                    help="DATA:split:k: start from dataset trajectory k (its first two frames and "
                         "kinematic motion) instead of a scene file")
@@ -214,8 +215,9 @@ def main(argv=None) -> None:
             return
         if args.scene and args.source:
             raise RunError("give --scene or --from, not both")
-        source = args.source or args.scene or str(DEFAULT_SCENE)
         run = open_run(args.run, args.step)
+        source = (args.source or args.scene
+                  or str(EXAMPLE_SCENES.get(run.config.dataset, DEFAULT_SCENE)))
         inp = load_scene(source, run, args.steps, args.kinematics)
         out = Path(args.out or default_out(source))
         check_disk(out, inp, len(run.spec.fields))
