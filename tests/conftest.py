@@ -36,6 +36,7 @@ SLOW_FIXTURES = {
     "profile_training_step": "`profile_network --train`: a training step of a paper-size scene",
     "rollout_rate_main": "`rollout_rate`: batched rollouts of a paper-size scene",
     "bench_gpu_script": "the GPU script with a stand-in python: a process per command",
+    "installed_wheel": "pip builds the package's wheel and installs it into a folder",
 }
 
 
@@ -302,6 +303,40 @@ def bench_gpu_script():
         return proc, [json.loads(x) for x in lines]
 
     return run
+
+
+PACKAGE_FILES = ("pyproject.toml", "README.md", "maven_jax", "experiments", "data_tools")
+
+
+@pytest.fixture(scope="session")
+def installed_wheel(tmp_path_factory) -> dict:
+    """{"wheel": path, "site": folder}: the package's wheel, built offline by pip from a copy of
+    the source (`PACKAGE_FILES`, no caches: the build writes into its source folder) with this
+    environment's setuptools (the dev extra's, >= 70.1), then installed with --no-deps into
+    `site`, a folder to put on PYTHONPATH (slow by rule)."""
+    root = tmp_path_factory.mktemp("wheel")
+    src, dist, site = root / "src", root / "dist", root / "site"
+    src.mkdir()
+    for name in PACKAGE_FILES:
+        if (ROOT / name).is_dir():
+            shutil.copytree(ROOT / name, src / name,
+                            ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        else:
+            shutil.copy2(ROOT / name, src / name)
+
+    def pip(*args: str) -> None:
+        proc = subprocess.run([sys.executable, "-m", "pip", "--disable-pip-version-check",
+                               "--no-input", *args], capture_output=True, text=True, timeout=300)
+        hint = (" (setuptools>=70.1, a dev extra of pyproject.toml, is not installed here: make "
+                ".venv)" if "bdist_wheel" in proc.stdout + proc.stderr else "")
+        assert proc.returncode == 0, (f"pip {args[0]}{hint}: {proc.stdout[-2000:]}"
+                                      f"{proc.stderr[-3000:]}")
+
+    pip("wheel", "--no-deps", "--no-build-isolation", "--no-index", "-w", str(dist), str(src))
+    wheels = sorted(dist.glob("maven_jax-*.whl"))
+    assert len(wheels) == 1, wheels
+    pip("install", "--no-deps", "--no-index", "--target", str(site), str(wheels[0]))
+    return {"wheel": wheels[0], "site": site}
 
 
 @pytest.fixture(scope="session")

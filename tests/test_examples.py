@@ -2,15 +2,22 @@
 for cg; docs/simulate.md): each is the scene its family's generator builds for the fixed draw in
 its make.py, rewritten byte for byte by that script; the dp and cg ones read by
 `scene_file.load_scene` against a run of their family give the generator's vertices, node
-types, cells, surfaces and tool motion, and its own frames 0 and 1 (the FEM's)."""
+types, cells, surfaces and tool motion, and its own frames 0 and 1 (the FEM's); and the wheel
+ships them with the shipped runs, so that the installed package simulates from any folder."""
 
 from __future__ import annotations
 
 import importlib.util
+import json
+import os
+import subprocess
+import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ROOT
 
 import experiments
 from data_tools import generate
@@ -148,3 +155,38 @@ def test_example_scene_is_the_generator_scene(family, family_runs):
                                path[2:], atol=1e-7)
     moved = np.linalg.norm(path[-1] - path[0], axis=-1)
     assert moved.min() > 0.01  # m: the tool really travels (dp 25 mm down, cg 17 mm a jaw)
+
+
+def test_the_wheel_ships_the_examples_and_simulates_from_any_folder(installed_wheel,
+                                                                    tmp_path):
+    """The built wheel holds every file of experiments/examples/ and experiments/pretrained/;
+    installed alone (--no-deps, on PYTHONPATH) `python -m experiments.simulate --steps 2`
+    with no scene runs from an unrelated folder on the installed example and run."""
+    names = set(zipfile.ZipFile(installed_wheel["wheel"]).namelist())
+    for folder in ("examples", "pretrained"):
+        files = [p.relative_to(ROOT).as_posix() for p in (ROOT / "experiments" / folder).rglob("*")
+                 if p.is_file() and "__pycache__" not in p.parts]
+        assert files, folder
+        missing = sorted(set(files) - names)
+        assert not missing, missing
+    site = installed_wheel["site"]
+    cwd = tmp_path / "elsewhere"
+    cwd.mkdir()
+    env = dict(os.environ, PYTHONPATH=str(site), JAX_PLATFORMS="cpu")
+    where = subprocess.run(
+        [sys.executable, "-c", "import data_tools, experiments, maven_jax; print(*[m.__file__ "
+         "for m in (data_tools, experiments, maven_jax)], sep='\\n')"],
+        cwd=cwd, env=env, capture_output=True, text=True, timeout=120)
+    assert where.returncode == 0, where.stderr[-2000:]
+    assert all(Path(f).resolve().is_relative_to(site.resolve())
+               for f in where.stdout.split()), where.stdout
+    proc = subprocess.run([sys.executable, "-m", "experiments.simulate", "--steps", "2",
+                           "--out", "out", "--quiet"], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((cwd / "out" / "summary.json").read_text())
+    assert summary["steps"] == 2 and summary["frames_written"] == 4
+    assert summary["first_nonfinite_step"] is None
+    scene = Path(summary["source"]).resolve()
+    assert scene == (site / "experiments" / "examples" / "bend" / "scene.json").resolve()
+    assert (cwd / "out" / "rollout.xdmf").is_file() and (cwd / "out" / "rollout.h5").is_file()
