@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import ood
-from experiments.scene_file import DEFAULT_SCENE, load_scene, prepare
+from experiments.scene_file import EXAMPLE_SCENES, load_scene, prepare
 from experiments.shipped import DEFAULT_RUN, open_run
 from experiments.simulate import simulate
 from maven_jax.cache import enable_compilation_cache
@@ -77,7 +77,8 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", default=DEFAULT_RUN, help=f"run folder or pretrained:NAME "
                                                       f"(default {DEFAULT_RUN})")
-    p.add_argument("--scene", default=str(DEFAULT_SCENE), help="scene file (default: the example)")
+    p.add_argument("--scene", default=None,
+                   help="scene file (default: the example scene of the run's family)")
     p.add_argument("--steps", type=int, default=None, help="rollout steps (default: the scene's)")
     p.add_argument("--angles", default="90", help="comma-separated angles in degrees")
     p.add_argument("--axis", choices=tuple(AXES), default="z")
@@ -85,7 +86,8 @@ def main(argv=None) -> None:
     a = p.parse_args(argv)
     enable_compilation_cache()
     run = open_run(a.run)
-    inp = load_scene(a.scene, run, a.steps)
+    scene = a.scene or str(EXAMPLE_SCENES[run.config.dataset])
+    inp = load_scene(scene, run, a.steps)
     unit = run.dataset.meta["units"].get("length", "")
     rows = [measure(run, inp, float(d), a.axis) for d in a.angles.split(",")]
     for row in rows:
@@ -94,7 +96,7 @@ def main(argv=None) -> None:
               f"{row['part_rms_displacement']:.3f} {unit}; "
               f"{row['out_of_distribution_warning'] or 'no out-of-distribution warning'}")
     if a.out:
-        record = {"run": a.run, "scene": a.scene, "unit": unit, "rows": rows,
+        record = {"run": a.run, "scene": scene, "unit": unit, "rows": rows,
                   "command": "python -m experiments.research.orientation " + " ".join(
                       sys.argv[1:] if argv is None else argv)}
         Path(a.out).write_text(json.dumps(record, indent=2) + "\n")
