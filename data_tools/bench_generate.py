@@ -22,13 +22,16 @@ import numpy as np
 from tqdm import tqdm
 
 from data_tools.families import FAMILIES
-from data_tools.generate import family_module, generate, trajectory_seed
+from data_tools.generate import MAX_ATTEMPTS, family_module, generate, trajectory_seed
 
 
-def _spec(family: str, preset: str = "small", seed: int = 0):
+def _spec(family: str, preset: str = "small", seed: int = 0, params: dict | None = None,
+          attempt: int = 0):
+    """The family's scene of train trajectory 0 of dataset `seed` (its `attempt`), the sampled
+    parameters updated with `params`."""
     mod = family_module(family)
-    params = mod.sample_params(np.random.default_rng(trajectory_seed(seed, "train", 0, 0)), preset)
-    return mod.build(params)
+    rng = np.random.default_rng(trajectory_seed(seed, "train", 0, attempt))
+    return mod.build({**mod.sample_params(rng, preset), **(params or {})})
 
 
 def _solve(spec, steps: int | None, label: str = ""):
@@ -57,7 +60,34 @@ def seconds_per_load_step(family: str, steps: int | None = None, preset: str = "
 def bench_family(family: str, preset: str = "small") -> dict:
     """Per-step figures of one full trajectory of `family`."""
     spec = _spec(family, preset)
-    out, wall, n, warm, cpu = _solve(spec, None, family)
+    return _figures(family, spec, *_solve(spec, None, family))
+
+
+def solve_trajectory(family: str, preset: str = "small", seed: int = 0,
+                     params: dict | None = None, label: str = "") -> tuple[dict, dict]:
+    """One whole trajectory of the family's seed-`seed` scene (the `preset`'s sampling, the
+    sampled parameters updated with `params`, e.g. mbd's "divisions" and "frames"), timed as
+    `bench_family` times it (compile excluded); a load step that fails moves on to the
+    generator's next attempt (`generate.make_trajectory`). Returns (the trajectory dict as the
+    generator writes it, `bench_family`'s figures and the attempt)."""
+    from data_tools.fem.solver import StepFailed
+    from data_tools.scenes.common import trajectory
+
+    failed = []
+    for attempt in range(MAX_ATTEMPTS):
+        spec = _spec(family, preset, seed, params, attempt)
+        try:
+            solved = _solve(spec, None, label)
+        except StepFailed as err:
+            failed.append(err.record)
+            continue
+        traj, _ = trajectory(spec, solved[0])
+        return traj, {**_figures(family, spec, *solved), "attempt": attempt}
+    raise RuntimeError(f"{family}: {MAX_ATTEMPTS} attempts failed: {failed}")
+
+
+def _figures(family: str, spec, out: dict, wall: float, n: int, warm: float,
+             cpu: float) -> dict:
     its = np.asarray(out["iterations"])
     return {
         "family": family,

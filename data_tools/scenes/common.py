@@ -53,6 +53,12 @@ def simulate(spec: SceneSpec, progress=None) -> tuple[dict, dict]:
     out = solve_path(
         system, spec.prescribed, spec.bodies, spec.num_frames, spec.options, progress
     )
+    return trajectory(spec, out)
+
+
+def trajectory(spec: SceneSpec, out: dict) -> tuple[dict, dict]:
+    """`solve_path`'s output of all the scene's frames as (trajectory dict in the dataset
+    layout, solver info)."""
     nd = len(spec.problem.x0)
     frames = np.arange(spec.num_frames + 1, dtype=np.float64)
     obst = np.stack([spec.obstacle_pos(float(t)) for t in frames])

@@ -74,11 +74,26 @@ class _Curve:
                 n / np.linalg.norm(n, axis=-1, keepdims=True))
 
 
+def divisions(params: dict) -> tuple[int, int, int]:
+    """The bar's hex cells along its length, width and thickness: `params["divisions"]` when
+    given (the same scene on a finer or coarser bar, e.g. the scaling study's), else the
+    preset's."""
+    return tuple(int(n) for n in (params.get("divisions") or
+                                  PRESETS[params["preset"]]["divisions"]))
+
+
+def bar_vertices(cells) -> int:
+    """Vertices of a bar of `cells` = (nx, ny, nz) hexes: (nx+1)(ny+1)(nz+1)."""
+    return int(np.prod(np.asarray(cells) + 1))
+
+
 def build(params: dict) -> SceneSpec:
-    """Scene of one trajectory from sampled parameters."""
+    """Scene of one trajectory from sampled parameters; an optional `params["divisions"]`
+    (`divisions`) refines the bar and the die along it, the load path staying the preset's."""
     cfg = PRESETS[params["preset"]]
     length = cfg["length"]
-    pts, hexes = box_hex((length, WIDTH, THICK), cfg["divisions"])
+    div = divisions(params)
+    pts, hexes = box_hex((length, WIDTH, THICK), div)
     a = params["a"]
     b = a * params["b_over_a"]
     c = a * params["c_over_a"]
@@ -87,6 +102,7 @@ def build(params: dict) -> SceneSpec:
     n_stretch = max(1, round(frames * params["stretch_frames_fraction"]))
     eps = params["stretch"]
     d0 = length * (1.0 + eps) - c
+    # the clamp stops 3 of the preset's cells short of the die's end, whatever the bar's cells
     s_max = params["wrap_fraction"] * (d0 - 3.0 * length / cfg["divisions"][0])
     s_max = min(s_max, curve.s[-1])
 
@@ -117,12 +133,12 @@ def build(params: dict) -> SceneSpec:
 
     die_params = {"a": a, "b": b, "x0": c, "z0": 0.0}
     mat = aluminium_profile()
-    hx = length / cfg["divisions"][0]
-    hy = WIDTH / cfg["divisions"][1]
+    hx = length / div[0]
+    hy = WIDTH / div[1]
     body = RigidBody("die", bottom, stiffness=mat.young * np.sqrt(hx * hy))
     problem = Problem(pts, mat, np.zeros((0, 4), np.int64), hexes, fixed, (body,), True)
 
-    nx = cfg["divisions"][0] + 1
+    nx = div[0] + 1
     s_die = np.linspace(curve.s[0], min(curve.s[-1], length * 1.1), nx)
     p_die, _, _ = curve.frame(s_die)
     ys = np.linspace(-2.0, WIDTH + 2.0, DIE_ROWS)
@@ -142,7 +158,9 @@ def build(params: dict) -> SceneSpec:
         handle_nodes=np.concatenate([clamped, moving]),
         obstacle_pos=lambda t: die_v,
         obstacle_facets=quads,
-        key=f"mbd-{params['preset']}",
+        # a refined bar is another mesh: its own compiled system (`common.system_for`)
+        key=f"mbd-{params['preset']}" + ("" if div == tuple(cfg["divisions"])
+                                         else "-{}x{}x{}".format(*div)),
         params=params,
         outputs=OUTPUTS["mbd"],
         options=Options(rtol=1e-4, reuse=0.0),
