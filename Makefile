@@ -36,7 +36,8 @@ $(error make eval needs RUN=<run dir> (or DATASET=... for runs/DATASET-MODEL))
 endif
 endif
 
-.PHONY: help .venv test test-fast train data eval bench study simulate docs-check clean-venv
+.PHONY: help .venv test test-fast train data eval bench bench-scaling study simulate docs-check \
+	clean-venv
 
 help:
 	@echo "make train DATASET=<$(DATASETS)> [MODEL=name] [STEPS=N] [RUN=dir] [DATA=dir]"
@@ -46,6 +47,7 @@ help:
 	@echo "make test | make test-fast | make data DATASET=... [DATA=dir]"
 	@echo "make eval RUN=dir [DATA=other dataset dir]"
 	@echo "make bench [QUICK=1] | make study [DATASET=mbd] [STEPS=N] [SEEDS=0,1,2]"
+	@echo "make bench-scaling [QUICK=1] [FRAMES=N]: solver and models on the mbd bar refined 1-8x"
 	@echo "make docs-check: are the generated pages in step with their JSON and newer than the code?"
 	@echo "make simulate [RUN=dir|pretrained:NAME] [SCENE=scene.json | FROM=DATA:split:k] [STEPS=N]"
 	@echo "              [OUT=dir]: a trained model on your own mesh and tool motion (docs/simulate.md)"
@@ -93,6 +95,10 @@ simulate: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m experiments.research.benchmark $(if $(QUICK),--quick)
+
+bench-scaling: $(STAMP)
+	$(PY) -m experiments.research.benchmark.scaling $(if $(QUICK),--quick) \
+		$(if $(FRAMES),--frames $(FRAMES))
 
 # The generated pages (docs/study.md, docs/benchmarks.md) against their JSON, and each JSON's
 # recorded code hash against the code now: one line per problem, exit 1. Not part of `make test`

@@ -195,3 +195,66 @@ def test_targets_state_the_step_budget_and_the_flop_floor():
     assert both["maven_mbd_speedups"] == {"maven": 0.8, "maven@32x3": 14.0}
     assert report.target_lines(both)[-1].startswith("- Smaller MAVEN on the same scene: "
                                                    "maven@32x3 14.0x (met)")
+
+
+def _study_run(dataset, model, variant, seed, pos50, fit=False, dropped=None):
+    return {"model": model, "dataset": dataset, "seed": seed, "scripted_fit": fit,
+            "variant": variant, "rmse_50": {"pos": pos50}, "rmse_all": {"pos": 4 * pos50},
+            "contact_overflow_steps": dropped}
+
+
+def test_speed_against_error_reads_the_rows_error_rows_names(tmp_path):
+    """Per family the first study row of `ERROR_ROWS` with runs: dp's `recipe` re-run before
+    the default recipe's row, cg's default recipe while it has no re-run; the speed-up is the
+    solver's s/step over the model's."""
+    rec = lambda variant, scene, ms: {"variant": variant, "scene": scene, "ms_per_step": ms,
+                                      "contact_overflow_steps": 0}
+    result = {"fem": {"dp": {"s_per_step": 0.05, "note": ""}, "cg": {"s_per_step": 0.04,
+                                                                     "note": ""}},
+              "records": [rec("maven@32x3", "dp", 5.0), rec("mgn@42x3", "dp", 4.0),
+                          rec("maven@32x3", "cg", 8.0)]}
+    study = {"runs": [*[_study_run("dp", "maven", "noise01mm", s, 3.0) for s in range(3)],
+                      _study_run("dp", "maven", "recipe", 0, 2.0, dropped=0),
+                      _study_run("dp", "maven", "recipe", 1, 2.2, dropped=0),
+                      *[_study_run("dp", "mgn", "noise01mm", s, 2.5, dropped=[0, 5, 0][s])
+                        for s in range(3)],
+                      *[_study_run("cg", "maven", "noise005mm", s, 1.0 + s) for s in range(3)]],
+             "constant_velocity": {"dp": {"rmse_50": {"pos": 3.59}, "rmse_all": {"pos": 8.43}},
+                                   "cg": {"rmse_50": {"pos": 2.59}, "rmse_all": {"pos": 4.9}}},
+             "provenance": {"commit": "abcdef0123"}}
+    lines = report.speed_error_lines(result, study)
+    rows = {tuple(c.strip() for c in ln.split("|")[1:3]): ln for ln in lines
+            if ln.startswith(("| dp |", "| cg |"))}
+    assert set(rows) == {("dp", "maven@32x3"), ("dp", "mgn@42x3"), ("cg", "maven@32x3"),
+                         ("cg", "mgn@42x3")}
+    assert rows["dp", "maven@32x3"] == ("| dp | maven@32x3 | 5.00 | 0.050 | 10.0 | "
+                                        "`maven+recipe` | 2 | 2.10 ± 0.14 | 8.40 ± 0.57 "
+                                        "| 3.59 / 8.43 | none |")
+    assert "| `mgn+noise01mm` | 3 |" in rows["dp", "mgn@42x3"]
+    assert "5 steps in 1 of 3 runs: not a result" in rows["dp", "mgn@42x3"]
+    assert rows["cg", "maven@32x3"].endswith("| `maven+noise005mm` | 3 | 2.00 ± 1.00 | "
+                                             "8.00 ± 4.00 | 2.59 / 4.90 | not recorded |")
+    assert "| cg | mgn@42x3 | n/a | 0.040 | n/a | none of `mgn+recipe`, `mgn+noise005mm` | 0 |" \
+        in rows["cg", "mgn@42x3"]
+    assert "(commit `abcdef0`)" in lines[2]
+    assert report.speed_error_lines(result, None)[-1].startswith("No `docs/study.json`")
+    # the writer reads the study beside the page; --report-only renders the same page again
+    bench = {"created": "now", "command": "test", "device": "CPU", "jax_version": "0",
+             "backend": "cpu", "options": {"train_batch": 8}, "matmul_gflops": {"p": 1.0},
+             "matmul_limit_probe": "p", "targets": {}, **result, "records": []}
+    (tmp_path / "study.json").write_text(json.dumps(study))
+    report.write_outputs(bench, tmp_path / "b.json", tmp_path / "b.md")
+    page = (tmp_path / "b.md").read_text()
+    assert "| dp | maven@32x3 | n/a | 0.050 | n/a | `maven+recipe` | 2 |" in page
+    assert "[benchmarks_scaling.md](benchmarks_scaling.md)" in page
+    (tmp_path / "b.md").unlink()
+    cli.main(["--report-only", "--out-json", str(tmp_path / "b.json"),
+              "--out-md", str(tmp_path / "b.md")])
+    assert (tmp_path / "b.md").read_text() == page
+
+
+def test_the_default_jobs_time_both_defaults_on_every_family():
+    for jobs in (records.Options().jobs, cli.QUICK["jobs"]):
+        assert {(m, s) for m in ("maven@32x3", "mgn@42x3") for s in scenes.SCENES} <= set(jobs)
+    assert set(report.ERROR_ROWS) == set(scenes.SCENES)
+    assert all(set(v) == {"maven@32x3", "mgn@42x3"} for v in report.ERROR_ROWS.values())

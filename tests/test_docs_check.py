@@ -10,7 +10,7 @@ import json
 import pytest
 
 from experiments.research import docs_check, provenance, study
-from experiments.research.benchmark import report
+from experiments.research.benchmark import report, scaling
 
 STUDIES = {"mbd": {"commands": ["python -m experiments.research.study --dataset mbd --models "
                                 "maven --seeds 0,1,2 --preset small --steps 10 --scripted-fit on "
@@ -37,6 +37,15 @@ def _bench() -> dict:
             "provenance": provenance.record(report.CODE, "python -m ...benchmark --quick")}
 
 
+def _scaling() -> dict:
+    return {"created": "2026-12-24 10:00:00 UTC", "command": "python -m "
+            "experiments.research.benchmark.scaling --quick", "device": "CPU, 2 cores",
+            "jax_version": "0.10.2", "backend": "cpu", "options": scaling.Options()._asdict(),
+            "machine": {"cpu_count": 2, "cores": 2, "threads": "", "load_before": 1.0,
+                        "load_after": 1.0}, "sizes": [], **scaling.analyse([]),
+            "provenance": provenance.record(scaling.CODE, "python -m ...scaling --quick")}
+
+
 @pytest.fixture
 def root(tmp_path, monkeypatch):
     """A checkout with the code both pages describe and both pages written by their writers."""
@@ -51,14 +60,16 @@ def root(tmp_path, monkeypatch):
             json.dumps(_run(seed, 50.0 + seed)))
     study.write_report(study.studied_records(docs / "study", STUDIES), docs, STUDIES)
     report.write_outputs(_bench(), docs / "benchmarks.json", docs / "benchmarks.md")
+    scaling.write_outputs(_scaling(), tmp_path / scaling.OUT_JSON, tmp_path / scaling.OUT_MD,
+                          tmp_path / scaling.OUT_PNG)
     return tmp_path
 
 
 def test_pages_written_by_their_generators_pass(root, capsys):
     assert docs_check.check(root) == []
     assert docs_check.main(["--root", str(root)]) == 0
-    assert capsys.readouterr().out == "docs-check: docs/study.md, docs/benchmarks.md in step " \
-                                      "and fresh\n"
+    assert capsys.readouterr().out == "docs-check: docs/study.md, docs/benchmarks.md, " \
+                                      "docs/benchmarks_scaling.md in step and fresh\n"
     saved = json.loads((root / "docs" / "study.json").read_text())["provenance"]
     assert saved["code"] == {"patterns": list(study.CODE),
                              "sha256": provenance.code_hash(study.CODE, root)}
@@ -84,20 +95,24 @@ def test_a_page_whose_json_changed_fails(root, capsys):
         "docs/study.md: out of step with docs/study.json and docs/study/*.json: the render "
         "differs at line 11 (page '2` | 3 | 51.0 ± 1.0 | 204 ± 4 | 100 / 40', render '2` | 3 | "
         "57.3 ± 11.0 | 229 ± 44 | 100 / ')",
-        "docs/benchmarks.md: out of step with docs/benchmarks.json: the render differs at line "
-        "16 (page '24x1024 | 185.2 |', render '24x1024 | 99.0 |')"]
+        "docs/benchmarks.md: out of step with docs/benchmarks.json and docs/study.json "
+        "(`python -m experiments.research.benchmark --report-only`): the render differs at line "
+        "17 (page '24x1024 | 185.2 |', render '24x1024 | 99.0 |')"]
     assert docs_check.main(["--root", str(root)]) == 1
     assert capsys.readouterr().out.splitlines() == problems
 
 
 def test_a_json_whose_code_hash_differs_is_stale(root):
-    (root / "maven_jax" / "mesh.py").write_text("# changed\n")  # timed by the benchmark only
-    [line] = docs_check.check(root)
+    (root / "maven_jax" / "mesh.py").write_text("# changed\n")  # timed by the benchmarks only
+    line, scaling_line = docs_check.check(root)
     assert line.startswith("docs/benchmarks.json: stale: maven_jax/**/*.py changed since an "
                            "unrecorded commit (code sha256 ")
     assert line.endswith("regenerate with `make bench QUICK=1`")
+    assert scaling_line.startswith("docs/benchmarks_scaling.json: stale: maven_jax/**/*.py, "
+                                   "data_tools/fem/*.py, data_tools/scenes/mbd.py changed since")
+    assert scaling_line.endswith("regenerate with `make bench-scaling QUICK=1`")
     (root / "maven_jax" / "models" / "maven.py").write_text("# changed\n")
-    study_line, _ = docs_check.check(root)
+    study_line, _, _ = docs_check.check(root)
     recorded = json.loads((root / "docs" / "study.json").read_text())["provenance"]["code"]
     assert study_line == (
         "docs/study.json: stale: maven_jax/models/*.py, maven_jax/features.py, "
@@ -105,6 +120,13 @@ def test_a_json_whose_code_hash_differs_is_stale(root):
         f"{recorded['sha256'][:12]}, now {provenance.code_hash(study.CODE, root)[:12]}); "
         "regenerate with `python -m experiments.research.study --report-only` (after "
         "retraining the rows the change touches: `make study`)")
+
+
+def test_the_solvers_scene_is_timed_by_the_scaling_study_only(root):
+    (root / "data_tools" / "scenes").mkdir(parents=True)
+    (root / "data_tools" / "scenes" / "mbd.py").write_text("# the refined bar\n")
+    [line] = docs_check.check(root)
+    assert line.startswith("docs/benchmarks_scaling.json: stale: ")
 
 
 def test_a_json_without_a_code_record_is_stale(root):

@@ -4,7 +4,8 @@ pages in step with their JSON, and is each JSON newer than the code it describes
 Two checks per generated page (PAGES):
 - in step: the page equals what its generator renders now from its JSON (docs/study.md and
   docs/study.json from docs/study/*.json and the studies docs/study.json records;
-  docs/benchmarks.md from docs/benchmarks.json);
+  docs/benchmarks.md from docs/benchmarks.json and docs/study.json; docs/benchmarks_scaling.md
+  from docs/benchmarks_scaling.json);
 - fresh: the JSON's `provenance` (`experiments.research.provenance.record`: the commit and a hash
   of the source files it describes) holds the hash of those files now. A JSON without the
   record is stale too.
@@ -91,16 +92,34 @@ def check_study(root: Path) -> list[str]:
 
 
 def check_benchmarks(root: Path) -> list[str]:
-    """docs/benchmarks.md against docs/benchmarks.json; docs/benchmarks.json's code."""
+    """docs/benchmarks.md against docs/benchmarks.json and docs/study.json (its speed against
+    error); docs/benchmarks.json's code."""
     from experiments.research.benchmark import report
 
     path = root / "docs" / "benchmarks.json"
     if not path.exists():
         return ["docs/benchmarks.json: missing"]
     result = json.loads(path.read_text())
-    return (out_of_step(root / "docs" / "benchmarks.md", report.markdown(result), root,
-                        "docs/benchmarks.json")
+    study_json = root / "docs" / report.STUDY_JSON
+    return (out_of_step(root / "docs" / "benchmarks.md",
+                        report.markdown(result, report.load_study(study_json)), root,
+                        "docs/benchmarks.json and docs/study.json (`python -m "
+                        "experiments.research.benchmark --report-only`)")
             + stale(path, result, root, "regenerate with `make bench QUICK=1`"))
+
+
+def check_scaling(root: Path) -> list[str]:
+    """docs/benchmarks_scaling.md against docs/benchmarks_scaling.json; that JSON's code."""
+    from experiments.research.benchmark import scaling
+
+    path = root / scaling.OUT_JSON
+    if not path.exists():
+        return [f"{scaling.OUT_JSON.as_posix()}: missing"]
+    result = json.loads(path.read_text())
+    figure = scaling.figure_link(scaling.OUT_MD, scaling.OUT_PNG)
+    return (out_of_step(root / scaling.OUT_MD, scaling.markdown(result, figure), root,
+                        f"{scaling.OUT_JSON.as_posix()}")
+            + stale(path, result, root, "regenerate with `make bench-scaling QUICK=1`"))
 
 
 class Page(NamedTuple):
@@ -108,7 +127,8 @@ class Page(NamedTuple):
     check: Callable[[Path], list[str]]
 
 
-PAGES = (Page("docs/study.md", check_study), Page("docs/benchmarks.md", check_benchmarks))
+PAGES = (Page("docs/study.md", check_study), Page("docs/benchmarks.md", check_benchmarks),
+         Page("docs/benchmarks_scaling.md", check_scaling))
 
 
 def check(root: Path | None = None, pages: Sequence[Page] = PAGES) -> list[str]:

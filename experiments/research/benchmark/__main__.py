@@ -1,25 +1,29 @@
 """`python -m experiments.research.benchmark [--quick]` (`make bench [QUICK=1]`): the command
-line."""
+line; `--report-only` rewrites the page from its JSON (after the study's rows changed)."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import jax
 
+from experiments.research.benchmark import report
 from experiments.research.benchmark.records import Options, parse_model, run
 from experiments.research.benchmark.scenes import SCENES
 from maven_jax.models import REGISTRY
 
 # --quick: every paper-size model on mbd, the small preset and the Pareto front's MAVEN on mbd,
-# MAVEN and MGN on dp, MAVEN on cg; short repeats.
+# MAVEN and MGN on dp, MAVEN on cg, the defaults (MAVEN 32 x 3, MGN 42 x 3) on every family (the
+# page's speed against error); short repeats.
 QUICK = dict(rollout_steps=5, repeats=5, train_steps=1,
              jobs=(("maven", "mbd"), ("maven@48x4", "mbd"), ("maven@32x3", "mbd"), ("mgn", "mbd"),
-                   ("fignet", "mbd"), ("gt", "mbd"), ("hcmt", "mbd"), ("hood", "mbd"),
-                   ("maven", "dp"), ("mgn", "dp"), ("maven", "cg")))
+                   ("mgn@42x3", "mbd"), ("fignet", "mbd"), ("gt", "mbd"), ("hcmt", "mbd"),
+                   ("hood", "mbd"), ("maven", "dp"), ("mgn", "dp"), ("maven@32x3", "dp"),
+                   ("mgn@42x3", "dp"), ("maven", "cg"), ("maven@32x3", "cg"), ("mgn@42x3", "cg")))
 
 
 def parse_args(argv: Sequence[str] | None = None) -> tuple[Options, argparse.Namespace]:
@@ -41,6 +45,9 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[Options, argparse.Nam
     p.add_argument("--layers", type=int, help="override every model's depth")
     p.add_argument("--out-json", type=Path, default=Path("docs/benchmarks.json"))
     p.add_argument("--out-md", type=Path, default=Path("docs/benchmarks.md"))
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite --out-md from --out-json and the docs/study.json beside it "
+                        "(the speed against error), measuring nothing")
     a = p.parse_args(argv)
     base = Options()._asdict() | (QUICK if a.quick else {})
     if a.models or a.scenes:
@@ -63,6 +70,11 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[Options, argparse.Nam
 def main(argv: Sequence[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     opts, a = parse_args(argv)
+    if a.report_only:
+        result = json.loads(a.out_json.read_text())
+        report.write_outputs(result, None, a.out_md)
+        print(f"wrote {a.out_md} from {a.out_json}")
+        return result
     jax.config.update("jax_enable_compilation_cache", False)  # cold compiles: honest compile_s
     command = " ".join(["python -m experiments.research.benchmark", *argv])
     result = run(opts, a.out_json, a.out_md, command)

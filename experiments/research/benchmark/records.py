@@ -60,7 +60,7 @@ class Options(NamedTuple):
     """What one benchmark run measures and how long it spends on it."""
 
     jobs: tuple[tuple[str, str], ...] = tuple((m, s) for s in SCENES for m in (
-        *REGISTRY, "maven@48x4", "maven@32x3"))
+        *REGISTRY, "maven@48x4", "maven@32x3", "mgn@42x3"))
     rollout_steps: int = 20  # T of the timed rollout
     repeats: int = 5  # median over this many rollouts / step calls
     train_steps: int = 3  # timed training steps (after one warm-up step)

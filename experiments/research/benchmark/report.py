@@ -1,6 +1,7 @@
-"""docs/benchmarks.md from a run's result: the matmul probe, one row per (model, scene), where a
-step goes, the targets, the paper's reference times, how the figures are measured; and the
-writer of both outputs. The paper's Table 5 is the only data here (`PAPER_MS`); everything
+"""docs/benchmarks.md from a run's result: the matmul probe, one row per (model, scene), each
+family's defaults' speed against their rollout error (from docs/study.json), where a step goes,
+the targets, the paper's reference times, how the figures are measured; and the writer of both
+outputs. The paper's Table 5 is the only data here (`PAPER_MS`); everything
 else comes from the measured result."""
 
 from __future__ import annotations
@@ -24,6 +25,21 @@ PAPER_MS = {"maven": {"cg": 25.48, "dp": 48.27, "mbd": 23.57},
             "gt": {"cg": 22.02, "dp": 54.83, "mbd": 22.34},
             "hcmt": {"cg": 55.05, "dp": 64.94, "mbd": 43.68},
             "hood": {"cg": 51.37, "dp": 57.28, "mbd": 36.45}}
+
+# The study rows (docs/study.json, named as `study.label` names them) whose rollout error goes
+# next to each family's speed: per family and benchmark variant, the first name listed that
+# docs/study.json has runs of. dp and cg list their `recipe` re-runs first (the default recipe
+# re-run), then the 3-seed rows of the default recipe (MAVEN: `study.DEFAULT_ROWS`) and MGN's
+# of the same variant; mbd: the default row and MGN's correction to the scripted fit (the
+# README's results table).
+ERROR_ROWS = {
+    "mbd": {"maven@32x3": ("maven+fit+corrpf2",), "mgn@42x3": ("mgn+fit+corrn01",)},
+    "dp": {"maven@32x3": ("maven+recipe", "maven+noise01mm"),
+           "mgn@42x3": ("mgn+recipe", "mgn+noise01mm")},
+    "cg": {"maven@32x3": ("maven+recipe", "maven+noise005mm"),
+           "mgn@42x3": ("mgn+recipe", "mgn+noise005mm")},
+}
+STUDY_JSON = "study.json"  # beside the page: where `write_outputs` reads the study from
 
 METHOD = (
     "ms/step: the jitted `lax.scan` rollout after compile, median of repeats with "
@@ -116,8 +132,92 @@ def target_lines(t: dict) -> list[str]:
     return lines
 
 
-def markdown(result: dict) -> str:
-    """docs/benchmarks.md: how it was made, the matmul probe, one row per (model, scene)."""
+def load_study(path: Path) -> dict | None:
+    """docs/study.json, or None where there is none."""
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def study_row(study: dict, family: str, variant: str) -> tuple[str | None, list[dict]]:
+    """(the name of `ERROR_ROWS`'s first row of the family's variant with runs in the study,
+    its runs); (None, []) when none has any."""
+    from experiments.research.study import label
+
+    runs = {}
+    for r in study.get("runs", []):
+        if r["dataset"] == family:
+            runs.setdefault(label(r["model"], r.get("scripted_fit", False),
+                                  r.get("variant", "")), []).append(r)
+    name = next((n for n in ERROR_ROWS.get(family, {}).get(variant, ()) if n in runs), None)
+    return name, runs.get(name, [])
+
+
+def _sig(values) -> str:
+    """'mean ± std' over seeds at about 3 significant digits of the mean (bare for one seed),
+    as docs/study.md writes them."""
+    m = float(np.mean(values))
+    s = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+    spec = ",.0f" if abs(m) >= 100 else ".1f" if abs(m) >= 10 else ".2f" if abs(m) >= 1 else ".3f"
+    return f"{m:{spec}} ± {s:{spec}}" if len(values) > 1 else f"{m:{spec}}"
+
+
+def _dropped(runs: list[dict]) -> str:
+    steps = [r.get("contact_overflow_steps") for r in runs]
+    if any(n for n in steps if n):
+        bad = [n for n in steps if n]
+        return f"{sum(bad)} steps in {len(bad)} of {len(runs)} runs: not a result"
+    return "not recorded" if any(n is None for n in steps) else "none"
+
+
+def speed_error_lines(result: dict, study: dict | None) -> list[str]:
+    """Per family the default MAVEN and MGN 42 x 3: this run's ms/step and speed-up over the
+    solver, next to their study row's rollout error and constant velocity's (`ERROR_ROWS`)."""
+    commit = ((study or {}).get("provenance") or {}).get("commit")
+    lines = ["## Speed against error (each family's defaults)", "",
+             "Per family the default MAVEN (32 x 3, the `small` preset) and MGN 42 x 3: this "
+             "run's ms/step and speed-up over the ground-truth solver (FEM s/load step / model "
+             "s/step) next to the test-split position RMSE x10³ (mbd mm, dp and cg m) of the "
+             "study row trained with that configuration, mean ± std over its seeds, and "
+             "constant velocity's on the same test frames. The study's rows come from "
+             "`docs/study.json`" + (f" (commit `{commit[:7]}`)" if commit else "")
+             + ", by `report.ERROR_ROWS`: per family and model the first row listed there that "
+             "the study has (dp and cg: the `recipe` re-runs where they exist, else the 3-seed "
+             "rows of the default recipe).", ""]
+    if study is None:
+        return lines + ["No `docs/study.json` beside this page: no errors to show."]
+    lines += ["| family | model | ms/step | FEM s/step | speed-up vs FEM | study row | seeds "
+              "| pos 50 steps | pos whole | constant velocity 50 / whole | study: dropped pairs "
+              "|", "| --- | --- | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: | --- |"]
+    families = [f for f in ERROR_ROWS if f in result["fem"]
+                or any(r["scene"] == f for r in result["records"])]
+    for family in families:
+        fem = result["fem"].get(family, {}).get("s_per_step")
+        cv = study.get("constant_velocity", {}).get(family)
+        cv_cell = (f"{_sig([cv['rmse_50']['pos']])} / {_sig([cv['rmse_all']['pos']])}"
+                   if cv else "n/a")
+        for variant in ERROR_ROWS[family]:
+            rec = next((r for r in result["records"]
+                        if r["variant"] == variant and r["scene"] == family), None)
+            ms = rec["ms_per_step"] if rec else None
+            speed = fem / (ms / 1e3) if fem is not None and ms else None
+            if rec and rec.get("contact_overflow_steps"):
+                speed_note = f" (dropped pairs in {rec['contact_overflow_steps']} steps)"
+            else:
+                speed_note = ""
+            name, runs = study_row(study, family, variant)
+            err = ([_sig([r[k]["pos"] for r in runs]) for k in ("rmse_50", "rmse_all")]
+                   if runs else ["n/a", "n/a"])
+            row = f"`{name}`" if name else ("none of " + ", ".join(
+                f"`{n}`" for n in ERROR_ROWS[family][variant]))
+            lines.append(f"| {family} | {variant}{speed_note} | {_f(ms)} | {_f(fem, '.3f')} "
+                         f"| {_f(speed, '.1f')} | {row} | {len(runs)} | {err[0]} | {err[1]} "
+                         f"| {cv_cell} | {_dropped(runs) if runs else 'n/a'} |")
+    return lines + ["", "n/a in the speed columns: the variant was not part of this run "
+                    "(`make bench` times both on every family; `--quick` too)."]
+
+
+def markdown(result: dict, study: dict | None = None) -> str:
+    """docs/benchmarks.md: how it was made, the matmul probe, one row per (model, scene), the
+    defaults' speed against their error (`study`: docs/study.json, None for none)."""
     mm = result["matmul_gflops"]
     commit = (result.get("provenance") or {}).get("commit")
     at = f" at commit `{commit[:7]}`" if commit else ""
@@ -128,7 +228,9 @@ def markdown(result: dict) -> str:
         f"{result['jax_version']}, backend `{result['backend']}`), {result['created']}.",
         "Regenerate with `make bench` (full) or `make bench QUICK=1`; the raw figures are in",
         "`benchmarks.json` (one record per model and scene). Times are medians of repeats after",
-        "compile; nothing here is asserted by a test.",
+        "compile; nothing here is asserted by a test. How the solver's and the models' cost",
+        "grow with the mesh: [benchmarks_scaling.md](benchmarks_scaling.md) (`make "
+        "bench-scaling`).",
         "",
         *gpu_lines(result),
         "",
@@ -161,6 +263,8 @@ def markdown(result: dict) -> str:
             f"| {_f(100 * r['matmul_fraction'], '.0f')} | {_f(r['train_steps_per_s'], '.3f')} "
             f"| {_f(r['fem_s_per_step'], '.3f')} | {_f(r['speedup_vs_fem'], '.1f')} |")
     lines += [
+        "",
+        *speed_error_lines(result, study),
         "",
         "## Where a step goes (ms, share of ms/step)",
         "",
@@ -211,8 +315,11 @@ def _jsonable(x):
     return x
 
 
-def write_outputs(result: dict, out_json: Path, out_md: Path) -> None:
-    """Write the JSON (NaN as null) and the Markdown table."""
-    out_json.parent.mkdir(parents=True, exist_ok=True)
-    out_json.write_text(json.dumps(_jsonable(result), indent=2) + "\n")
-    out_md.write_text(markdown(result))
+def write_outputs(result: dict, out_json: Path | None, out_md: Path,
+                  study_json: Path | None = None) -> None:
+    """Write the JSON (NaN as null; not when `out_json` is None) and the Markdown page, its
+    errors from `study_json` (default: `STUDY_JSON` beside the page)."""
+    if out_json is not None:
+        out_json.parent.mkdir(parents=True, exist_ok=True)
+        out_json.write_text(json.dumps(_jsonable(result), indent=2) + "\n")
+    out_md.write_text(markdown(result, load_study(study_json or out_md.with_name(STUDY_JSON))))
