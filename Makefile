@@ -100,9 +100,9 @@ bench-scaling: $(STAMP)
 	$(PY) -m experiments.research.benchmark.scaling $(if $(QUICK),--quick) \
 		$(if $(FRAMES),--frames $(FRAMES))
 
-# The generated pages (docs/study.md, docs/benchmarks.md) against their JSON, and each JSON's
-# recorded code hash against the code now: one line per problem, exit 1. Not part of `make test`
-# (a page goes stale whenever the code it times changes).
+# The generated pages (docs/study.md, docs/benchmarks.md, docs/benchmarks_scaling.md) against
+# their JSON, and each JSON's recorded code hash against the code now: one line per problem,
+# exit 1. Not part of `make test` (a page goes stale whenever the code it times changes).
 docs-check: $(STAMP)
 	$(PY) -m experiments.research.docs_check
 

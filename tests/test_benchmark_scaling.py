@@ -141,10 +141,27 @@ def test_writer_markdown_json_and_figure(tmp_path, monkeypatch):
         "docs/benchmarks_scaling.md: out of step with docs/benchmarks_scaling.json")
 
 
+def test_quiet_output_zeroes_the_target_spread_only():
+    import jax.numpy as jnp
+
+    from maven_jax.nn import NormStats, norm_std
+
+    stats = lambda: NormStats(jnp.float32(10.0), jnp.array([1.0, -2.0]), jnp.array([5.0, 7.0]))
+    variables = {"params": {"w": jnp.ones(3)}, "norm": {"target": stats(), "edge": stats()}}
+    quiet = scaling.quiet_output(variables)
+    assert quiet["params"] is variables["params"] and quiet["norm"]["edge"] is \
+        variables["norm"]["edge"]
+    t = quiet["norm"]["target"]
+    assert np.array_equal(t.mean, [1.0, -2.0]) and np.array_equal(t.m2, [0.0, 0.0])
+    assert np.allclose(norm_std(t), [0.01, 0.02])  # the floor: 1 % of the mean's size
+    assert np.array_equal(variables["norm"]["target"].m2, [5.0, 7.0])  # not changed in place
+
+
 def test_cli(capsys):
     opts, _ = scaling.parse_args(["--quick"])
     assert (opts.sizes, opts.models) == (("1x", "2x"), ("maven@32x3", "mgn@42x3"))
     assert opts.frames is None and opts.repeats == scaling.QUICK["repeats"]
+    assert opts.quiet_output and not scaling.parse_args(["--untrained-output"])[0].quiet_output
     opts, _ = scaling.parse_args(["--sizes", "4x", "--models", "mgn@8x1", "--frames", "20"])
     assert (opts.sizes, opts.models, opts.frames) == (("4x",), ("mgn@8x1",), 20)
     for bad in (["--sizes", "16x"], ["--models", "nope"], ["--frames", "1"]):

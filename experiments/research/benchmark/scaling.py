@@ -2,6 +2,7 @@
 
     python -m experiments.research.benchmark.scaling [--quick] [--frames N] [--sizes 1x,2x]
                                                      [--models maven@32x3,mgn] [--repeats R]
+                                                     [--untrained-output] [--report-only]
 
 (`make bench-scaling [QUICK=1]`.) The MBD bar (`data_tools.scenes.mbd`, seed 0, the `small`
 preset's sampling) refined to about 1, 2, 4 and 8 times its 615 vertices (`SIZES`: hex cells
@@ -14,7 +15,9 @@ preset's). Per size:
 - that trajectory becomes the models' input (`scenes.BenchScene`), so the contact pairs are
   the real scene's: per model its pair slots are sized from the trajectory's frames as training
   sizes them (`scenes.fitted_episode`), and the jitted `Simulator.rollout` over the trajectory's
-  frames is timed (`timing.compile_fn`, `timing.median_time`) with XLA's peak memory.
+  frames is timed (`timing.compile_fn`, `timing.median_time`) with XLA's peak memory; the
+  parameters are untrained, with the output normaliser's spread zeroed (`quiet_output`) so the
+  rollout stays near the solved frames and their contacts (`--untrained-output`: without).
 
 Then, per series, the least-squares slope of log time against log vertices, and the size where
 each model's s/step equals the solver's (from the two fits; marked when it lies outside the
@@ -57,8 +60,12 @@ METHOD = (
     "Newton it./step: its mean.",
     "ms/step: the jitted `Simulator.rollout` (`lax.scan`) over the trajectory's frames after "
     "compile, median of the repeats with `block_until_ready`; untrained parameters with "
-    "normalisers from frame 1 (`scenes.init_variables`), as the speed benchmark times them; "
-    "peak MB: XLA's buffer assignment of that executable.",
+    "normalisers from frame 1 (`scenes.init_variables`), as the speed benchmark times them, "
+    "the output normaliser's spread zeroed by default (`quiet_output`: the same arithmetic, "
+    "but the prediction stays at the model-free predictor it corrects, the scripted fit, so "
+    "the rollout stays near the solved frames and their contacts instead of wandering off as "
+    "an untrained network's does; `--untrained-output` times the plain one); peak MB: XLA's "
+    "buffer assignment of that executable.",
     "Pairs: contact pairs per frame of the solved trajectory found by the model's own search at "
     "its fitted slots (`input_pipeline.fit_capacity`, mean / most); rollout pairs: those of the "
     "timed rollout (`RolloutInfo.num_contacts`). A rollout that dropped pairs "
@@ -77,6 +84,7 @@ class Options(NamedTuple):
     models: tuple[str, ...] = MODELS
     frames: int | None = None  # load steps per trajectory (None: the sampled scene's)
     repeats: int = 3  # timed rollouts per model and size (median), after one warm-up
+    quiet_output: bool = True  # the output normaliser's spread zeroed (`quiet_output`)
     preset: str = "small"
     seed: int = 0
 
@@ -144,9 +152,22 @@ def data_pairs(sim, ep) -> dict:
     return {"mean": float(np.mean(n)), "max": int(np.max(n)), "overflow_frames": int(over.sum())}
 
 
-def model_record(model: str, bench, repeats: int) -> dict:
+def quiet_output(variables: dict) -> dict:
+    """`variables` with the target normaliser's spread zeroed: its std falls to its floor (1 %
+    of the mean's size, `nn.norm_std`), so an untrained network's output moves the prediction
+    by little more than the target's mean: the rollout follows the model-free predictor the
+    target corrects (the scripted fit where `model.target` is "fit") and stays near the data's
+    contacts. Every product of the step is computed all the same."""
+    import jax.numpy as jnp
+
+    target = variables["norm"]["target"]
+    return {**variables, "norm": {**variables["norm"],
+                                  "target": target._replace(m2=jnp.zeros_like(target.m2))}}
+
+
+def model_record(model: str, bench, repeats: int, quiet: bool = True) -> dict:
     """ms/step, compile, peak memory and contact pairs of `model`'s rollout of the whole
-    solved trajectory."""
+    solved trajectory (`quiet`: with `quiet_output`)."""
     import jax
 
     from experiments.research.benchmark.records import simulator
@@ -156,6 +177,8 @@ def model_record(model: str, bench, repeats: int) -> dict:
     sim = simulator(model, bench.name)
     ep = fitted_episode(sim, bench)
     variables = init_variables(sim, ep)
+    if quiet:
+        variables = quiet_output(variables)
     steps = ep.num_frames - 2
     args = jax.device_put((variables, ep.scene, *rollout_inputs(ep, steps)))
     roll = compile_fn(sim.rollout, *args)
@@ -304,7 +327,10 @@ def markdown(result: dict, figure: str | None = None) -> str:
         f"{frames}) with its bar refined; the solver and every model run the same solved "
         "trajectory of each size (the models' contact pairs are that scene's). Vertices below "
         "are the bar's (the solver's unknowns are 3 per bar vertex); the models also carry the "
-        "die's surface vertices.", "",
+        "die's surface vertices. The models' parameters are untrained ("
+        + ("the output normaliser's spread zeroed, `quiet_output`: the rollout follows the "
+           "scripted fit, near the solved frames' contacts" if o.get("quiet_output", True)
+           else "their own output, as the speed benchmark times them") + ").", "",
         "## Fits (log-log slopes) and crossovers", "",
         "| series | sizes | slope | s/step at 1,000 vertices | FEM s/step = model s/step at "
         "| 10x faster than FEM at |", "| --- | ---: | ---: | ---: | --- | --- |"]
@@ -446,7 +472,7 @@ def run(opts: Options, command: str, out_json: Path = OUT_JSON, out_md: Path = O
                  "fem": fem, "models": []}
         for model in opts.models:
             t1 = time.perf_counter()
-            rec = model_record(model, bench, opts.repeats)
+            rec = model_record(model, bench, opts.repeats, opts.quiet_output)
             rec["wall_s"] = time.perf_counter() - t1
             entry["models"].append(rec)
             progress(f"{name} {model}: {rec['ms_per_step']:.2f} ms/step, "
@@ -473,6 +499,10 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[Options, argparse.Nam
                    help="load steps per trajectory, the whole load path in N steps as "
                         "`data_tools.generate --steps N` (default: the sampled scene's)")
     p.add_argument("--repeats", type=int, help="timed rollouts per model and size (default 3)")
+    p.add_argument("--untrained-output", action="store_true",
+                   help="time the untrained network's own output, as the speed benchmark does "
+                        "(default: its output normaliser's spread zeroed, so the rollout stays "
+                        "near the solved frames' contacts; the same arithmetic)")
     p.add_argument("--out-json", type=Path, default=OUT_JSON)
     p.add_argument("--out-md", type=Path, default=OUT_MD)
     p.add_argument("--out-png", type=Path, default=OUT_PNG)
@@ -498,6 +528,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[Options, argparse.Nam
         if value is not None and value < least:
             p.error(f"{flag} must be at least {least}, got {value}")
     given = {k: getattr(a, k) for k in ("frames", "repeats") if getattr(a, k) is not None}
+    if a.untrained_output:
+        given["quiet_output"] = False
     return Options(**(base | given)), a
 
 
