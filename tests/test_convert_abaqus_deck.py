@@ -210,3 +210,23 @@ def test_one_instance_with_a_reference_point_labelled_like_a_node(tmp_path):
     with pytest.raises(ConvertError, match=r"job_1\.csv: label 1: ambiguous in .*job\.inp "
                                            r"\(nodes Block-1\.1, 1\)"):
         convert_abaqus([job], tmp_path / "bad")
+
+
+def test_a_flat_deck_written_by_flat_deck_reads_back(tmp_path):
+    """`flat_deck` (the example scenes' writer) against the reader: the same points (to the
+    printed digits), cells and node sets, labels 1-based, a set longer than one 16-label line."""
+    from data_tools.convert.inp import flat_deck, read_deck
+    from maven_jax.meshgen import tet_box
+
+    pts, tets = tet_box((4, 4, 1), (1.0, 2.0, 0.5))
+    low = np.flatnonzero(pts[:, 2] == 0.0)
+    assert len(low) > 16
+    path = tmp_path / "part.inp"
+    path.write_text(flat_deck(pts, tets, "C3D4", "PART", {"LOW": low, "ONE": np.array([3])},
+                              "a part", number=repr))
+    mesh = read_deck(path).mesh
+    np.testing.assert_array_equal(mesh["mesh_pos"], pts)
+    np.testing.assert_array_equal(mesh["cells_tet"], tets)
+    assert path.read_text().splitlines()[:3] == ["*HEADING", "a part", "*NODE"]
+    np.testing.assert_array_equal(np.sort(mesh["point_sets"]["LOW"]), low)
+    np.testing.assert_array_equal(mesh["point_sets"]["ONE"], [3])

@@ -15,7 +15,7 @@ one line naming the file, the line and the keyword.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -418,3 +418,20 @@ def read_deck(path: str | Path) -> Deck:
                                    for k, v in build.point_sets.items()},
                        cell_sets=cell_sets)
     return Deck(mesh_arrays(mesh, str(deck)), build.keys, [i.name for i in instances])
+
+
+def flat_deck(points: np.ndarray, cells: np.ndarray, element: str, elset: str,
+              sets: Mapping[str, np.ndarray], heading: str,
+              number: Callable[[float], str] = lambda x: f"{x:.6f}") -> str:
+    """A flat Abaqus deck that `read_deck` reads back: *HEADING, *NODE (each coordinate written
+    by `number`), one *ELEMENT block of `element` cells in ELSET `elset`, one *NSET per set, 16
+    labels a line; labels are 1-based (vertex i is label i + 1)."""
+    lines = ["*HEADING", heading, "*NODE"]
+    lines += [f"{i + 1}, " + ", ".join(number(float(c)) for c in p) for i, p in enumerate(points)]
+    lines.append(f"*ELEMENT, TYPE={element}, ELSET={elset}")
+    lines += [f"{i + 1}, " + ", ".join(str(v + 1) for v in c) for i, c in enumerate(cells)]
+    for name, ids in sets.items():
+        lines.append(f"*NSET, NSET={name}")
+        labels = [str(v + 1) for v in ids]
+        lines += [", ".join(labels[k:k + 16]) for k in range(0, len(labels), 16)]
+    return "\n".join(lines) + "\n"

@@ -16,6 +16,7 @@ import meshio
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from data_tools.convert.inp import flat_deck
 from data_tools.scenes import mbd
 
 HERE = Path(__file__).resolve().parent
@@ -33,19 +34,6 @@ def rigid_fit(rest: np.ndarray, moved: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return np.rad2deg(rot.as_rotvec()), m - c
 
 
-def deck(points: np.ndarray, hexes: np.ndarray, sets: dict[str, np.ndarray]) -> str:
-    """A flat Abaqus deck: *NODE, C3D8R elements, one *NSET per set (labels 1-based)."""
-    lines = ["*HEADING", "mbd-like bar for experiments.simulate (lengths in mm)", "*NODE"]
-    lines += [f"{i + 1}, {x:.6f}, {y:.6f}, {z:.6f}" for i, (x, y, z) in enumerate(points)]
-    lines.append("*ELEMENT, TYPE=C3D8R, ELSET=BAR")
-    lines += [f"{i + 1}, " + ", ".join(str(v + 1) for v in h) for i, h in enumerate(hexes)]
-    for name, ids in sets.items():
-        lines.append(f"*NSET, NSET={name}")
-        labels = [str(v + 1) for v in ids]
-        lines += [", ".join(labels[k:k + 16]) for k in range(0, len(labels), 16)]
-    return "\n".join(lines) + "\n"
-
-
 def main(out: Path = HERE) -> None:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -55,7 +43,9 @@ def main(out: Path = HERE) -> None:
     length = mbd.PRESETS["small"]["length"]
     fixed = handles[pts[handles, 0] < length / 2]
     clamp = handles[pts[handles, 0] > length / 2]
-    (out / "bar.inp").write_text(deck(pts, hexes, {"FIXED": fixed, "CLAMP": clamp}))
+    (out / "bar.inp").write_text(flat_deck(pts, hexes, "C3D8R", "BAR",
+                                           {"FIXED": fixed, "CLAMP": clamp},
+                                           "mbd-like bar for experiments.simulate (lengths in mm)"))
     die = spec.obstacle_pos(0.0)
     meshio.write(out / "die.vtu", meshio.Mesh(die, [("quad", spec.obstacle_facets)]))
     keys = []

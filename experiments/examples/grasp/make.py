@@ -18,6 +18,7 @@ from pathlib import Path
 import meshio
 import numpy as np
 
+from data_tools.convert.inp import flat_deck
 from data_tools.scenes import cg
 
 HERE = Path(__file__).resolve().parent
@@ -27,20 +28,6 @@ PARAMS = {"preset": "small", "r_base": 0.07, "r_top": 0.066, "height": 0.1, "wal
           "jaw_height": 0.6, "squeeze": 0.25, "young": 1e6, "poisson": 0.0, "frames": 100,
           "mesh_seed": 2024}
 JAWS = ("jaw_right", "jaw_left")  # the generator's order: the jaw at +x, then the one at -x
-
-
-def deck(points: np.ndarray, tets: np.ndarray, sets: dict[str, np.ndarray]) -> str:
-    """A flat Abaqus deck: *NODE (coordinates as exact as float64 prints), C3D4 elements, one
-    *NSET per set (labels 1-based)."""
-    lines = ["*HEADING", "cg-like cup for experiments.simulate (lengths in m)", "*NODE"]
-    lines += [f"{i + 1}, " + ", ".join(repr(float(c)) for c in p) for i, p in enumerate(points)]
-    lines.append("*ELEMENT, TYPE=C3D4, ELSET=CUP")
-    lines += [f"{i + 1}, " + ", ".join(str(v + 1) for v in t) for i, t in enumerate(tets)]
-    for name, ids in sets.items():
-        lines.append(f"*NSET, NSET={name}")
-        labels = [str(v + 1) for v in ids]
-        lines += [", ".join(labels[k:k + 16]) for k in range(0, len(labels), 16)]
-    return "\n".join(lines) + "\n"
 
 
 def scene_text(scene: dict, keys: dict[str, list[dict]]) -> str:
@@ -59,7 +46,9 @@ def main(out: Path = HERE) -> None:
     out.mkdir(parents=True, exist_ok=True)
     spec = cg.build(PARAMS)
     pts, tets = spec.problem.x0, spec.problem.tets
-    (out / "cup.inp").write_text(deck(pts, tets, {"BASE": spec.handle_nodes}))
+    (out / "cup.inp").write_text(flat_deck(pts, tets, "C3D4", "CUP", {"BASE": spec.handle_nodes},
+                                           "cg-like cup for experiments.simulate (lengths in m)",
+                                           number=repr))  # as exact as float64 prints
     frames = PARAMS["frames"]
     rest, end = spec.obstacle_pos(0.0), spec.obstacle_pos(float(frames))
     facets = spec.obstacle_facets
