@@ -14,14 +14,15 @@ them. Displacements are written in float64 so that rest + displacement is exactl
 
 from __future__ import annotations
 
-import contextlib
 import os
 import re
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
+from xml.etree import ElementTree as ET
 
 import chex
+import h5py
 import meshio
 import numpy as np
 
@@ -149,15 +150,163 @@ def read_mesh(path: str | os.PathLike) -> dict[str, Any]:
     return mesh_arrays(load_meshio(path), str(path))
 
 
-@contextlib.contextmanager
-def _working_dir(path: Path) -> Iterator[None]:
-    """meshio's XDMF writer puts its .h5 file in the working directory; write beside the .xdmf."""
-    old = Path.cwd()
-    os.chdir(path)
-    try:
-        yield
-    finally:
-        os.chdir(old)
+class _XdmfStream(meshio.xdmf.TimeSeriesWriter):
+    """meshio's XDMF time series writer, written frame by frame: each frame's datasets go to the
+    HDF5 file as meshio writes them (`data0`, `data1`, ... in the order written), and its XML is
+    kept only until `flush` appends it to the .xdmf file, which then ends as meshio's would. The
+    bytes are meshio's own serialisation of the document it would have built whole
+    (tests/test_io.py compares them), so every reader of meshio's files reads these.
+
+    After every `flush` the .xdmf file is a complete document describing exactly the frames
+    flushed so far: a reader may open it while a long rollout is still being written."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(path)
+        self.h5_filename = str(path.with_suffix(".h5"))  # absolute: no change of directory
+        self._pending: list[bytes] = []
+        self._head = self._tail = None  # the document around its frames, from the first frame
+        self._end = 0  # where the next frame goes in the .xdmf file (its tail follows)
+
+    def __enter__(self):
+        self.h5_file = h5py.File(self.h5_filename, "w")
+        self._xdmf = open(self.filename, "wb")  # closed by `close`
+        return self
+
+    def __exit__(self, *_):
+        self.close()
+
+    def write_data(self, t, point_data=None, cell_data=None):
+        super().write_data(t, point_data, cell_data)
+        grid = self.collection[-1]
+        # the frame as serialised inside the document: its own namespace declarations are the
+        # document's (on the root element), so they come off the frame's first tag
+        alone = ET.tostring(grid)
+        first = alone.index(b">")
+        frame = re.sub(rb' xmlns:[\w.-]+="[^"]*"', b"", alone[:first]) + alone[first:]
+        if self._head is None:
+            doc = ET.tostring(self.xdmf_file)
+            at = doc.index(b"<Grid>")  # the first frame (meshio's other grids are named)
+            if doc[at:at + len(frame)] != frame:
+                raise RuntimeError("XDMF: a frame does not serialise as in meshio's document")
+            self._head, self._tail = doc[:at], doc[at + len(frame):]
+            self._pending.append(self._head)  # over the document of the mesh alone
+        self.collection.remove(grid)
+        self._pending.append(frame)
+
+    def flush(self) -> None:
+        """Append the frames written since the last flush to the .xdmf file and end it."""
+        if self._head is None:  # no frame yet: meshio's document of the mesh alone
+            self._xdmf.seek(0)
+            self._xdmf.write(ET.tostring(self.xdmf_file))
+        else:
+            self._xdmf.seek(self._end)
+            self._xdmf.write(b"".join(self._pending))
+            self._end = self._xdmf.tell()
+            self._xdmf.write(self._tail)
+            self._pending.clear()
+        self._xdmf.truncate()
+        self._xdmf.flush()
+        self.h5_file.flush()
+
+    def close(self) -> None:
+        if self._xdmf.closed:
+            return
+        try:
+            self.flush()
+        finally:
+            self._xdmf.close()
+            self.h5_file.close()
+
+
+def mesh_cells(traj: Mapping[str, Any]) -> list[tuple[str, np.ndarray]]:
+    """The meshio cell blocks of a trajectory's scene: tet4, hex8 cells, the kinematic surface's
+    triangles and quads (the empty ones left out)."""
+    facets = np.asarray(traj.get("obstacle_facets", np.zeros((0, 4))), np.int64).reshape(-1, 4)
+    tri = facets[:, 3] < 0
+    cells = [("tetra", np.asarray(traj.get("cells_tet", np.zeros((0, 4))), np.int64)),
+             ("hexahedron", np.asarray(traj.get("cells_hex", np.zeros((0, 8))), np.int64)),
+             ("triangle", facets[tri, :3]), ("quad", facets[~tri])]
+    return [(name, c.reshape(len(c), -1)) for name, c in cells if len(c)]
+
+
+class TrajectoryWriter:
+    """`export_trajectory` piece by piece: `append` writes frames as they come (a long rollout
+    never holds them all), frame k at time k*dt; after each `append` the files are complete and
+    describe exactly the frames appended. The same files as `export_trajectory` of all the
+    frames at once, byte for byte in the .xdmf, dataset for dataset in the .h5.
+
+        with TrajectoryWriter("out/rollout.xdmf", traj, dt) as w:
+            for world, fields in pieces:
+                w.append(world, fields, frame_data={"position": world})
+
+    `traj` gives the rest mesh: `mesh_pos` [V,3], `node_type` [V], the cell tables."""
+
+    def __init__(self, path: str | os.PathLike, traj: Mapping[str, Any], dt: float = 1.0) -> None:
+        path = Path(path).resolve()
+        if path.suffix not in (".xdmf", ".xmf"):
+            raise ValueError(f"{path}: export_trajectory writes XDMF; use a .xdmf file name")
+        self.path, self.dt, self.frames = path, dt, 0
+        self.mesh_pos = np.asarray(traj["mesh_pos"], np.float64)
+        self.node_type = np.asarray(traj["node_type"], np.int32)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._stream = _XdmfStream(path).__enter__()
+        try:
+            self._stream.write_points_cells(self.mesh_pos, mesh_cells(traj))
+            self._stream.flush()
+        except BaseException:
+            self._stream.close()
+            raise
+
+    def __enter__(self) -> TrajectoryWriter:
+        return self
+
+    def __exit__(self, *_) -> None:
+        self.close()
+
+    def append(self, world: np.ndarray, fields: Mapping[str, np.ndarray] | None = None,
+               frame_data: Mapping[str, np.ndarray] | None = None,
+               predicted: Mapping[str, np.ndarray] | None = None) -> None:
+        """Frames [n,V,3] of positions; `fields` {name: [n,V,...]} of the SCALAR_FIELDS;
+        (others are not written); `frame_data` {name: [n] or [n,V,...]} (see
+        `export_trajectory`); `predicted`
+        {"world_pos": [n,V,3], SCALAR_FIELDS: [n,V,...]} a prediction of these frames."""
+        world = np.asarray(world, np.float64)
+        n, v = world.shape[:2]
+        mesh_pos = self.mesh_pos
+        chex.assert_shape(world, (n, len(mesh_pos), 3))
+        fields = {f: np.asarray(fields[f]).reshape(n, v) for f in SCALAR_FIELDS
+                  if f in (fields or {})}
+        pred = {f: (np.asarray(x) if f == "world_pos" else np.asarray(x).reshape(n, v))
+                for f, x in (predicted or {}).items()}
+        if pred:
+            chex.assert_shape(pred["world_pos"], (n, v, 3))
+        extra = {}
+        for name, value in (frame_data or {}).items():
+            value = np.asarray(value, np.float64)
+            if value.ndim == 1:
+                value = np.repeat(value[:, None], v, axis=1)
+            chex.assert_shape(value, (n, v, ...))
+            extra[name] = value
+        for k in range(n):
+            point_data = {"displacement": world[k] - mesh_pos, "node_type": self.node_type}
+            point_data.update({f: x[k].astype(np.float64) for f, x in fields.items()})
+            point_data.update({f: x[k] for f, x in extra.items()})
+            if pred:
+                x_pred = np.asarray(pred["world_pos"][k], np.float64)
+                point_data["predicted_displacement"] = x_pred - mesh_pos
+                point_data["pos_error"] = np.linalg.norm(x_pred - world[k], axis=-1)
+                for f in SCALAR_FIELDS:
+                    if f in pred:
+                        point_data[f"predicted_{f}"] = pred[f][k].astype(np.float64)
+                    if f in pred and f in fields:
+                        point_data[f"{f}_error"] = np.abs(
+                            pred[f][k].astype(np.float64) - fields[f][k].astype(np.float64))
+            self._stream.write_data((self.frames + k) * self.dt, point_data=point_data)
+        self.frames += n
+        self._stream.flush()
+
+    def close(self) -> None:
+        self._stream.close()
 
 
 def _predicted_fields(predicted: Any) -> dict[str, np.ndarray]:
@@ -179,9 +328,6 @@ def export_trajectory(path: str | os.PathLike, traj: Mapping[str, Any], predicte
     `frame_data` {name: [T] or [T,V,...]} adds point fields per frame; a [T] value (one number
     per frame, e.g. a contact count) is written at every vertex, so ParaView plots it over time.
     """
-    path = Path(path).resolve()
-    if path.suffix not in (".xdmf", ".xmf"):
-        raise ValueError(f"{path}: export_trajectory writes XDMF; use a .xdmf file name")
     mesh_pos = np.asarray(traj["mesh_pos"], np.float64)
     world = np.asarray(traj["world_pos"], np.float64)
     num_frames, num_vertices = world.shape[:2]
@@ -190,43 +336,7 @@ def export_trajectory(path: str | os.PathLike, traj: Mapping[str, Any], predicte
     pred = _predicted_fields(predicted) if predicted is not None else {}
     if pred:
         chex.assert_shape(pred["world_pos"], (num_frames, num_vertices, 3))
-    fields = {f: np.asarray(traj[f]).reshape(num_frames, num_vertices)
-              for f in SCALAR_FIELDS if f in traj}
-    for f in SCALAR_FIELDS:
-        if f in pred:
-            pred[f] = np.asarray(pred[f]).reshape(num_frames, num_vertices)
-
-    facets = np.asarray(traj.get("obstacle_facets", np.zeros((0, 4))), np.int64).reshape(-1, 4)
-    tri = facets[:, 3] < 0
-    cells = [("tetra", np.asarray(traj.get("cells_tet", np.zeros((0, 4))), np.int64)),
-             ("hexahedron", np.asarray(traj.get("cells_hex", np.zeros((0, 8))), np.int64)),
-             ("triangle", facets[tri, :3]), ("quad", facets[~tri])]
-    cells = [(name, c.reshape(len(c), -1)) for name, c in cells if len(c)]
-    node_type = np.asarray(traj["node_type"], np.int32)
-    extra = {}
-    for name, value in (frame_data or {}).items():
-        value = np.asarray(value, np.float64)
-        if value.ndim == 1:
-            value = np.repeat(value[:, None], num_vertices, axis=1)
-        chex.assert_shape(value, (num_frames, num_vertices, ...))
-        extra[name] = value
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with _working_dir(path.parent), meshio.xdmf.TimeSeriesWriter(path.name) as writer:
-        writer.write_points_cells(mesh_pos, cells)
-        for k in range(num_frames):
-            point_data = {"displacement": world[k] - mesh_pos, "node_type": node_type}
-            point_data.update({f: v[k].astype(np.float64) for f, v in fields.items()})
-            point_data.update({f: v[k] for f, v in extra.items()})
-            if pred:
-                x_pred = np.asarray(pred["world_pos"][k], np.float64)
-                point_data["predicted_displacement"] = x_pred - mesh_pos
-                point_data["pos_error"] = np.linalg.norm(x_pred - world[k], axis=-1)
-                for f in SCALAR_FIELDS:
-                    if f in pred:
-                        point_data[f"predicted_{f}"] = pred[f][k].astype(np.float64)
-                    if f in pred and f in fields:
-                        point_data[f"{f}_error"] = np.abs(
-                            pred[f][k].astype(np.float64) - fields[f][k].astype(np.float64))
-            writer.write_data(k * dt, point_data=point_data)
-    return path
+    fields = {f: traj[f] for f in SCALAR_FIELDS if f in traj}
+    with TrajectoryWriter(path, traj, dt) as writer:
+        writer.append(world, fields, frame_data, pred)
+        return writer.path

@@ -4,13 +4,14 @@ VTU) and exporting trajectories to XDMF that read back exactly."""
 from __future__ import annotations
 
 import gmsh
+import h5py
 import meshio
 import numpy as np
 import pytest
 
 from maven_jax import data, meshgen
 from maven_jax.geometry import hex_volume, tet_volume
-from maven_jax.io import MeshReadError, export_trajectory, read_mesh
+from maven_jax.io import MeshReadError, TrajectoryWriter, export_trajectory, mesh_cells, read_mesh
 
 
 def test_gmsh_box_with_physical_groups(tmp_path):
@@ -168,3 +169,59 @@ def test_export_rejects_mismatched_prediction(tmp_path):
     traj = mixed_trajectory()
     with pytest.raises(AssertionError):
         export_trajectory(tmp_path / "r.xdmf", traj, predicted=traj["world_pos"][:-1])
+
+
+def meshio_reference(folder, traj, dt, extra):
+    """The file meshio's own TimeSeriesWriter writes of `traj` when given all frames at once
+    (what `export_trajectory` wrote before it wrote piece by piece): the independent truth."""
+    import os
+
+    folder.mkdir()
+    mesh_pos = np.asarray(traj["mesh_pos"], np.float64)
+    old = os.getcwd()
+    os.chdir(folder)
+    try:
+        with meshio.xdmf.TimeSeriesWriter("roll.xdmf") as writer:
+            writer.write_points_cells(mesh_pos, mesh_cells(traj))
+            for k, x in enumerate(np.asarray(traj["world_pos"], np.float64)):
+                point_data = {"displacement": x - mesh_pos,
+                              "node_type": np.asarray(traj["node_type"], np.int32)}
+                for f in ("stress", "peeq"):
+                    point_data[f] = traj[f][k, :, 0].astype(np.float64)
+                point_data.update({f: v[k] for f, v in extra.items()})
+                writer.write_data(k * dt, point_data=point_data)
+    finally:
+        os.chdir(old)
+    return folder / "roll.xdmf"
+
+
+def h5_datasets(path):
+    with h5py.File(path, "r") as f:
+        return {k: (f[k].dtype, f[k][()]) for k in f}
+
+
+def test_pieces_write_meshio_s_file_byte_for_byte(tmp_path):
+    """`TrajectoryWriter` appending frames 2 + 1 + rest, and `export_trajectory` at once, write
+    the .xdmf meshio writes byte for byte and the same .h5 datasets (names, dtypes, values);
+    after each piece the .xdmf is a whole document of exactly the frames appended."""
+    traj = mixed_trajectory()
+    count = np.arange(len(traj["world_pos"])) * 3
+    ref = meshio_reference(tmp_path / "ref", traj, 0.5,
+                           {"count": np.repeat(count[:, None].astype(np.float64),
+                                               len(traj["mesh_pos"]), 1)})
+    whole = export_trajectory(tmp_path / "whole" / "roll.xdmf", traj, dt=0.5,
+                              frame_data={"count": count})
+    cut = [0, 2, 3, len(count)]
+    with TrajectoryWriter(tmp_path / "cut" / "roll.xdmf", traj, 0.5) as w:
+        for a, b in zip(cut[:-1], cut[1:]):
+            w.append(traj["world_pos"][a:b], {f: traj[f][a:b] for f in ("peeq", "stress")},
+                     {"count": count[a:b]})
+            with meshio.xdmf.TimeSeriesReader(w.path) as reader:
+                assert reader.num_steps == b
+    for got in (whole, tmp_path / "cut" / "roll.xdmf"):
+        assert got.read_bytes() == ref.read_bytes()
+        want, have = h5_datasets(ref.with_suffix(".h5")), h5_datasets(got.with_suffix(".h5"))
+        assert list(have) == list(want)
+        for k in want:
+            assert have[k][0] == want[k][0], k
+            np.testing.assert_array_equal(have[k][1], want[k][1])
