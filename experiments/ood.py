@@ -102,42 +102,112 @@ def read_ranges(run_dir: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def _per_frame(sim: Simulator, variables, ranges: dict, scene, positions, fields, stop):
-    """Per frame 1..stop-2: {group: (max |z|, rows outside, rows)}, contact counts, tool
-    speeds (numpy arrays over frames)."""
-    groups = ranges["groups"]
-    bounds = {k: (np.asarray(g["min"]), np.asarray(g["max"])) for k, g in groups.items()}
-    pad = {k: SLACK * (hi - lo) + SLACK_REL * np.maximum(np.abs(lo), np.abs(hi))
-           for k, (lo, hi) in bounds.items()}
-    wide = {k: (lo - pad[k], hi + pad[k]) for k, (lo, hi) in bounds.items()}
-    norm = jax.lax.stop_gradient(variables["norm"])
+class RolloutReport:
+    """`report`, taking a rollout's frames piece by piece (`add`), so that a long rollout is
+    measured without holding its frames: memory bounded by a piece and CHUNK frames. Each
+    frame's measures are those of the whole at once (the same compiled CHUNK-frame call), and
+    are reduced as they come (largest |z|, rows outside, ranges, the first step outside)."""
 
-    @jax.jit
-    def chunk(scene, prev, pos, nxt, f):
-        def one(xs):
-            raw, count, speed = _frame_stats(sim, scene, *xs)
-            out = {}
-            for k, (x, m) in raw.items():
-                z = jnp.max(jnp.abs(normalize(norm[k], x, m)), initial=0.0)
-                lo, hi = wide[k]
-                off = jnp.any((x < lo) | (x > hi), -1) & m
-                out[k] = (z, jnp.sum(off), jnp.sum(m))
-            return out, count, speed
-        return jax.lax.map(one, (prev, pos, nxt, f))
+    def __init__(self, sim: Simulator, variables, ranges: dict, scene) -> None:
+        groups = ranges["groups"]
+        bounds = {k: (np.asarray(g["min"]), np.asarray(g["max"])) for k, g in groups.items()}
+        pad = {k: SLACK * (hi - lo) + SLACK_REL * np.maximum(np.abs(lo), np.abs(hi))
+               for k, (lo, hi) in bounds.items()}
+        wide = {k: (lo - pad[k], hi + pad[k]) for k, (lo, hi) in bounds.items()}
+        norm = jax.lax.stop_gradient(variables["norm"])
 
-    parts = [jax.device_get(chunk(scene, *part)) for part in _frames(positions, fields, stop)]
-    n = stop - 2
-    per = {k: tuple(np.concatenate([p[0][k][i] for p in parts])[:n] for i in range(3))
-           for k in parts[0][0]}
-    return (per, np.concatenate([p[1] for p in parts])[:n],
-            np.concatenate([p[2] for p in parts])[:n])
+        @jax.jit
+        def chunk(scene, prev, pos, nxt, f):
+            def one(xs):
+                raw, count, speed = _frame_stats(sim, scene, *xs)
+                out = {}
+                for k, (x, m) in raw.items():
+                    z = jnp.max(jnp.abs(normalize(norm[k], x, m)), initial=0.0)
+                    lo, hi = wide[k]
+                    off = jnp.any((x < lo) | (x > hi), -1) & m
+                    out[k] = (z, jnp.sum(off), jnp.sum(m))
+                return out, count, speed
+            return jax.lax.map(one, (prev, pos, nxt, f))
+
+        self.ranges, self.scene, self._chunk = ranges, scene, chunk
+        self._pos: np.ndarray | None = None  # frames not yet measured, and the one before them
+        self._fields: np.ndarray | None = None
+        self._frame = 1  # the frame number of the first one waiting to be measured
+        self._first = None  # the measures of frame 1 (the scene as given)
+        self._groups: dict[str, list] = {}  # per group: largest |z|, rows outside, rows
+        self._counts: list[int] = []  # smallest, largest contact count
+        self._speeds: list[float] = []  # smallest, largest tool speed
+        self._left = None  # the first step with a group's share outside over SHARE_LIMIT
+
+    def add(self, positions: np.ndarray, fields: np.ndarray) -> None:
+        """The rollout's next frames: positions [n,V,3], fields [n,V,nf] (the first call starts
+        with frames 0 and 1, the input frames). Frames with a successor are measured in whole
+        CHUNKs as they come; `result` measures the rest."""
+        if self._pos is None:
+            self._pos, self._fields = positions, fields
+        else:
+            self._pos = np.concatenate([self._pos, positions])
+            self._fields = np.concatenate([self._fields, fields])
+        while len(self._pos) >= CHUNK + 2:
+            self._measure(CHUNK)
+
+    def _measure(self, n: int) -> None:
+        """Frames 1..n of the buffer (each with its frame before and after), in one CHUNK call
+        (the last frame repeated to fill it); the buffer keeps its last two of them."""
+        t = np.arange(1, n + 1)
+        t = np.concatenate([t, np.repeat(t[-1:], CHUNK - n)])
+        pos, fields = self._pos, self._fields
+        per, counts, speeds = jax.device_get(self._chunk(self.scene, pos[t - 1], pos[t],
+                                                         pos[t + 1], fields[t]))
+        per = {k: tuple(np.asarray(v)[:n] for v in zs) for k, zs in per.items()}
+        counts, speeds = np.asarray(counts)[:n], np.asarray(speeds)[:n]
+        if self._first is None:
+            self._first = ({k: (z[0], o[0], r[0]) for k, (z, o, r) in per.items()},
+                           int(counts[0]))
+        for k, (z, o, r) in per.items():
+            top, off, rows = self._groups.get(k, (-np.inf, 0, 0))
+            self._groups[k] = (max(top, float(z.max())), off + int(o.sum()),
+                               rows + int(r.sum()))
+        over = np.any(np.stack([o / np.maximum(r, 1) > SHARE_LIMIT
+                                for (_, o, r) in per.values()]), axis=0)
+        if self._left is None and over.any():
+            self._left = self._frame + int(np.argmax(over))
+        self._counts = [int(min([*self._counts[:1], counts.min()])),
+                        int(max([*self._counts[1:], counts.max()]))]
+        self._speeds = [float(min([*self._speeds[:1], speeds.min()])),
+                        float(max([*self._speeds[1:], speeds.max()]))]
+        self._frame += n
+        self._pos, self._fields = self._pos[n:], self._fields[n:]
+
+    def result(self) -> dict | None:
+        """The report (see `report`) of the frames added; None when no frame has a successor
+        (a rollout whose first step is non-finite)."""
+        if self._pos is not None and len(self._pos) > 2:
+            self._measure(len(self._pos) - 2)
+        if self._first is None:
+            return None
+        first, count = self._first
+        return {
+            "groups": {k: {"max_abs_z": float(z), "share_outside": float(o / max(r, 1))}
+                       for k, (z, o, r) in first.items()},
+            "contacts": [count, count],
+            "training_contacts": self.ranges["contacts"],
+            "tool_speed": self._speeds,
+            "training_tool_speed": self.ranges["tool_speed"],
+            "rollout": {
+                "groups": {k: {"max_abs_z": z, "share_outside": float(o / max(r, 1))}
+                           for k, (z, o, r) in self._groups.items()},
+                "contacts": self._counts,
+                "left_training_range_at_step": self._left,
+            },
+        }
 
 
 def report(sim: Simulator, variables, ranges: dict, scene, positions: np.ndarray,
            fields: np.ndarray, stop: int | None = None) -> dict:
     """The report of one rollout: positions [T,V,3] (input frames 0, 1, then the predicted
     ones, kinematic rows scripted) and fields [T,V,nf] of the padded `scene`, frames up to
-    `stop` (default all).
+    `stop` (default all); `RolloutReport` takes them piece by piece.
 
     "groups", "contacts", "tool_speed": the scene as given, i.e. the first step's inputs (the
     given state, the rest geometry, the first contacts) and the tool's motion over the whole
@@ -146,25 +216,9 @@ def report(sim: Simulator, variables, ranges: dict, scene, positions: np.ndarray
     more than SHARE_LIMIT of its rows outside (None: never), which shows a rollout drifting
     out of what the network saw in training (its own errors), not a scene outside it."""
     stop = len(positions) if stop is None else stop
-    per, counts, speeds = _per_frame(sim, variables, ranges, scene, positions, fields, stop)
-    first = {k: {"max_abs_z": float(z[0]), "share_outside": float(o[0] / max(r[0], 1))}
-             for k, (z, o, r) in per.items()}
-    share = {k: o / np.maximum(r, 1) for k, (_, o, r) in per.items()}
-    over = np.any(np.stack([v > SHARE_LIMIT for v in share.values()]), axis=0)
-    return {
-        "groups": first,
-        "contacts": [int(counts[0]), int(counts[0])],
-        "training_contacts": ranges["contacts"],
-        "tool_speed": [float(speeds.min()), float(speeds.max())],
-        "training_tool_speed": ranges["tool_speed"],
-        "rollout": {
-            "groups": {k: {"max_abs_z": float(z.max()),
-                           "share_outside": float(o.sum() / max(r.sum(), 1))}
-                       for k, (z, o, r) in per.items()},
-            "contacts": [int(counts.min()), int(counts.max())],
-            "left_training_range_at_step": int(np.argmax(over)) + 1 if over.any() else None,
-        },
-    }
+    out = RolloutReport(sim, variables, ranges, scene)
+    out.add(positions[:stop], fields[:stop])
+    return out.result()
 
 
 def warnings(rep: dict) -> list[str]:
