@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -33,6 +33,7 @@ from maven_jax import data
 from maven_jax.data import Dataset, DatasetError, NodeType
 from maven_jax.io import error_text, read_mesh
 from maven_jax.mesh import canonical_numbering, renumbered_rows
+from maven_jax.scene import pad_vertices
 from maven_jax.simulator import State
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,15 +45,70 @@ SIZE_FACTOR = 10.0  # a part more than this far outside the training sizes is re
 KINEMATICS = ("hold", "extrapolate")
 
 
+CHUNKS = 10  # a rollout runs in this many equal pieces, so that a progress bar moves, ...
+PIECE_STEPS = 100  # ... of at most this many steps (a long rollout: memory bounded by a piece)
+PIECE_BYTES = 2**28  # ... and at most this many bytes (BYTES_PER_VERTEX_FRAME a vertex-frame)
+BYTES_PER_VERTEX_FRAME = 160  # what a rollout holds per vertex and frame of a piece: the
+#   script's positions (float64 and float32 copies), the predicted frames and their output
+CHECK_FRAMES = 1000  # a scene's script is checked in pieces of this many frames
+
+
+def piece_steps(steps: int, vertices: int) -> int:
+    """Steps per piece of a rollout of `steps` steps of a scene of `vertices` vertices: CHUNKS
+    equal pieces, each at most PIECE_STEPS steps and PIECE_BYTES, at least one step."""
+    most = PIECE_BYTES // (BYTES_PER_VERTEX_FRAME * vertices)
+    return max(1, min(-(-steps // CHUNKS), PIECE_STEPS, most))
+
+
+class Script:
+    """A rollout's scripted positions, `Simulator.rollout`'s `kinematic_positions` [steps,Vp,3]
+    float32 (frames 2..steps+1 in the canonical vertex order, zero-padded to the bucket),
+    computed when asked for: `script[a:b]` is steps a..b-1, `piece(a, n)` n steps from a (past
+    the last step, the last repeated), `np.asarray(script)` all of them. A piece is the same
+    numbers as that part of the whole array, which a long rollout never holds.
+    `frames(a, b)` gives frames a..b-1 of the trajectory [b-a,V,3] (`SceneInput.trajectory`'s
+    layout); `order` is the canonical order (`canonical`), `vertices` the bucket's size."""
+
+    def __init__(self, frames: Callable[[int, int], np.ndarray], steps: int, order: np.ndarray,
+                 vertices: int) -> None:
+        self.frames, self.steps, self.order, self.vertices = frames, steps, order, vertices
+
+    def __len__(self) -> int:
+        return self.steps
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.steps, self.vertices, 3)
+
+    def __getitem__(self, key: slice) -> np.ndarray:
+        if not isinstance(key, slice):
+            raise TypeError("a Script is sliced (script[a:b]), not indexed")
+        a, b, stride = key.indices(self.steps)
+        if stride != 1:
+            raise ValueError("a Script is sliced with step 1")
+        b = max(a, b)
+        world = self.frames(a + 2, b + 2)[:, self.order].astype(np.float32)
+        return pad_vertices(world, self.vertices, axis=1)
+
+    def piece(self, start: int, size: int) -> np.ndarray:
+        """[size,Vp,3]: steps start..start+size-1, past the last step the last one repeated."""
+        got = self[start:start + size]
+        return np.concatenate([got, np.repeat(self[self.steps - 1:], size - len(got), axis=0)])
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        whole = self[:]
+        return whole if dtype is None else whole.astype(dtype)
+
+
 class SceneInput(NamedTuple):
     """What `Simulator.rollout` takes (`scene`, `state`, `kinematic_positions`) and what the
-    output needs: the host trajectory (frames 0..steps+1, the run's length unit, relative to
-    `origin`; kinematic rows scripted, the others the input frames), the scene-to-run length
-    factor and notes."""
+    output needs: the host trajectory's first frames (0, 1: the input frames, and 2; the run's
+    length unit, relative to `origin`; kinematic rows scripted, the others the input frames;
+    `kinematic_positions.frames` gives any frame), the scene-to-run length factor and notes."""
 
     scene: Any
     state: State
-    kinematic_positions: np.ndarray  # [steps,Vp,3]
+    kinematic_positions: Script  # [steps,Vp,3], computed piece by piece (`Script`)
     trajectory: dict
     length_factor: float  # scene length x factor = run length
     origin: np.ndarray  # [3] float64, run length: the trajectory's positions + origin = the
@@ -79,14 +135,25 @@ def _vector(value, where: str, item: str) -> np.ndarray:
     return out
 
 
-def _extend(frames: np.ndarray, total: int, mode: str) -> np.ndarray:
-    """[F,...] frames continued to `total`: the last frame held, or the last step repeated
-    (constant velocity); cut when F >= total."""
-    if len(frames) >= total:
-        return frames[:total]
-    k = np.arange(1, total - len(frames) + 1).reshape(-1, *[1] * (frames.ndim - 1))
-    step = frames[-1] - frames[-2] if mode == "extrapolate" and len(frames) > 1 else 0 * frames[-1]
-    return np.concatenate([frames, frames[-1] + k * step])
+def _continued(frame_at: Callable[[np.ndarray], np.ndarray], end: int, start: int, stop: int,
+               mode: str) -> np.ndarray:
+    """Frames start..stop-1 of frames defined up to `end` (`frame_at(frames [k])` -> [k,...]),
+    continued past it: the last frame held, or the last step repeated (constant velocity).
+    Any range of frames is the same numbers as that range of the whole."""
+    at = np.arange(start, stop)
+    inside, past = at[at <= end], at[at > end] - end
+    parts = [frame_at(inside)] if len(inside) or not len(past) else []
+    if len(past):
+        last = frame_at(np.arange(max(end - 1, 0), end + 1))
+        step = last[-1] - last[-2] if mode == "extrapolate" and end > 0 else 0 * last[-1]
+        parts.append(last[-1] + past.reshape(-1, *[1] * (last.ndim - 1)) * step)
+    return np.concatenate(parts)
+
+
+def _extend(frames: np.ndarray, total: int, mode: str, start: int = 0) -> np.ndarray:
+    """Frames start..total-1 of [F,...] frames continued to `total`: the last frame held, or
+    the last step repeated (constant velocity); cut when F >= total."""
+    return _continued(lambda at: frames[at], len(frames) - 1, start, total, mode)
 
 
 class Motion(NamedTuple):
@@ -152,28 +219,35 @@ def parse_motion(value, where: str, item: str, folder: Path, count: int) -> Moti
     return Motion("positions", len(pos) - 1, {"positions": pos})
 
 
-def motion_positions(motion: Motion, rest: np.ndarray, frames: int, mode: str) -> np.ndarray:
-    """[frames,n,3] positions of vertices at `rest` [n,3] under `motion` (scene length unit);
-    past a motion's last frame `mode` holds or extrapolates it. Rotations (rotation vectors in
-    degrees) turn about `center`, default the vertices' rest centroid, before the translation."""
+def motion_positions(motion: Motion, rest: np.ndarray, frames: int, mode: str,
+                     start: int = 0) -> np.ndarray:
+    """[frames-start,n,3] positions at frames start..frames-1 of vertices at `rest` [n,3] under
+    `motion` (scene length unit); past a motion's last frame `mode` holds or extrapolates it.
+    Rotations (rotation vectors in degrees) turn about `center`, default the vertices' rest
+    centroid, before the translation. A range of frames is the same numbers as that range of
+    all of them (a long rollout takes its script piece by piece)."""
     s = motion.spec
     center = rest.mean(0) if s.get("center") is None else s["center"]
     if motion.kind == "fixed":
-        return np.repeat(rest[None], frames, axis=0)
+        return np.repeat(rest[None], frames - start, axis=0)
     if motion.kind == "positions":
-        return _extend(s["positions"], frames, mode)
+        return _extend(s["positions"], frames, mode, start)
     if motion.kind == "per_step":
-        k = np.arange(frames, dtype=np.float64)[:, None]
+        k = np.arange(start, frames, dtype=np.float64)[:, None]
         turns = Rotation.from_rotvec(np.deg2rad(k * s["rotation"])).as_matrix()
         return _turned(turns, rest, center) + k[:, None] * s["translation"]
-    at = np.arange(min(frames, motion.end + 1), dtype=np.float64)
     keys = s["frames"].astype(np.float64)
-    clipped = np.clip(at, keys[0], keys[-1])
-    trans = np.stack([np.interp(clipped, keys, s["translation"][:, j]) for j in range(3)], -1)
     rots = Rotation.from_rotvec(np.deg2rad(s["rotation"]))
-    turns = (Slerp(keys, rots)(clipped).as_matrix() if len(keys) > 1
-             else np.repeat(rots.as_matrix(), len(at), axis=0))
-    return _extend(_turned(turns, rest, center) + trans[:, None], frames, mode)
+
+    def keyed(at: np.ndarray) -> np.ndarray:
+        clipped = np.clip(at.astype(np.float64), keys[0], keys[-1])
+        trans = np.stack([np.interp(clipped, keys, s["translation"][:, j]) for j in range(3)],
+                         -1)
+        turns = (Slerp(keys, rots)(clipped).as_matrix() if len(keys) > 1
+                 else np.repeat(rots.as_matrix(), len(at), axis=0))
+        return _turned(turns, rest, center) + trans[:, None]
+
+    return _continued(keyed, motion.end, start, frames, mode)
 
 
 def _turned(turns: np.ndarray, rest: np.ndarray, center: np.ndarray) -> np.ndarray:
@@ -286,23 +360,21 @@ def _steps(scene: dict, motions: Sequence[Motion], steps: int | None, where: str
     return steps
 
 
-BYTES_PER_VERTEX_FRAME = 160  # what a rollout holds per vertex and frame: the scene's positions
-#   (float64 and float32 copies), the kinematic positions, the predicted frames and their output
-
-
-def check_memory(frames: int, vertices: int, where: str, source: str = "steps") -> None:
-    """Refuse in one line, before anything is allocated, a rollout whose frames would not fit in
-    the machine's available memory (`BYTES_PER_VERTEX_FRAME` x vertices x frames)."""
-    need = BYTES_PER_VERTEX_FRAME * vertices * frames
+def check_memory(steps: int, vertices: int, where: str, source: str = "part") -> None:
+    """Refuse in one line, before anything is allocated, a scene so large that one piece of its
+    rollout (`piece_steps`; the rollout holds one at a time) would not fit in the machine's
+    available memory (`BYTES_PER_VERTEX_FRAME` x vertices x the piece's frames)."""
+    piece = piece_steps(steps, vertices)
+    need = BYTES_PER_VERTEX_FRAME * vertices * (piece + 2)
     try:
         free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):  # not a POSIX system: no check
         return
     if need > free:
-        most = max(free // (BYTES_PER_VERTEX_FRAME * vertices) - 2, 0)
-        raise fail(where, source, f"{frames - 2} steps of {vertices} vertices need about "
+        raise fail(where, source, f"{vertices} vertices: one piece of the rollout ({piece} "
+                                  f"{'step' if piece == 1 else 'steps'}) needs about "
                                   f"{need / 2**30:.1f} GiB of memory, {free / 2**30:.1f} GiB "
-                                  f"is free: at most {most} steps fit")
+                                  f"is free")
 
 
 def _initial_fields(mesh: dict, keep: np.ndarray, spec, notes: list, where: str) -> dict:
@@ -326,11 +398,14 @@ def _initial_fields(mesh: dict, keep: np.ndarray, spec, notes: list, where: str)
 
 
 def user_trajectory(path: str | Path, run: Run, steps: int | None = None,
-                    kinematics: str = "hold") -> tuple[dict, float, np.ndarray, list[str]]:
-    """(trajectory dict in the run's length unit relative to origin, length factor, origin [3]
-    float64 (the rest centroid), notes) of a scene file: frames 0..steps+1, deformable vertices
-    at rest in frames 0 and 1 (a part at rest), kinematic ones on their motion. One-line
-    DatasetError naming the file and the item when it does not fit."""
+                    kinematics: str = "hold"
+                    ) -> tuple[dict, Callable, int, float, np.ndarray, list[str]]:
+    """(trajectory dict in the run's length unit relative to origin, frames, steps, length
+    factor, origin [3] float64 (the rest centroid), notes) of a scene file: the trajectory's
+    frames 0..2, deformable vertices at rest (a part at rest), kinematic ones on their motion;
+    `frames(a, b)` gives its frames a..b-1 of 0..steps+1 the same way, so that a long rollout
+    takes them piece by piece. One-line DatasetError naming the file and the item when it does
+    not fit (every frame's magnitude checked, piece by piece)."""
     path = Path(path)
     where = str(path)
     scene = _load_json(path)
@@ -385,21 +460,25 @@ def user_trajectory(path: str | Path, run: Run, steps: int | None = None,
         parts.append(body)
         offset += len(bkeep)
     steps = _steps(scene, [m for _, m in groups] + [g[3] for g in body_groups], steps, where)
-    frames = steps + 2
     rest = np.concatenate([mesh["mesh_pos"][keep]] + [g[1][g[2]] for g in body_groups])
-    check_memory(frames, len(rest), where)
-    world = np.repeat(rest[None], frames, axis=0)
-    for ids, motion in groups:
-        kept = remap[ids]
-        moved = motion_positions(motion, mesh["mesh_pos"][ids], frames, kinematics)
-        world[:, kept[kept >= 0]] = moved[:, kept >= 0]
-    for start, points, bkeep, motion in body_groups:
-        moved = motion_positions(motion, points, frames, kinematics)[:, bkeep]
-        world[:, start:start + len(bkeep)] = moved
+    check_memory(steps, len(rest), where)
     origin = factor * rest.mean(0)  # float64: the part's place is kept out of float32
+
+    def frames(a: int, b: int) -> np.ndarray:
+        world = np.repeat(rest[None], b - a, axis=0)
+        for ids, motion in groups:
+            kept = remap[ids]
+            moved = motion_positions(motion, mesh["mesh_pos"][ids], b, kinematics, a)
+            world[:, kept[kept >= 0]] = moved[:, kept >= 0]
+        for start, points, bkeep, motion in body_groups:
+            moved = motion_positions(motion, points, b, kinematics, a)[:, bkeep]
+            world[:, start:start + len(bkeep)] = moved
+        return (factor * world - origin).astype(np.float32)
+
+    first = 3  # frames of the trajectory dict: the input frames and the first step's
     traj = {
         "mesh_pos": (factor * rest - origin).astype(np.float32),
-        "world_pos": (factor * world - origin).astype(np.float32),
+        "world_pos": frames(0, first),
         "node_type": np.concatenate([p["node_type"] for p in parts]).astype(np.int32),
         "cells_tet": part_scene["cells_tet"],
         "cells_hex": part_scene["cells_hex"],
@@ -408,7 +487,7 @@ def user_trajectory(path: str | Path, run: Run, steps: int | None = None,
     for name, values in _initial_fields(mesh, keep, run.spec, notes, where).items():
         full = np.zeros((len(rest), 1))
         full[:len(keep)] = values
-        traj[name] = np.repeat(full[None], frames, axis=0).astype(np.float32)
+        traj[name] = np.repeat(full[None], first, axis=0).astype(np.float32)
     trained = run.dataset.meta["element_types"]
     for name, etype in (("cells_tet", "tet4"), ("cells_hex", "hex8")):
         if len(traj[name]) and etype not in trained:
@@ -416,16 +495,21 @@ def user_trajectory(path: str | Path, run: Run, steps: int | None = None,
                                            f"trained on {', '.join(trained)} only")
     try:
         data.validate_trajectory(traj, where)
+        for a in range(first, steps + 2, CHECK_FRAMES):
+            data.check_magnitudes({"mesh_pos": traj["mesh_pos"],
+                                   "world_pos": frames(a, min(a + CHECK_FRAMES, steps + 2))},
+                                  where)
     except DatasetError as e:
         raise DatasetError(f"{e} (the scene as built from its files)") from None
     check_size(traj, run.stats, run.dataset.meta["units"].get("length", ""), where)
-    return traj, factor, origin, notes
+    return traj, frames, steps, factor, origin, notes
 
 
 def dataset_trajectory(source: str, run: Run, steps: int | None, kinematics: str
-                       ) -> tuple[dict, list[str]]:
-    """(trajectory, notes) of `DATA:split:k`, continued to `steps` + 2 frames: past the stored
-    end the kinematic vertices hold their last position or keep their last velocity."""
+                       ) -> tuple[dict, Callable, int, list[str]]:
+    """(trajectory, frames, steps, notes) of `DATA:split:k` continued to `steps` + 2 frames:
+    the trajectory's frames 0..2, and `frames(a, b)` its positions of frames a..b-1; past the
+    stored end the kinematic vertices hold their last position or keep their last velocity."""
     try:
         folder, split, index = source.rsplit(":", 2)
         k = int(index)
@@ -443,7 +527,7 @@ def dataset_trajectory(source: str, run: Run, steps: int | None, kinematics: str
     steps = stored - 2 if steps is None else steps
     if steps < 1:
         raise DatasetError(f"--steps {steps}: expected a step count >= 1")
-    check_memory(steps + 2, len(traj["mesh_pos"]), source, "--steps")
+    check_memory(steps, len(traj["mesh_pos"]), source, "--steps")
     notes = []
     if steps + 2 > stored:
         notes.append(f"note: {source} stores {stored} frames; kinematic vertices {kinematics} "
@@ -452,9 +536,9 @@ def dataset_trajectory(source: str, run: Run, steps: int | None, kinematics: str
     out = dict(traj)
     for name in ("world_pos", *data.OPTIONAL_FIELDS):
         if name in out:
-            out[name] = _extend(out[name], steps + 2, kinematics if name == "world_pos"
-                                else "hold")
-    return out, notes
+            out[name] = _extend(out[name], 3, kinematics if name == "world_pos" else "hold")
+    world = traj["world_pos"]
+    return out, lambda a, b: _extend(world, b, kinematics, a), steps, notes
 
 
 def canonical(traj: dict) -> tuple[dict, np.ndarray]:
@@ -475,10 +559,13 @@ def canonical(traj: dict) -> tuple[dict, np.ndarray]:
     return out, new_id
 
 
-def prepare(traj: dict, run: Run, where: str) -> tuple[Any, State, np.ndarray, np.ndarray]:
-    """(scene, initial state, scripted positions, new_id) of a trajectory, built as evaluation
-    builds them (the config's node types, contact factor and capacity, the model's hierarchy),
-    in the canonical vertex order (`canonical`: row new_id[i] is the file's vertex i)."""
+def prepare(traj: dict, frames: Callable, steps: int, run: Run, where: str
+            ) -> tuple[Any, State, Script, np.ndarray]:
+    """(scene, initial state, scripted positions, new_id) of a trajectory whose frames
+    `frames(a, b)` gives (see `user_trajectory`), built as evaluation builds them (the config's
+    node types, contact factor and capacity, the model's hierarchy; `rollouts.initial_state`,
+    `rollouts.scripted_positions`), in the canonical vertex order (`canonical`: row new_id[i]
+    is the file's vertex i)."""
     config = run.config
     try:
         ip.check_node_types(traj, config.data.node_types, where)
@@ -488,9 +575,8 @@ def prepare(traj: dict, run: Run, where: str) -> tuple[Any, State, np.ndarray, n
     episode = ip.make_episode(traj, run.spec, config.data.contact_factor,
                               run.sim.model.hierarchy)
     episode = ip.with_capacity([episode], config.data.contact_capacity)[0]
-    steps = episode.num_frames - 2
-    return (episode.scene, rollouts.initial_state(episode),
-            rollouts.scripted_positions(episode, steps), new_id)
+    script = Script(frames, steps, np.argsort(new_id), episode.scene.bucket.vertices)
+    return episode.scene, rollouts.initial_state(episode), script, new_id
 
 
 def load_scene(scene: str | Path, run: Run | str | Path, steps: int | None = None,
@@ -505,10 +591,11 @@ def load_scene(scene: str | Path, run: Run | str | Path, steps: int | None = Non
     text = str(scene)
     run_unit = str(run.dataset.meta["units"].get("length"))
     if not Path(text).exists() and text.count(":") >= 2:
-        traj, notes = dataset_trajectory(text, run, steps, kinematics)
+        traj, frames, steps, notes = dataset_trajectory(text, run, steps, kinematics)
         factor, origin, unit = 1.0, np.zeros(3), run_unit
     else:
-        traj, factor, origin, notes = user_trajectory(text, run, steps, kinematics)
+        traj, frames, steps, factor, origin, notes = user_trajectory(text, run, steps,
+                                                                     kinematics)
         unit = _load_json(Path(text))["units"]["length"]
-    s, state, kin, new_id = prepare(traj, run, text)
+    s, state, kin, new_id = prepare(traj, frames, steps, run, text)
     return SceneInput(s, state, kin, traj, factor, origin, new_id, unit, kinematics, notes, text)

@@ -20,6 +20,7 @@ import argparse
 import json
 import shutil
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import NamedTuple
 
@@ -37,14 +38,23 @@ from experiments.scene_file import (
     KINEMATICS,
     SceneInput,
     load_scene,
+    piece_steps,
 )
 from experiments.shipped import DEFAULT_RUN, PRETRAINED, Run, open_run, pack_run
 from maven_jax.cache import enable_compilation_cache
 from maven_jax.data import DatasetError
-from maven_jax.io import export_trajectory
+from maven_jax.io import TrajectoryWriter
 from maven_jax.simulator import State
 
-CHUNKS = 10  # the rollout runs in this many equal pieces, so the progress bar moves
+
+class Steps(NamedTuple):
+    """Steps of a rollout on the host: their frames of the real vertices, per-step info."""
+
+    pos: np.ndarray  # [n,V,3] float64, the scene's coordinates in the run's length unit
+    fields: np.ndarray  # [n,V,nf]
+    finite: np.ndarray  # [n] bool
+    num_contacts: np.ndarray  # [n] int
+    contact_overflow: np.ndarray  # [n] int
 
 
 class Result(NamedTuple):
@@ -60,46 +70,76 @@ class Result(NamedTuple):
     ood: dict | None  # `experiments.ood.report` of the rollout (None: the run has no ranges)
 
 
+class Rollout:
+    """The run's jitted `Simulator.rollout` of `inp`, piece by piece: iterating gives each
+    piece's `Steps` (`piece_steps` steps: CHUNKS equal pieces, at most PIECE_STEPS each, so a
+    progress bar moves and a long rollout holds one piece at a time; the last padded by
+    repeating its final script frame, so one shape compiles), the state carried across. The
+    scripted positions are made per piece too (`Script.piece`). After a piece with a non-finite
+    step the rollout stops (every later step would be too). `compile_s`: the first piece's
+    first call (compilation, or none for a shape compiled before, plus one piece);
+    `ms_per_step`: the rollout calls after it, the host's work between them (writing, the
+    out-of-distribution report) left out. `steps` counts the steps rolled out so far, `ood` is
+    the `experiments.ood` report of them (None: the run has no ranges, or no finite step)."""
+
+    def __init__(self, run: Run, inp: SceneInput, progress: bool = True) -> None:
+        self.run, self.inp, self.progress = run, inp, progress
+        self.size = piece_steps(len(inp.kinematic_positions), len(inp.new_id))
+        self.compile_s, self.run_s, self.steps = 0.0, 0.0, 0
+        self._report = (None if run.ranges is None else
+                        ood.RolloutReport(run.sim, run.variables, run.ranges, inp.scene))
+
+    @property
+    def ms_per_step(self) -> float:
+        return 1e3 * self.run_s / max(self.steps, 1)
+
+    @property
+    def ood(self) -> dict | None:
+        return None if self._report is None else self._report.result()
+
+    def __iter__(self) -> Iterator[Steps]:
+        inp, size, rollout = self.inp, self.size, self.run.rollout
+        kin, steps = inp.kinematic_positions, len(inp.kinematic_positions)
+        variables, scene = jax.device_put((self.run.variables, inp.scene))
+        state = inp.state  # host arrays for every piece: one argument kind, one compilation
+        first = kin.piece(0, size)
+        t0 = time.perf_counter()
+        jax.block_until_ready(rollout(variables, scene, state, first))
+        self.compile_s = time.perf_counter() - t0
+        if self._report is not None:
+            self._report.add(np.stack([state.prev_pos, state.pos]),
+                             np.stack([state.fields, state.fields]))
+        rows = inp.new_id  # the file's vertex order
+        with tqdm.tqdm(total=steps, desc="rollout", unit="step",
+                       disable=not self.progress) as bar:
+            for start in range(0, steps, size):
+                script = first if start == 0 else kin.piece(start, size)
+                t0 = time.perf_counter()
+                traj, info = jax.device_get(rollout(variables, scene, state, script))
+                self.run_s += time.perf_counter() - t0
+                prev = traj.pos[-2] if size > 1 else state.pos
+                state = State(prev_pos=prev, pos=traj.pos[-1], fields=traj.fields[-1])
+                n = min(size, steps - start)
+                finite = info.finite[:n]
+                if self._report is not None:
+                    good = n if finite.all() else int(np.argmin(finite))
+                    self._report.add(traj.pos[:good], traj.fields[:good])
+                self.steps += n
+                bar.update(n)
+                yield Steps(traj.pos[:n, rows] + inp.origin, traj.fields[:n, rows], finite,
+                            info.num_contacts[:n], info.contact_overflow[:n])
+                if not finite.all():
+                    break
+
+
 def simulate(run: Run, inp: SceneInput, progress: bool = True) -> Result:
-    """Roll `inp` out with the run's jitted `Simulator.rollout`, in CHUNKS equal pieces (the
-    last padded by repeating its final script frame) carrying the state across, so a progress
-    bar moves. `compile_s` is the first piece's call (compilation, or none for a shape compiled
-    before, plus one piece); ms/step is timed after it."""
-    kin = inp.kinematic_positions
-    steps = len(kin)
-    size = -(-steps // min(CHUNKS, steps))
-    kin = np.concatenate([kin, np.repeat(kin[-1:], size * -(-steps // size) - steps, axis=0)])
-    rollout = run.rollout
-    variables, scene = jax.device_put((run.variables, inp.scene))
-    state = inp.state  # host arrays for every piece: one argument kind, one compilation
-    t0 = time.perf_counter()
-    jax.block_until_ready(rollout(variables, scene, state, kin[:size]))
-    compile_s = time.perf_counter() - t0
-    parts = []
-    t0 = time.perf_counter()
-    with tqdm.tqdm(total=steps, desc="rollout", unit="step", disable=not progress) as bar:
-        for start in range(0, len(kin), size):
-            traj, info = jax.device_get(rollout(variables, scene, state,
-                                                kin[start:start + size]))
-            prev = traj.pos[-2] if size > 1 else state.pos
-            state = State(prev_pos=prev, pos=traj.pos[-1], fields=traj.fields[-1])
-            parts.append((traj, info))
-            bar.update(min(size, steps - start))
-    run_s = time.perf_counter() - t0
-    rows = inp.new_id  # the file's vertex order
-    cat = lambda get: np.concatenate([get(p) for p in parts])[:steps]  # noqa: E731
-    finite = cat(lambda p: p[1].finite)
-    report = None
-    if run.ranges is not None:
-        good = steps if finite.all() else int(np.argmin(finite))
-        start = inp.state
-        pos = np.concatenate([[start.prev_pos, start.pos], cat(lambda p: p[0].pos)[:good]])
-        fields = np.concatenate([[start.fields, start.fields], cat(lambda p: p[0].fields)[:good]])
-        report = ood.report(run.sim, run.variables, run.ranges, inp.scene, pos, fields)
-    return Result(cat(lambda p: p[0].pos[:, rows]) + inp.origin,
-                  cat(lambda p: p[0].fields[:, rows]), finite,
-                  cat(lambda p: p[1].num_contacts), cat(lambda p: p[1].contact_overflow),
-                  1e3 * run_s / steps, compile_s, report)
+    """`Rollout` of `inp`, every step held in memory (a short rollout; a long one is written
+    piece by piece by `simulate_to`)."""
+    roll = Rollout(run, inp, progress)
+    parts = list(roll)
+    cat = lambda k: np.concatenate([p[k] for p in parts])  # noqa: E731
+    return Result(*(cat(k) for k in range(len(Steps._fields))), roll.ms_per_step,
+                  roll.compile_s, roll.ood)
 
 
 GOLDEN_NAME = "golden.npz"  # a shipped run's reference rollout of its family's example scene
@@ -121,12 +161,22 @@ def write_golden(run: Run) -> Path:
     return path
 
 
+XDMF_FRAME_BYTES = 3000  # a frame's XML in the .xdmf and its datasets' HDF5 headers, about
+
+
+def output_bytes(inp: SceneInput, num_fields: int) -> int:
+    """About the size of `write_output`'s files: per vertex and frame float64 displacements,
+    positions, the fields and the contact count and an int32 node type, per frame its XML and
+    HDF5 headers (`XDMF_FRAME_BYTES`)."""
+    frames = len(inp.kinematic_positions) + 2
+    per_vertex = (6 + num_fields + 1) * 8 + 4
+    return frames * (inp.trajectory["mesh_pos"].shape[0] * per_vertex + XDMF_FRAME_BYTES)
+
+
 def check_disk(out: Path, inp: SceneInput, num_fields: int) -> None:
     """Refuse in one line, before the rollout, an output that would not fit on the disk of
-    `out`: float64 positions and displacements, the fields and the contact count per vertex and
-    frame, as `write_output` writes them."""
-    frames = len(inp.kinematic_positions) + 2
-    need = frames * inp.trajectory["mesh_pos"].shape[0] * (6 + num_fields + 1) * 8
+    `out` (`output_bytes`)."""
+    need = output_bytes(inp, num_fields)
     where = next(p for p in [out, *out.parents] if p.exists())
     free = shutil.disk_usage(where).free
     if need > free:
@@ -135,41 +185,93 @@ def check_disk(out: Path, inp: SceneInput, num_fields: int) -> None:
                        f"another --out")
 
 
+class Output:
+    """OUT/rollout.xdmf (+ .h5) and OUT/summary.json of a rollout, written piece by piece:
+    `add` each piece's `Steps` as they come (the frames go to the file at once, frames 0 and 1
+    the input frames, up to the first non-finite step, excluded), `finish` writes the summary.
+    Frames in the scene's length unit: `displacement` from rest, `position`, the run's fields,
+    and `step_contacts` (contact pairs of the step into the frame; 0 for the input frames)."""
+
+    def __init__(self, out: str | Path, run: Run, inp: SceneInput) -> None:
+        self.out, self.run, self.inp = Path(out), run, inp
+        self.out.mkdir(parents=True, exist_ok=True)
+        traj = inp.trajectory
+        self.scale = 1.0 / inp.length_factor
+        rest = {"mesh_pos": self.scale * (traj["mesh_pos"].astype(np.float64) + inp.origin),
+                **{k: traj[k] for k in ("node_type", "cells_tet", "cells_hex",
+                                        "obstacle_facets")}}
+        self.writer = TrajectoryWriter(self.out / "rollout.xdmf", rest, run.dataset.dt)
+        self.names = run.spec.fields
+        self.frames = 0
+        self.first_nonfinite: int | None = None
+        self.num_contacts: list[int] = []
+        self.overflow_steps = self.overflow_pairs = 0
+        self._write(self.scale * (traj["world_pos"][:2] + inp.origin),
+                    {name: traj[name][:2] for name in self.names}, np.zeros(2, np.int64))
+
+    def _write(self, world: np.ndarray, fields: dict, contacts: np.ndarray) -> None:
+        self.writer.append(world, fields,
+                           frame_data={"position": world, "step_contacts": contacts})
+        self.frames += len(world)
+
+    def add(self, steps: Steps) -> None:
+        """The next steps of the rollout."""
+        self.num_contacts += steps.num_contacts.tolist()
+        self.overflow_steps += int(np.sum(steps.contact_overflow > 0))
+        self.overflow_pairs += int(np.sum(steps.contact_overflow))
+        if self.first_nonfinite is not None:
+            return
+        good = len(steps.finite) if steps.finite.all() else int(np.argmin(steps.finite))
+        if good:
+            self._write(self.scale * steps.pos[:good],
+                        {name: steps.fields[:good, :, k:k + 1]
+                         for k, name in enumerate(self.names)}, steps.num_contacts[:good])
+        if good < len(steps.finite):
+            self.first_nonfinite = self.frames - 2
+
+    def finish(self, ms_per_step: float, compile_s: float, report: dict | None) -> dict:
+        """Close the files, write OUT/summary.json; returns the summary."""
+        self.writer.close()
+        run, inp = self.run, self.inp
+        summary = {
+            "run": str(run.path), "checkpoint_step": run.step, "model": run.config.model.name,
+            "source": inp.source, "steps": len(inp.kinematic_positions),
+            "frames_written": self.frames, "first_nonfinite_step": self.first_nonfinite,
+            "ms_per_step": ms_per_step, "compile_s": compile_s, "device": device_name(),
+            "kinematics": inp.kinematics,
+            "contact_overflow_steps": self.overflow_steps,
+            "contact_overflow_pairs": self.overflow_pairs,
+            "num_contacts": self.num_contacts,
+            "units": {"length": inp.length_unit, "length_factor": inp.length_factor,
+                      "run": run.dataset.meta["units"]},
+            "fields": list(self.names), "notes": inp.notes, "xdmf": str(self.writer.path),
+            "out_of_distribution": report,
+        }
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        return summary
+
+
 def write_output(out: str | Path, run: Run, inp: SceneInput, res: Result) -> dict:
-    """OUT/rollout.xdmf (+ .h5) and OUT/summary.json; returns the summary. Frames 0 and 1 are
-    the input frames, then the predictions up to the first non-finite step (excluded), in the
-    scene's length unit: `displacement` from rest, `position`, the run's fields, and
-    `step_contacts` (contact pairs of the step into the frame; 0 for the two input frames)."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    traj, names = inp.trajectory, run.spec.fields
-    good = len(res.finite) if res.finite.all() else int(np.argmin(res.finite))
-    scale = 1.0 / inp.length_factor
-    world = scale * np.concatenate([traj["world_pos"][:2] + inp.origin, res.pos[:good]])
-    pred = {"mesh_pos": scale * (traj["mesh_pos"].astype(np.float64) + inp.origin),
-            "world_pos": world,
-            **{k: traj[k] for k in ("node_type", "cells_tet", "cells_hex", "obstacle_facets")}}
-    for k, name in enumerate(names):
-        pred[name] = np.concatenate([traj[name][:2], res.fields[:good, :, k:k + 1]])
-    contacts = np.concatenate([[0, 0], res.num_contacts[:good]])
-    xdmf = export_trajectory(out / "rollout.xdmf", pred, dt=run.dataset.dt,
-                             frame_data={"position": world, "step_contacts": contacts})
-    summary = {
-        "run": str(run.path), "checkpoint_step": run.step, "model": run.config.model.name,
-        "source": inp.source, "steps": len(res.finite), "frames_written": good + 2,
-        "first_nonfinite_step": None if res.finite.all() else good,
-        "ms_per_step": res.ms_per_step, "compile_s": res.compile_s, "device": device_name(),
-        "kinematics": inp.kinematics,
-        "contact_overflow_steps": int(np.sum(res.contact_overflow > 0)),
-        "contact_overflow_pairs": int(np.sum(res.contact_overflow)),
-        "num_contacts": res.num_contacts.tolist(),
-        "units": {"length": inp.length_unit, "length_factor": inp.length_factor,
-                  "run": run.dataset.meta["units"]},
-        "fields": list(names), "notes": inp.notes, "xdmf": str(xdmf),
-        "out_of_distribution": res.ood,
-    }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    return summary
+    """OUT/rollout.xdmf (+ .h5) and OUT/summary.json of a rollout held in memory (`simulate`;
+    see `Output`); returns the summary."""
+    output = Output(out, run, inp)
+    output.add(Steps(*res[:len(Steps._fields)]))
+    return output.finish(res.ms_per_step, res.compile_s, res.ood)
+
+
+def simulate_to(out: str | Path, run: Run, inp: SceneInput, progress: bool = True
+                ) -> tuple[dict, dict | None]:
+    """The rollout of `inp` written to `out` piece by piece as it goes (`Rollout`, `Output`):
+    memory bounded by a piece, not by the step count. Returns (summary, the OOD report)."""
+    roll = Rollout(run, inp, progress)
+    output = Output(out, run, inp)
+    try:
+        for steps in roll:
+            output.add(steps)
+    finally:
+        output.writer.close()  # the files end with the frames written (an interrupted run too)
+    report = roll.ood
+    return output.finish(roll.ms_per_step, roll.compile_s, report), report
 
 
 def default_out(source: str) -> Path:
@@ -221,8 +323,7 @@ def main(argv=None) -> None:
         check_disk(out, inp, len(run.spec.fields))
         for note in inp.notes:
             print(note)
-        res = simulate(run, inp, progress=not args.quiet)
-        summary = write_output(out, run, inp, res)
+        summary, report = simulate_to(out, run, inp, progress=not args.quiet)
     except (DatasetError, CheckpointError, ConfigMismatch, RunError) as e:
         raise SystemExit(f"error: {e}") from None
     bad = summary["first_nonfinite_step"]
@@ -230,9 +331,11 @@ def main(argv=None) -> None:
           f"{summary['device']}; kinematics: {inp.kinematics}; contact overflow on "
           f"{summary['contact_overflow_steps']} steps" +
           (f"; non-finite from step {bad}, frames written up to it" if bad is not None else ""))
-    if res.ood is None:
-        print("no out-of-distribution report: the run records no training ranges")
-    elif line := ood.warning_line(res.ood):
+    if report is None:
+        print("no out-of-distribution report: " + ("the run records no training ranges"
+                                                   if run.ranges is None else
+                                                   "the first step is non-finite"))
+    elif line := ood.warning_line(report):
         print(line)
     print(f"wrote {summary['xdmf']} ({summary['frames_written']} frames) and "
           f"{Path(summary['xdmf']).parent / 'summary.json'}")

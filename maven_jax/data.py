@@ -224,7 +224,7 @@ def validate_trajectory(
     if size["T"] < MIN_FRAMES:
         raise _fail(where, "world_pos", f"{size['T']} frames: a learned step needs at least "
                     f"{MIN_FRAMES} (t-1, t, t+1)")
-    _check_magnitudes(out, where)
+    check_magnitudes(out, where)
 
     node_type = out["node_type"]
     bad = ~np.isin(node_type, list(NODE_TYPES.values()))
@@ -273,7 +273,7 @@ def _check_duplicates(cells: np.ndarray, name: str, where: str) -> None:
                     f"(first: row {row}, {cells[row].tolist()})")
 
 
-def _check_magnitudes(out: Mapping[str, np.ndarray], where: str) -> None:
+def check_magnitudes(out: Mapping[str, np.ndarray], where: str) -> None:
     """Positions within MAX_SCENE_SIZES rest-scene sizes of the origin, everything within
     MAX_FIELD (finite values that would still overflow training are refused here)."""
     rest = out["mesh_pos"]
