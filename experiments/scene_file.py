@@ -50,7 +50,6 @@ PIECE_STEPS = 100  # ... of at most this many steps (a long rollout: memory boun
 PIECE_BYTES = 2**28  # ... and at most this many bytes (BYTES_PER_VERTEX_FRAME a vertex-frame)
 BYTES_PER_VERTEX_FRAME = 160  # what a rollout holds per vertex and frame of a piece: the
 #   script's positions (float64 and float32 copies), the predicted frames and their output
-CHECK_FRAMES = 1000  # a scene's script is checked in pieces of this many frames
 
 
 def piece_steps(steps: int, vertices: int) -> int:
@@ -464,15 +463,16 @@ def user_trajectory(path: str | Path, run: Run, steps: int | None = None,
     check_memory(steps, len(rest), where)
     origin = factor * rest.mean(0)  # float64: the part's place is kept out of float32
 
+    # (rows of `rest`, motion, the points it moves, the columns of those that are rows)
+    movers = [(remap[ids][remap[ids] >= 0], motion, mesh["mesh_pos"][ids], remap[ids] >= 0)
+              for ids, motion in groups]
+    movers += [(np.arange(start, start + len(bkeep)), motion, points, bkeep)
+               for start, points, bkeep, motion in body_groups]
+
     def frames(a: int, b: int) -> np.ndarray:
         world = np.repeat(rest[None], b - a, axis=0)
-        for ids, motion in groups:
-            kept = remap[ids]
-            moved = motion_positions(motion, mesh["mesh_pos"][ids], b, kinematics, a)
-            world[:, kept[kept >= 0]] = moved[:, kept >= 0]
-        for start, points, bkeep, motion in body_groups:
-            moved = motion_positions(motion, points, b, kinematics, a)[:, bkeep]
-            world[:, start:start + len(bkeep)] = moved
+        for rows, motion, points, cols in movers:
+            world[:, rows] = motion_positions(motion, points, b, kinematics, a)[:, cols]
         return (factor * world - origin).astype(np.float32)
 
     first = 3  # frames of the trajectory dict: the input frames and the first step's
@@ -495,10 +495,18 @@ def user_trajectory(path: str | Path, run: Run, steps: int | None = None,
                                            f"trained on {', '.join(trained)} only")
     try:
         data.validate_trajectory(traj, where)
-        for a in range(first, steps + 2, CHECK_FRAMES):
-            data.check_magnitudes({"mesh_pos": traj["mesh_pos"],
-                                   "world_pos": frames(a, min(a + CHECK_FRAMES, steps + 2))},
-                                  where)
+        # every later frame's magnitudes, piece by piece: the moved vertices only (the others
+        # are at rest), and past a motion's end (held, or linear in the frame) its last frame
+        total = steps + 2
+        for _, motion, points, cols in movers:
+            spans = ([(first, total)] if motion.end is None or total <= motion.end + 2 else
+                     [(first, motion.end + 2), (total - 1, total)])
+            size = max(1, PIECE_BYTES // (BYTES_PER_VERTEX_FRAME * len(points)))
+            for a, b in ([] if motion.kind == "fixed" else spans):
+                for at in range(a, b, size):
+                    moved = motion_positions(motion, points, min(at + size, b), kinematics, at)
+                    data.check_magnitudes({"mesh_pos": traj["mesh_pos"], "world_pos": (
+                        factor * moved[:, cols] - origin).astype(np.float32)}, where)
     except DatasetError as e:
         raise DatasetError(f"{e} (the scene as built from its files)") from None
     check_size(traj, run.stats, run.dataset.meta["units"].get("length", ""), where)

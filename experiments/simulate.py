@@ -161,16 +161,20 @@ def write_golden(run: Run) -> Path:
     return path
 
 
-XDMF_FRAME_BYTES = 3000  # a frame's XML in the .xdmf and its datasets' HDF5 headers, about
+FRAME_BYTES = 4096  # per frame, beyond its arrays: its XML in the .xdmf (1.2 kB) and its six
+#                    datasets' HDF5 headers (2.4 kB; examples/bend, 100 to 100,000 frames)
 
 
 def output_bytes(inp: SceneInput, num_fields: int) -> int:
     """About the size of `write_output`'s files: per vertex and frame float64 displacements,
-    positions, the fields and the contact count and an int32 node type, per frame its XML and
-    HDF5 headers (`XDMF_FRAME_BYTES`)."""
+    positions, the fields and the contact count and an int32 node type, per frame FRAME_BYTES,
+    and the rest mesh once."""
+    traj = inp.trajectory
     frames = len(inp.kinematic_positions) + 2
-    per_vertex = (6 + num_fields + 1) * 8 + 4
-    return frames * (inp.trajectory["mesh_pos"].shape[0] * per_vertex + XDMF_FRAME_BYTES)
+    vertices = traj["mesh_pos"].shape[0]
+    mesh = 8 * (3 * vertices + sum(traj[k].size for k in ("cells_tet", "cells_hex",
+                                                          "obstacle_facets")))
+    return frames * (vertices * ((6 + num_fields + 1) * 8 + 4) + FRAME_BYTES) + mesh
 
 
 def check_disk(out: Path, inp: SceneInput, num_fields: int) -> None:
