@@ -20,6 +20,7 @@ tool speed above `SLACK_FACTOR` x the training maximum.
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -102,6 +103,28 @@ def read_ranges(run_dir: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+@functools.lru_cache(maxsize=8)
+def _measures(sim: Simulator):
+    """The jitted CHUNK-frame measures of `RolloutReport` (one per simulator, so that every
+    rollout's report reuses its compilation): per frame, per group (largest |z|, rows outside
+    `wide`, rows), the contact count and the tool speed."""
+
+    @jax.jit
+    def chunk(scene, norm, wide, prev, pos, nxt, f):
+        def one(xs):
+            raw, count, speed = _frame_stats(sim, scene, *xs)
+            out = {}
+            for k, (x, m) in raw.items():
+                z = jnp.max(jnp.abs(normalize(norm[k], x, m)), initial=0.0)
+                lo, hi = wide[k]
+                off = jnp.any((x < lo) | (x > hi), -1) & m
+                out[k] = (z, jnp.sum(off), jnp.sum(m))
+            return out, count, speed
+        return jax.lax.map(one, (prev, pos, nxt, f))
+
+    return chunk
+
+
 class RolloutReport:
     """`report`, taking a rollout's frames piece by piece (`add`), so that a long rollout is
     measured without holding its frames: memory bounded by a piece and CHUNK frames. Each
@@ -115,21 +138,9 @@ class RolloutReport:
                for k, (lo, hi) in bounds.items()}
         wide = {k: (lo - pad[k], hi + pad[k]) for k, (lo, hi) in bounds.items()}
         norm = jax.lax.stop_gradient(variables["norm"])
-
-        @jax.jit
-        def chunk(scene, prev, pos, nxt, f):
-            def one(xs):
-                raw, count, speed = _frame_stats(sim, scene, *xs)
-                out = {}
-                for k, (x, m) in raw.items():
-                    z = jnp.max(jnp.abs(normalize(norm[k], x, m)), initial=0.0)
-                    lo, hi = wide[k]
-                    off = jnp.any((x < lo) | (x > hi), -1) & m
-                    out[k] = (z, jnp.sum(off), jnp.sum(m))
-                return out, count, speed
-            return jax.lax.map(one, (prev, pos, nxt, f))
-
-        self.ranges, self.scene, self._chunk = ranges, scene, chunk
+        chunk, fixed = _measures(sim), jax.device_put((scene, norm, wide))
+        self._chunk = lambda *frames: chunk(*fixed, *frames)
+        self.ranges = ranges
         self._pos: np.ndarray | None = None  # frames not yet measured, and the one before them
         self._fields: np.ndarray | None = None
         self._frame = 1  # the frame number of the first one waiting to be measured
@@ -157,8 +168,8 @@ class RolloutReport:
         t = np.arange(1, n + 1)
         t = np.concatenate([t, np.repeat(t[-1:], CHUNK - n)])
         pos, fields = self._pos, self._fields
-        per, counts, speeds = jax.device_get(self._chunk(self.scene, pos[t - 1], pos[t],
-                                                         pos[t + 1], fields[t]))
+        per, counts, speeds = jax.device_get(self._chunk(pos[t - 1], pos[t], pos[t + 1],
+                                                         fields[t]))
         per = {k: tuple(np.asarray(v)[:n] for v in zs) for k, zs in per.items()}
         counts, speeds = np.asarray(counts)[:n], np.asarray(speeds)[:n]
         if self._first is None:

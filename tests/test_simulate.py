@@ -10,7 +10,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tracemalloc
 
+import h5py
 import jax
 import meshio
 import numpy as np
@@ -400,22 +402,185 @@ def test_the_shipped_model_says_when_a_scene_is_outside_its_training_data(tmp_pa
     assert summary["out_of_distribution"]["groups"] == res.ood["groups"]
 
 
-def test_a_rollout_too_long_for_memory_or_disk_is_refused_before_it_starts(run, tmp_path,
-                                                                          monkeypatch):
-    scene = write_scene(tmp_path / "s", "inp")
-    with pytest.raises(DatasetError, match=r"steps: 20000000 steps of \d+ vertices need about "
-                                           r"[\d.]+ GiB of memory, [\d.]+ GiB is free: at most "
-                                           r"\d+ steps fit$"):
-        scene_file.load_scene(scene, run, steps=20_000_000)
-    inp = scene_file.load_scene(scene, run)
-    frames, verts = STEPS + 2, inp.trajectory["mesh_pos"].shape[0]
-    need = frames * verts * (6 + len(run.spec.fields) + 1) * 8  # what write_output writes
+@pytest.fixture(scope="module")
+def shipped_run():
+    """The shipped default model (no training): its example scene in short rollouts."""
+    return shipped.open_run(shipped.DEFAULT_RUN)
+
+
+PIECE = 3  # steps a piece in the tests of long rollouts (scene_file.PIECE_STEPS patched)
+
+
+def in_pieces(monkeypatch):
+    monkeypatch.setattr(scene_file, "PIECE_STEPS", PIECE)
+
+
+def test_a_rollout_written_in_pieces_is_the_rollout_in_one_piece(shipped_run, tmp_path,
+                                                                 monkeypatch):
+    """32 steps of the example scene in pieces of 3 (the last padded), each written as it
+    comes: steps + 2 frames in the file, the frames the in-memory rollout of the same pieces
+    holds; against the run's rollout of all 32 steps in one call, the same to round-off: 1e-5
+    mm at the first step (XLA compiles a 3-step and a 32-step scan apart), which the model's
+    dynamics grow to 0.004 mm RMSE at step 32 (measured; the product's bound is 0.01 mm). The
+    script's pieces are the rows of the whole script; one piece shape compiles; the
+    out-of-distribution report accumulated over the pieces is the report of all their frames
+    at once; the disk estimate holds."""
+    run, steps = shipped_run, 32
+    in_pieces(monkeypatch)
+    inp = scene_file.load_scene(scene_file.DEFAULT_SCENE, run, steps)
+    assert scene_file.piece_steps(steps, len(inp.new_id)) == PIECE
+    script = inp.kinematic_positions
+    whole = np.asarray(script)
+    assert whole.shape == script.shape == (steps, inp.scene.bucket.vertices, 3)
+    pieces = np.concatenate([script.piece(a, PIECE) for a in range(0, steps, PIECE)])
+    np.testing.assert_array_equal(pieces[:steps], whole)
+    np.testing.assert_array_equal(pieces[steps:], np.repeat(whole[-1:], len(pieces) - steps, 0))
+    seen = []  # the frames the report is given, piece by piece
+    add = ood.RolloutReport.add
+    monkeypatch.setattr(ood.RolloutReport, "add",
+                        lambda self, pos, f: (seen.append((pos, f)), add(self, pos, f)))
+    compiled = run.rollout._cache_size()
+    summary, report = sim_mod.simulate_to(tmp_path / "out", run, inp, progress=False)
+    assert run.rollout._cache_size() - compiled <= 1  # one shape of piece, the last padded
+    assert len(seen) == 1 + -(-steps // PIECE)
+    want = ood.report(run.sim, run.variables, run.ranges, inp.scene,
+                      *(np.concatenate(x) for x in zip(*seen)))
+    assert report == want and summary["out_of_distribution"] == report
+    monkeypatch.undo()
+    in_pieces(monkeypatch)
+    held = sim_mod.simulate(run, inp, progress=False)
+    _, pos, fields = read_xdmf(tmp_path / "out" / "rollout.xdmf")
+    assert len(pos) == steps + 2 == summary["frames_written"] and summary["steps"] == steps
+    np.testing.assert_allclose(pos[2:], held.pos / inp.length_factor, rtol=0, atol=1e-9)
+    assert summary["num_contacts"] == held.num_contacts.tolist()
+    traj, info = jax.device_get(run.rollout(run.variables, inp.scene, inp.state, whole))
+    d = np.linalg.norm(pos[2:] - (traj.pos[:, inp.new_id] + inp.origin) / inp.length_factor, -1)
+    assert d[0].max() <= 1e-5 and np.sqrt(np.mean(d**2, 1)).max() <= 1e-2, d.max(1)
+    for k, name in enumerate(run.spec.fields):
+        scale = np.abs(traj.fields[..., k]).max()
+        gap = np.abs(fields[name][2:] - traj.fields[:, inp.new_id, k]) / scale
+        assert np.sqrt(np.mean(gap**2)) <= 1e-3, (name, np.sqrt(np.mean(gap**2)))
+    assert summary["first_nonfinite_step"] is None and np.all(info.finite)
+    written = sum(q.stat().st_size for q in (tmp_path / "out").glob("rollout.*"))
+    assert 0.9 * sim_mod.output_bytes(inp, len(run.spec.fields)) <= written
+    assert written <= sim_mod.output_bytes(inp, len(run.spec.fields))
+
+
+def test_a_non_finite_step_ends_the_file_at_its_frame(shipped_run, tmp_path, monkeypatch):
+    """The script turned non-finite from step 7 (in the piece of steps 6..8): the model's step 7
+    is non-finite, the file holds frames 0..8 (the input frames and steps 0..6, as the finite
+    rollout has them) and its index says so, and the rollout stops after that piece."""
+    run, steps, bad = shipped_run, 20, 7
+    in_pieces(monkeypatch)
+    inp = scene_file.load_scene(scene_file.DEFAULT_SCENE, run, steps)
+    good = sim_mod.simulate(run, inp, progress=False)
+    script = inp.kinematic_positions
+
+    def frames(a, b):  # frame bad + 2 is step bad's script
+        out = script.frames(a, b).copy()
+        out[max(bad + 2 - a, 0):] = np.nan
+        return out
+
+    broken = inp._replace(kinematic_positions=scene_file.Script(frames, steps, script.order,
+                                                                script.vertices))
+    summary, _ = sim_mod.simulate_to(tmp_path / "out", run, broken, progress=False)
+    assert summary["first_nonfinite_step"] == bad and summary["frames_written"] == bad + 2
+    assert summary["steps"] == steps and len(summary["num_contacts"]) == 9  # stopped at 8
+    _, pos, fields = read_xdmf(tmp_path / "out" / "rollout.xdmf")
+    assert len(pos) == bad + 2 and np.isfinite(pos).all()
+    np.testing.assert_allclose(pos[2:], good.pos[:bad] / inp.length_factor, rtol=0, atol=1e-6)
+    with h5py.File(tmp_path / "out" / "rollout.h5") as h5:
+        assert len(h5) == 2 + 6 * (bad + 2)  # the mesh, then six fields a frame
+
+
+def test_peak_host_memory_does_not_grow_with_the_step_count(shipped_run, tmp_path, monkeypatch):
+    """tracemalloc's peak of `simulate_to` (Python and numpy allocations) for 30 and 120 steps
+    in pieces of 3: within 20 % of each other, and below what the whole 120-step rollout's
+    positions alone take (as the in-memory `simulate` holds them, which grows 4x)."""
+    run = shipped_run
+    in_pieces(monkeypatch)
+    sim_mod.simulate_to(tmp_path / "warm", run, scene_file.load_scene(
+        scene_file.DEFAULT_SCENE, run, 6), progress=False)  # compiled before it is measured
+    peak = {}
+    for steps in (30, 120):
+        inp = scene_file.load_scene(scene_file.DEFAULT_SCENE, run, steps)
+        for how in ("pieces", "memory"):
+            tracemalloc.start()
+            if how == "pieces":
+                sim_mod.simulate_to(tmp_path / str(steps), run, inp, progress=False)
+            else:
+                sim_mod.simulate(run, inp, progress=False)
+            peak[how, steps] = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+    whole = 120 * len(inp.new_id) * 3 * 8
+    assert peak["pieces", 120] <= 1.2 * peak["pieces", 30], peak
+    assert peak["pieces", 120] < whole < peak["memory", 120], peak
+
+
+def test_a_long_rollout_is_refused_only_for_the_disk_or_a_piece_s_memory(shipped_run, tmp_path,
+                                                                        monkeypatch):
+    """20,000,000 steps of the example scene load at once (nothing of them is made yet) and are
+    refused for the disk, in one line with the estimate; a scene one piece of whose rollout
+    does not fit in memory is refused in one line before anything is allocated."""
+    run = shipped_run
+    inp = scene_file.load_scene(scene_file.DEFAULT_SCENE, run, steps=20_000_000)
+    nf, verts = len(run.spec.fields), inp.trajectory["mesh_pos"].shape[0]
+    need = sim_mod.output_bytes(inp, nf)
+    assert need > (20_000_000 + 2) * verts * ((6 + nf + 1) * 8 + 4)  # the arrays, and more
     monkeypatch.setattr(sim_mod.shutil, "disk_usage", lambda p: type("U", (), {"free": need})())
-    sim_mod.check_disk(tmp_path / "out", inp, len(run.spec.fields))  # exactly fits
+    sim_mod.check_disk(tmp_path / "out", inp, nf)  # exactly fits
     monkeypatch.setattr(sim_mod.shutil, "disk_usage",
                         lambda p: type("U", (), {"free": need - 1})())
-    with pytest.raises(RunError, match="output needs about .* GiB is free on that disk"):
-        sim_mod.check_disk(tmp_path / "out", inp, len(run.spec.fields))
-    out = sim_mod.write_output(tmp_path / "real", run, inp, sim_mod.simulate(run, inp, False))
-    written = sum(p.stat().st_size for p in (tmp_path / "real").iterdir())
-    assert written <= need + 200_000 and out["frames_written"] == frames  # the estimate holds
+    with pytest.raises(RunError, match=rf"^{tmp_path / 'out'}: the rollout's output needs "
+                                       rf"about {need / 2**30:.2f} GiB, [\d.]+ GiB is free on "
+                                       rf"that disk; give fewer --steps or another --out$"):
+        sim_mod.check_disk(tmp_path / "out", inp, nf)
+    pages = {"SC_AVPHYS_PAGES": 2**20 // 4096, "SC_PAGE_SIZE": 4096}  # 1 MiB available
+    monkeypatch.setattr(scene_file.os, "sysconf", pages.__getitem__)
+    with pytest.raises(DatasetError, match=rf"^{scene_file.DEFAULT_SCENE}: part: {verts} "
+                                           rf"vertices: one piece of the rollout \(10 steps\) "
+                                           rf"needs about 0\.0 GiB of memory, 0\.0 GiB is "
+                                           rf"free$"):
+        scene_file.load_scene(scene_file.DEFAULT_SCENE, run, steps=98)
+
+
+def test_a_script_leaving_the_scene_late_is_refused_before_it_starts(shipped_run, tmp_path):
+    """Every frame's magnitude is checked when the scene is read, not only the first pieces':
+    the clamp moved 100 mm a step leaves 10^4 scene sizes after ~20,000 steps; the example's
+    keyframed clamp extrapolated leaves them after ~10^9 steps (its last frame checked), held it
+    never does."""
+    run = shipped_run
+    scene = bend_variant(tmp_path / "fast")
+    spec = json.loads(scene.read_text())
+    clamp = next(h for h in spec["part"]["handles"] if h["set"] == "CLAMP")
+    clamp["motion"] = {"translation_per_step": [0.0, 0.0, 100.0]}
+    scene.write_text(json.dumps(spec))
+    assert len(scene_file.load_scene(scene, run, 10_000).kinematic_positions) == 10_000
+    with pytest.raises(DatasetError, match=r"world_pos: magnitude .* exceeds 1e\+04 scene "
+                                           r"sizes .*\(the scene as built from its files\)$"):
+        scene_file.load_scene(scene, run, 30_000)
+    with pytest.raises(DatasetError, match=r"world_pos: magnitude"):
+        scene_file.load_scene(scene_file.DEFAULT_SCENE, run, 10**10, "extrapolate")
+    scene_file.load_scene(scene_file.DEFAULT_SCENE, run, 10**10, "hold")
+
+
+def test_a_motion_s_frames_in_pieces_are_its_frames_at_once():
+    """`motion_positions` of any range of frames is that range of all frames at once, bit for
+    bit, for every kind of motion, past its end held or extrapolated."""
+    rng = np.random.default_rng(0)
+    rest = rng.normal(size=(5, 3))
+    keys = [{"frame": 0}, {"frame": 4, "translation": [1, 2, 3], "rotation": [10, 20, 30]},
+            {"frame": 7, "translation": [0, 1, 0], "rotation": [0, 0, 90]}]
+    motions = [scene_file.parse_motion(m, "scene.json", "m", ROOT, 5) for m in (
+        "fixed", {"keyframes": keys}, {"keyframes": keys[1:2]},
+        {"translation_per_step": [0.1, 0, 0.2], "rotation_per_step": [0, 0.3, 0]})]
+    motions += [scene_file.Motion("positions", len(p) - 1, {"positions": p})
+                for p in (rng.normal(size=(6, 5, 3)), rng.normal(size=(1, 5, 3)))]
+    for motion in motions:
+        for mode in scene_file.KINEMATICS:
+            every = scene_file.motion_positions(motion, rest, 15, mode)
+            assert every.shape == (15, 5, 3)
+            for a in range(15):
+                for b in range(a + 1, 16):
+                    got = scene_file.motion_positions(motion, rest, b, mode, a)
+                    np.testing.assert_array_equal(got, every[a:b], err_msg=f"{motion.kind}")
