@@ -10,8 +10,10 @@ rolled out past its stored end.
 The run is opened by `experiments.shipped` (a run folder or `pretrained:NAME`, verified; `--pack`
 ships one), the scene file or dataset trajectory read by `experiments.scene_file` into the
 padded scene, initial state and scripted positions; here the run's `Simulator.rollout`, jitted,
-rolls it out. Output: an XDMF time series for ParaView and a JSON summary. A scene that does not
-fit the run (units, node types, size) is refused in one line.
+rolls it out piece by piece (`Rollout`), each piece written as it comes (`Output`): memory is
+bounded by one piece, not by the step count. Output: an XDMF time series for ParaView and a
+JSON summary. A scene that does not fit the run (units, node types, size), or whose output would
+not fit on the disk, is refused in one line before the rollout starts.
 """
 
 from __future__ import annotations
@@ -297,7 +299,10 @@ def main(argv=None) -> None:
                    help="DATA:split:k: start from dataset trajectory k (its first two frames and "
                         "kinematic motion) instead of a scene file")
     p.add_argument("--steps", type=int, default=None,
-                   help="rollout steps (default: the scene's, or the trajectory's stored length)")
+                   help="rollout steps (default: the scene's, or the trajectory's stored "
+                        "length); any number: the rollout is written piece by piece, its "
+                        "memory that of one piece; refused in one line when its output would "
+                        "not fit on the disk (the estimate given)")
     p.add_argument("--kinematics", choices=KINEMATICS, default="hold",
                    help="past the end of a motion or stored trajectory the kinematic vertices "
                         "hold their last position or keep their last velocity")

@@ -10,6 +10,8 @@ series with HDF5 data: the rest mesh once, then per frame the displacement from 
 position (ParaView: "Warp By Vector") and the scalar fields, with per-vertex error fields
 `pos_error` (|x_pred - x|), `stress_error`, `peeq_error` (|pred - true|) when both sides have
 them. Displacements are written in float64 so that rest + displacement is exactly the frame.
+`TrajectoryWriter` writes the same files piece by piece (a long rollout as it goes): meshio's
+file byte for byte, complete after every piece.
 """
 
 from __future__ import annotations

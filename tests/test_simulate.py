@@ -454,7 +454,8 @@ def test_a_rollout_written_in_pieces_is_the_rollout_in_one_piece(shipped_run, tm
     np.testing.assert_allclose(pos[2:], held.pos / inp.length_factor, rtol=0, atol=1e-9)
     assert summary["num_contacts"] == held.num_contacts.tolist()
     traj, info = jax.device_get(run.rollout(run.variables, inp.scene, inp.state, whole))
-    d = np.linalg.norm(pos[2:] - (traj.pos[:, inp.new_id] + inp.origin) / inp.length_factor, -1)
+    d = np.linalg.norm(pos[2:] - (traj.pos[:, inp.new_id] + inp.origin) / inp.length_factor,
+                       axis=-1)
     assert d[0].max() <= 1e-5 and np.sqrt(np.mean(d**2, 1)).max() <= 1e-2, d.max(1)
     for k, name in enumerate(run.spec.fields):
         scale = np.abs(traj.fields[..., k]).max()
@@ -470,7 +471,7 @@ def test_a_non_finite_step_ends_the_file_at_its_frame(shipped_run, tmp_path, mon
     """The script turned non-finite from step 7 (in the piece of steps 6..8): the model's step 7
     is non-finite, the file holds frames 0..8 (the input frames and steps 0..6, as the finite
     rollout has them) and its index says so, and the rollout stops after that piece."""
-    run, steps, bad = shipped_run, 20, 7
+    run, steps, bad = shipped_run, 32, 7
     in_pieces(monkeypatch)
     inp = scene_file.load_scene(scene_file.DEFAULT_SCENE, run, steps)
     good = sim_mod.simulate(run, inp, progress=False)
@@ -494,15 +495,15 @@ def test_a_non_finite_step_ends_the_file_at_its_frame(shipped_run, tmp_path, mon
 
 
 def test_peak_host_memory_does_not_grow_with_the_step_count(shipped_run, tmp_path, monkeypatch):
-    """tracemalloc's peak of `simulate_to` (Python and numpy allocations) for 30 and 120 steps
-    in pieces of 3: within 20 % of each other, and below what the whole 120-step rollout's
-    positions alone take (as the in-memory `simulate` holds them, which grows 4x)."""
+    """tracemalloc's peak (Python and numpy allocations) of `simulate_to` for 24 and 96 steps in
+    pieces of 3: the 72 more steps add less than a tenth of what their positions alone take,
+    where the in-memory `simulate`, which holds every frame, grows by more than that."""
     run = shipped_run
     in_pieces(monkeypatch)
     sim_mod.simulate_to(tmp_path / "warm", run, scene_file.load_scene(
         scene_file.DEFAULT_SCENE, run, 6), progress=False)  # compiled before it is measured
     peak = {}
-    for steps in (30, 120):
+    for steps in (24, 96):
         inp = scene_file.load_scene(scene_file.DEFAULT_SCENE, run, steps)
         for how in ("pieces", "memory"):
             tracemalloc.start()
@@ -512,9 +513,9 @@ def test_peak_host_memory_does_not_grow_with_the_step_count(shipped_run, tmp_pat
                 sim_mod.simulate(run, inp, progress=False)
             peak[how, steps] = tracemalloc.get_traced_memory()[1]
             tracemalloc.stop()
-    whole = 120 * len(inp.new_id) * 3 * 8
-    assert peak["pieces", 120] <= 1.2 * peak["pieces", 30], peak
-    assert peak["pieces", 120] < whole < peak["memory", 120], peak
+    more = 72 * len(inp.new_id) * 3 * 8  # float64 positions of 72 steps
+    assert peak["pieces", 96] - peak["pieces", 24] < 0.1 * more, peak
+    assert peak["memory", 96] - peak["memory", 24] > more, peak
 
 
 def test_a_long_rollout_is_refused_only_for_the_disk_or_a_piece_s_memory(shipped_run, tmp_path,
@@ -556,8 +557,9 @@ def test_a_script_leaving_the_scene_late_is_refused_before_it_starts(shipped_run
     clamp["motion"] = {"translation_per_step": [0.0, 0.0, 100.0]}
     scene.write_text(json.dumps(spec))
     assert len(scene_file.load_scene(scene, run, 10_000).kinematic_positions) == 10_000
-    with pytest.raises(DatasetError, match=r"world_pos: magnitude .* exceeds 1e\+04 scene "
-                                           r"sizes .*\(the scene as built from its files\)$"):
+    with pytest.raises(DatasetError, match=r"scene.json: field world_pos: magnitude .* exceeds "
+                                           r"10000 scene sizes .*\(the scene as built from "
+                                           r"its files\)$"):
         scene_file.load_scene(scene, run, 30_000)
     with pytest.raises(DatasetError, match=r"world_pos: magnitude"):
         scene_file.load_scene(scene_file.DEFAULT_SCENE, run, 10**10, "extrapolate")
