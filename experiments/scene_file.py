@@ -535,7 +535,7 @@ def dataset_trajectory(source: str, run: Run, steps: int | None, kinematics: str
     steps = stored - 2 if steps is None else steps
     if steps < 1:
         raise DatasetError(f"--steps {steps}: expected a step count >= 1")
-    check_memory(steps, len(traj["mesh_pos"]), source, "--steps")
+    check_memory(steps, len(traj["mesh_pos"]), source, "trajectory")
     notes = []
     if steps + 2 > stored:
         notes.append(f"note: {source} stores {stored} frames; kinematic vertices {kinematics} "
