@@ -495,15 +495,16 @@ def test_a_non_finite_step_ends_the_file_at_its_frame(shipped_run, tmp_path, mon
 
 
 def test_peak_host_memory_does_not_grow_with_the_step_count(shipped_run, tmp_path, monkeypatch):
-    """tracemalloc's peak (Python and numpy allocations) of `simulate_to` for 24 and 96 steps in
-    pieces of 3: the 72 more steps add less than a tenth of what their positions alone take,
+    """tracemalloc's peak (Python and numpy allocations) of `simulate_to` for 24 and 60 steps in
+    pieces of 3: the 36 more steps add less than a tenth of what their positions alone take,
     where the in-memory `simulate`, which holds every frame, grows by more than that."""
     run = shipped_run
     in_pieces(monkeypatch)
-    sim_mod.simulate_to(tmp_path / "warm", run, scene_file.load_scene(
-        scene_file.DEFAULT_SCENE, run, 6), progress=False)  # compiled before it is measured
+    warm = scene_file.load_scene(scene_file.DEFAULT_SCENE, run, 21)  # pieces of 3 as well:
+    sim_mod.simulate_to(tmp_path / "warm", run, warm, progress=False)  # compiled before it is
+    assert sim_mod.Rollout(run, warm).size == PIECE                     # measured
     peak = {}
-    for steps in (24, 96):
+    for steps in (24, 60):
         inp = scene_file.load_scene(scene_file.DEFAULT_SCENE, run, steps)
         for how in ("pieces", "memory"):
             tracemalloc.start()
@@ -513,9 +514,9 @@ def test_peak_host_memory_does_not_grow_with_the_step_count(shipped_run, tmp_pat
                 sim_mod.simulate(run, inp, progress=False)
             peak[how, steps] = tracemalloc.get_traced_memory()[1]
             tracemalloc.stop()
-    more = 72 * len(inp.new_id) * 3 * 8  # float64 positions of 72 steps
-    assert peak["pieces", 96] - peak["pieces", 24] < 0.1 * more, peak
-    assert peak["memory", 96] - peak["memory", 24] > more, peak
+    more = 36 * len(inp.new_id) * 3 * 8  # float64 positions of 36 steps
+    assert peak["pieces", 60] - peak["pieces", 24] < 0.1 * more, peak
+    assert peak["memory", 60] - peak["memory", 24] > more, peak
 
 
 def test_a_long_rollout_is_refused_only_for_the_disk_or_a_piece_s_memory(shipped_run, tmp_path,
