@@ -500,9 +500,9 @@ def test_peak_host_memory_does_not_grow_with_the_step_count(shipped_run, tmp_pat
     where the in-memory `simulate`, which holds every frame, grows by more than that."""
     run = shipped_run
     in_pieces(monkeypatch)
-    warm = scene_file.load_scene(scene_file.DEFAULT_SCENE, run, 21)  # pieces of 3 as well:
-    sim_mod.simulate_to(tmp_path / "warm", run, warm, progress=False)  # compiled before it is
-    assert sim_mod.Rollout(run, warm).size == PIECE                     # measured
+    warm = scene_file.load_scene(scene_file.DEFAULT_SCENE, run, 21)
+    assert sim_mod.Rollout(run, warm).size == PIECE  # the measured runs' piece shape, compiled
+    sim_mod.simulate_to(tmp_path / "warm", run, warm, progress=False)  # before they are measured
     peak = {}
     for steps in (24, 60):
         inp = scene_file.load_scene(scene_file.DEFAULT_SCENE, run, steps)
