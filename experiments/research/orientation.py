@@ -3,8 +3,8 @@
     python -m experiments.research.orientation [--run pretrained:mbd-maven] [--scene FILE]
                                                [--angles 90,180] [--axis z] [--out FILE.json]
 
-Each turned scene is the scene file's trajectory (rest mesh, input frames and scripted motion)
-rotated about the scene's centre of rest positions, set up as `experiments.simulate` sets up a
+Each turned scene is the scene file's trajectory (rest mesh, input frames and scripted motion,
+made piece by piece) rotated about the scene's centre of rest positions, set up as `experiments.simulate` sets up a
 scene (`scene_file.prepare`) and rolled out by the same `simulate.simulate`. Its rollout, turned
 back, is compared with the rollout of the scene as given: an orientation-independent model gives
 0 (up to float32 round-off). Also printed: the part's RMS displacement over the rollout (what the
@@ -41,13 +41,14 @@ def rotation(degrees: float, axis: str) -> np.ndarray:
 
 
 def turned(inp, run, r: np.ndarray):
-    """`inp` (a `scene_file.SceneInput`) with its trajectory rotated by `r` about its rest
-    centroid, set up for the rollout again."""
-    traj = dict(inp.trajectory)
-    centre = traj["mesh_pos"].astype(np.float64).mean(0)
-    for key in ("mesh_pos", "world_pos"):
-        traj[key] = ((traj[key].astype(np.float64) - centre) @ r.T + centre).astype(np.float32)
-    scene, state, kin, new_id = prepare(traj, run, inp.source)
+    """`inp` (a `scene_file.SceneInput`) with its trajectory and scripted frames rotated by `r`
+    about its rest centroid, set up for the rollout again."""
+    centre = inp.trajectory["mesh_pos"].astype(np.float64).mean(0)
+    turn = lambda x: ((x.astype(np.float64) - centre) @ r.T + centre).astype(np.float32)  # noqa: E731
+    traj = {**inp.trajectory, **{k: turn(inp.trajectory[k]) for k in ("mesh_pos", "world_pos")}}
+    script = inp.kinematic_positions
+    scene, state, kin, new_id = prepare(traj, lambda a, b: turn(script.frames(a, b)),
+                                        len(script), run, inp.source)
     return inp._replace(scene=scene, state=state, kinematic_positions=kin, trajectory=traj,
                         new_id=new_id), centre
 
