@@ -135,8 +135,9 @@ def test_example_scene_is_the_generator_scene(family, family_runs):
     run = family_runs(family)
     inp = scene_file.load_scene(scene_file.EXAMPLE_SCENES[family], run)
     traj, frames = inp.trajectory, gen.num_frames
+    world = inp.kinematic_positions.frames(0, frames + 1)  # every frame, made when asked for
     assert inp.length_factor == 1.0 and inp.length_unit == "m"
-    assert traj["world_pos"].shape == (frames + 1, *truth["mesh_pos"].shape)
+    assert world.shape == (frames + 1, *truth["mesh_pos"].shape)
     assert inp.kinematic_positions.shape[0] == frames - 1
     np.testing.assert_array_equal(traj["node_type"], truth["node_type"])
     assert np.sum(traj["node_type"] == NodeType.HANDLE) == len(gen.handle_nodes) > 0
@@ -145,11 +146,12 @@ def test_example_scene_is_the_generator_scene(family, family_runs):
         rows = lambda a: sorted(map(tuple, np.asarray(a).tolist()))  # noqa: E731
         assert rows(traj[key]) == rows(truth[key]), key
     np.testing.assert_allclose(traj["world_pos"][:2] + inp.origin, truth["world_pos"], atol=1e-7)
+    np.testing.assert_array_equal(world[:3], traj["world_pos"])
     for name in run.spec.fields:
         np.testing.assert_allclose(traj[name][:2], truth[name], atol=1e-6)
     tool = traj["node_type"] == NodeType.OBSTACLE
     path = np.stack([gen.obstacle_pos(float(t)) for t in range(frames + 1)])
-    np.testing.assert_allclose(traj["world_pos"][:, tool] + inp.origin, path, atol=1e-7)
+    np.testing.assert_allclose(world[:, tool] + inp.origin, path, atol=1e-7)
     rows = inp.new_id[np.flatnonzero(tool)]
     np.testing.assert_allclose(np.asarray(inp.kinematic_positions)[:, rows] + inp.origin,
                                path[2:], atol=1e-7)

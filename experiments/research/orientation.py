@@ -4,8 +4,9 @@
                                                [--angles 90,180] [--axis z] [--out FILE.json]
 
 Each turned scene is the scene file's trajectory (rest mesh, input frames and scripted motion,
-made piece by piece) rotated about the scene's centre of rest positions, set up as `experiments.simulate` sets up a
-scene (`scene_file.prepare`) and rolled out by the same `simulate.simulate`. Its rollout, turned
+made piece by piece) rotated about the scene's centre of rest positions, set up as
+`experiments.simulate` sets up a scene (`scene_file.prepare`) and rolled out by the same
+`simulate.simulate`. Its rollout, turned
 back, is compared with the rollout of the scene as given: an orientation-independent model gives
 0 (up to float32 round-off). Also printed: the part's RMS displacement over the rollout (what the
 difference is a share of) and the out-of-distribution warning `simulate` would print.
