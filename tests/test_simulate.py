@@ -351,9 +351,12 @@ def test_every_shipped_model_reproduces_its_reference_rollout(name):
     got = sim_mod.golden_rollout(run)
     d = np.linalg.norm(got["pos"] - want["pos"], axis=-1)
     assert np.sqrt(np.mean(d**2)) <= 1e-3 and d.max() <= 2e-2, (np.sqrt(np.mean(d**2)), d.max())
-    scale = np.abs(want["fields"]).max(axis=(0, 1), keepdims=True) + 1e-12
-    f = np.abs(got["fields"] - want["fields"]) / scale  # each field as a share of its largest
-    assert np.sqrt(np.mean(f**2)) <= 1e-3 and f.max() <= 2e-2, (np.sqrt(np.mean(f**2)), f.max())
+    assert got["fields"].shape == want["fields"].shape  # cg's scenes have no output field
+    if want["fields"].size:
+        scale = np.abs(want["fields"]).max(axis=(0, 1), keepdims=True) + 1e-12
+        f = np.abs(got["fields"] - want["fields"]) / scale  # each field as a share of its largest
+        assert np.sqrt(np.mean(f**2)) <= 1e-3 and f.max() <= 2e-2, (np.sqrt(np.mean(f**2)),
+                                                                    f.max())
 
 
 def bend_variant(folder, turn_deg=0.0, length_factor=None, every=1):
