@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import ood
+from experiments.research.provenance import ROOT
 from experiments.scene_file import EXAMPLE_SCENES, load_scene, prepare
 from experiments.shipped import DEFAULT_RUN, open_run
 from experiments.simulate import simulate
@@ -98,7 +99,9 @@ def main(argv=None) -> None:
               f"{row['part_rms_displacement']:.3f} {unit}; "
               f"{row['out_of_distribution_warning'] or 'no out-of-distribution warning'}")
     if a.out:
-        record = {"run": a.run, "scene": scene, "unit": unit, "rows": rows,
+        shown = Path(scene).resolve()
+        shown = shown.relative_to(ROOT) if shown.is_relative_to(ROOT) else shown
+        record = {"run": a.run, "scene": str(shown), "unit": unit, "rows": rows,
                   "command": "python -m experiments.research.orientation " + " ".join(
                       sys.argv[1:] if argv is None else argv)}
         Path(a.out).write_text(json.dumps(record, indent=2) + "\n")
