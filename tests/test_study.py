@@ -121,7 +121,7 @@ def test_the_page_opens_with_each_familys_default_row_and_its_command(tmp_path):
                     scripted_fit_rmse_all={"pos": 400.0}, command=f"train {dataset}",
                     provenance={"commit": commit} if commit else None)
     records = ([rec("mbd", s, 30.0 + 10 * s, "corrpf2", True, "abcdef0123") for s in range(3)]
-               + [rec("mbd", 0, 1.0, "other", True)] + [rec("dp", 0, 80.0, "noise01mm", False)])
+               + [rec("mbd", 0, 1.0, "other", True)] + [rec("dp", 0, 80.0, "recipe", False)])
     studies = {"mbd": dict(STUDIES["mbd"], commands=[
         "python -m experiments.research.study --dataset mbd --models maven --scripted-fit off "
         "--variant corrpf2 --overrides a=1",  # without the fit: another row
@@ -134,9 +134,9 @@ def test_the_page_opens_with_each_familys_default_row_and_its_command(tmp_path):
     assert "| mbd | `maven+fit+corrpf2` | 3 | 40.0 ± 10.0 | 80.0 ± 20.0 | 50.0 (scripted fit " \
            "alone) / 400 (constant velocity = scripted fit alone) | 0.80 / 0.20 | `abcdef0` |" \
            in first
-    assert "| dp | `maven+noise01mm` | 1 | 80.0 | 160 | 50.0 (scripted fit alone) / 400 " \
+    assert "| dp | `maven+recipe` | 1 | 80.0 | 160 | 50.0 (scripted fit alone) / 400 " \
            "(constant velocity = scripted fit alone) | 1.60 / 0.40 | not recorded |" in first
-    assert "| cg | `maven+noise005mm`: no runs yet |" in first
+    assert "| cg | `maven+recipe`: no runs yet |" in first
     assert "\n" + studies["mbd"]["commands"][1] + "\ntrain dp\n```" in first
     assert len(first.splitlines()) < 40
     for dataset, row in study.DEFAULT_ROWS.items():  # the configs' model and inputs

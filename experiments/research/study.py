@@ -60,7 +60,7 @@ CODE = ("maven_jax/models/*.py", "maven_jax/features.py", "maven_jax/simulator.p
 # The study row that measured each family's default configuration (`make train DATASET=...`:
 # DEFAULTS["model"] at the `small` preset, `experiments.configs`): its variant pins the settings
 # that became the default (docs/training.md).
-DEFAULT_ROWS = {"mbd": "maven+fit+corrpf2", "dp": "maven+noise01mm", "cg": "maven+noise005mm"}
+DEFAULT_ROWS = {"mbd": "maven+fit+corrpf2", "dp": "maven+recipe", "cg": "maven+recipe"}
 # Per family the variant under which MAVEN and MGN were trained at one recipe (target, noise,
 # pushforward, steps, microbatch, checkpoint rule; parameters within 10 %): the page's
 # "MAVEN against MGN" rows are `maven<suffix>` and `mgn<suffix>`.
