@@ -59,17 +59,11 @@ class Steps(NamedTuple):
     contact_overflow: np.ndarray  # [n] int
 
 
-class Result(NamedTuple):
-    """A rollout on the host: frames 2.. of the real vertices, per-step info, timing."""
-
-    pos: np.ndarray  # [steps,V,3] float64, the scene's coordinates in the run's length unit
-    fields: np.ndarray  # [steps,V,nf]
-    finite: np.ndarray  # [steps] bool
-    num_contacts: np.ndarray  # [steps] int
-    contact_overflow: np.ndarray  # [steps] int
-    ms_per_step: float
-    compile_s: float
-    ood: dict | None  # `experiments.ood.report` of the rollout (None: the run has no ranges)
+# A rollout on the host: `Steps`' fields over every step (frames 2..), then its ms/step, the
+# first piece's seconds (compile_s) and `ood`, the `experiments.ood.report` of the rollout (None:
+# the run has no ranges).
+Result = NamedTuple("Result", [*Steps.__annotations__.items(), ("ms_per_step", float),
+                               ("compile_s", float), ("ood", "dict | None")])
 
 
 class Rollout:
