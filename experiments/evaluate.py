@@ -44,6 +44,7 @@ from experiments.layout import (
 )
 from maven_jax.cache import enable_compilation_cache
 from maven_jax.data import Dataset, DatasetError
+from maven_jax.xla import jit
 
 TIMED_ROLLOUTS = 3  # single-trajectory rollouts timed for ms/step
 REFERENCE_LABELS = {"baseline": "const.vel.", "scripted_fit": "fit alone"}  # rollouts.MODEL_FREE
@@ -135,7 +136,7 @@ def check_compatible(trained: Dataset, other: Dataset, spec, split: str) -> None
 
 def time_rollouts(sim, variables, episodes) -> tuple[float, float]:
     """(ms per step, compile s) of single-trajectory rollouts of the first episodes."""
-    rollout = jax.jit(sim.rollout)
+    rollout = jit(sim.rollout)
     compiled, compile_s, run_s, steps = {}, 0.0, 0.0, 0
     for ep in episodes[:TIMED_ROLLOUTS]:
         n = ep.num_frames - 2

@@ -15,6 +15,7 @@ import optax
 from experiments import input_pipeline as ip
 from maven_jax.contact import SearchConfig
 from maven_jax.simulator import DataSpec, ModelConfig, Simulator
+from maven_jax.xla import jit
 
 
 @flax.struct.dataclass
@@ -110,7 +111,7 @@ def train_state(tx: optax.GradientTransformation, variables: dict, seed: int,
 def init_state(sim: Simulator, tx: optax.GradientTransformation, batch: ip.Batch,
                seed: int, ema: bool = False) -> TrainState:
     """Fresh parameters, normalisers and optimiser state from the run seed."""
-    variables = jax.jit(sim.init)(run_keys(seed)[0], *first_example(batch))
+    variables = jit(sim.init)(run_keys(seed)[0], *first_example(batch))
     return train_state(tx, variables, seed, ema)
 
 

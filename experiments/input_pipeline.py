@@ -40,6 +40,7 @@ from maven_jax.scene import (
     stack_scenes,
 )
 from maven_jax.simulator import DataSpec, Sample, Simulator
+from maven_jax.xla import jit
 
 CAPACITY_MARGIN = 1.25
 
@@ -151,7 +152,7 @@ def episode_contacts(episodes: Sequence[Episode], sim: Simulator, progress: bool
     every `jax.process_count()`-th episode and the rows are combined over the processes (the same
     numbers, 1/N of the work each)."""
 
-    @jax.jit
+    @jit
     def counts(scene, frames):
         def one(pos):
             c = sim.contacts(scene, pos)

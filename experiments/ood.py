@@ -33,6 +33,7 @@ from experiments import input_pipeline as ip
 from maven_jax import features as feat
 from maven_jax.nn import normalize
 from maven_jax.simulator import Simulator
+from maven_jax.xla import jit
 
 RANGES_NAME = "input_ranges.json"
 SLACK = 0.1  # a column's training range widened by this share of its width on each side
@@ -67,7 +68,7 @@ def training_ranges(sim: Simulator, episodes: Sequence[ip.Episode]) -> dict:
     """{"groups": {name: {"min": [D], "max": [D]}}, "contacts": [min, max], "tool_speed":
     [min, max]} over every frame of `episodes` (the training split)."""
 
-    @jax.jit
+    @jit
     def chunk(scene, prev, pos, nxt, fields):
         def one(xs):
             raw, count, speed = _frame_stats(sim, scene, *xs)
@@ -109,7 +110,7 @@ def _measures(sim: Simulator):
     rollout's report reuses its compilation): per frame, per group (largest |z|, rows outside
     `wide`, rows), the contact count and the tool speed."""
 
-    @jax.jit
+    @jit
     def chunk(scene, norm, wide, prev, pos, nxt, f):
         def one(xs):
             raw, count, speed = _frame_stats(sim, scene, *xs)

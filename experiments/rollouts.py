@@ -26,6 +26,7 @@ from maven_jax import features
 from maven_jax.data import NodeType
 from maven_jax.scene import bucket_size
 from maven_jax.simulator import Simulator, State
+from maven_jax.xla import jit
 
 
 def initial_state(episode: ip.Episode) -> State:
@@ -60,7 +61,7 @@ def constant_velocity(episode: ip.Episode, num_steps: int) -> tuple[np.ndarray, 
     return np.stack(out), np.repeat(episode.fields[1:2], num_steps, axis=0)
 
 
-@jax.jit
+@jit
 def _fit_steps(scene, script) -> jnp.ndarray:
     """[T-1,V,3] the scripted fit (`features.scripted_fit`) of each step of a script [T,V,3]."""
     return jax.vmap(lambda a, b: features.scripted_fit(scene, a, b))(script[:-1], script[1:])
@@ -113,7 +114,7 @@ class Errors(NamedTuple):
 def batched_rollout(sim: Simulator):
     """Jitted rollout of a stack of trajectories of one bucket: (variables, scenes [B,...],
     states [B,...], kinematic positions [B,T,V,3]) -> (Trajectory [B,T,...], RolloutInfo [B,T])."""
-    return jax.jit(jax.vmap(sim.rollout, in_axes=(None, 0, 0, 0)))
+    return jit(jax.vmap(sim.rollout, in_axes=(None, 0, 0, 0)))
 
 
 def stack(trees):

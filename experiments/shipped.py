@@ -30,6 +30,7 @@ from experiments.layout import (
 )
 from maven_jax import data
 from maven_jax.data import META_NAME, Dataset, NodeType
+from maven_jax.xla import jit
 
 PRETRAINED = "pretrained:"
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
@@ -50,7 +51,7 @@ class Run(NamedTuple):
     variables: dict
     step: int
     stats: dict  # `size_stats` of its training split
-    rollout: Any  # jax.jit(sim.rollout), kept so that scenes of one shape compile once
+    rollout: Any  # jit(sim.rollout), kept so that scenes of one shape compile once
     ranges: dict | None  # its training inputs' ranges (`experiments.ood`); None: not recorded
 
 
@@ -98,7 +99,7 @@ def open_run(run: str | Path, step: int | None = None) -> Run:
              else size_stats(ds.split("train")))
     ranges = (ood.read_ranges(path) if data_dir is not None  # packed: only what was shipped
               else ood.run_ranges(path, sim, config, ds, spec, progress=False))
-    return Run(path, config, ds, spec, sim, variables, int(step), stats, jax.jit(sim.rollout),
+    return Run(path, config, ds, spec, sim, variables, int(step), stats, jit(sim.rollout),
                ranges)
 
 

@@ -79,6 +79,7 @@ from experiments.processes import process0, sync_processes
 from maven_jax.cache import enable_compilation_cache
 from maven_jax.data import META_NAME, Dataset, DatasetError, atomic_write
 from maven_jax.simulator import DataSpec, Simulator
+from maven_jax.xla import jit
 
 POSITIVE_TRAIN_KEYS = ("steps", "batch_size", "log_every", "checkpoint_every", "keep")
 WARMUP_STREAM, TRAIN_STREAM, VALID_STREAM = 1, 0, 2
@@ -165,7 +166,7 @@ def make_train_step(sim: Simulator, tx: optax.GradientTransformation, ema_decay:
         state = ema_update(state.replace(params=params, opt_state=opt_state), ema_decay)
         return state.replace(step=state.step + 1), metrics
 
-    return jax.jit(step, donate_argnums=0)
+    return jit(step, donate_argnums=0)
 
 
 def make_warmup_step(sim: Simulator):
@@ -176,13 +177,13 @@ def make_warmup_step(sim: Simulator):
         body = lambda n, x: (sim.update_normalizers(n, *x), None)
         return jax.lax.scan(body, norm, (batch.scene, batch.sample, keys))[0]
 
-    return jax.jit(warm)
+    return jit(warm)
 
 
 def make_valid_loss(sim: Simulator):
     """Jitted (state, batch) -> mean one-step loss; `sim` should have noise_std = 0."""
-    return jax.jit(lambda state, batch: _batch_loss(sim, eval_params(state), state.norm, batch,
-                                                    jax.random.PRNGKey(0))[0])
+    return jit(lambda state, batch: _batch_loss(sim, eval_params(state), state.norm, batch,
+                                                jax.random.PRNGKey(0))[0])
 
 
 def _scalars(metrics: dict) -> dict:

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from maven_jax.geometry import cross
+from maven_jax.xla import jit
 
 METHODS = ("dense", "grid")
 _TINY = 1e-30
@@ -284,7 +285,7 @@ def _search(lo, hi, body, tables: Tables, radius, capacity, config: SearchConfig
     )
 
 
-@functools.partial(jax.jit, static_argnames=("capacity", "config"))
+@functools.partial(jit, static_argnames=("capacity", "config"))
 def find_facet_contacts(scene, pos: jnp.ndarray, radius, capacity: int,
                         config: SearchConfig = DEFAULT_SEARCH) -> ContactPairs:
     """Facet pairs (receiver deformable boundary facet, sender facet of another body) whose
@@ -298,7 +299,7 @@ def find_facet_contacts(scene, pos: jnp.ndarray, radius, capacity: int,
                    capacity, config, exact)
 
 
-@functools.partial(jax.jit, static_argnames=("capacity", "config"))
+@functools.partial(jit, static_argnames=("capacity", "config"))
 def find_world_edges(scene, pos: jnp.ndarray, radius, capacity: int,
                      config: SearchConfig = DEFAULT_SEARCH) -> ContactPairs:
     """Vertex pairs (receiver: contact vertex of a deformable body, sender: contact vertex of

@@ -9,7 +9,9 @@ rollout are the same for every model.
 
     sim = Simulator(model_config("maven"), DataSpec(fields=("stress",), ...))
     variables = sim.init(rng, scene, sample)
-    traj, info = jax.jit(sim.rollout)(variables, scene, initial_state, kinematic_positions)
+    traj, info = jit(sim.rollout)(variables, scene, initial_state, kinematic_positions)
+
+(`maven_jax.xla.jit`: `jax.jit` with the project's compiler options; `jax.jit` works too.)
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from maven_jax.nn import (
 )
 from maven_jax.scene import Scene
 from maven_jax.types import PHYSICAL_FIELDS, NodeType
+from maven_jax.xla import jit
 
 TARGETS = ("velocity", "acceleration", "fit")  # see ModelConfig.target
 # Each contact search: (function, DataSpec radius, Scene capacity attribute).
@@ -240,7 +243,7 @@ class Simulator:
     def init(self, rng: jax.Array, scene: Scene, sample: Sample) -> dict:
         """{"params": model parameters, "norm": empty normaliser statistics} (jitted inside)."""
         self._check(scene, sample)
-        return jax.jit(self._init)(rng, scene, sample)
+        return jit(self._init)(rng, scene, sample)
 
     def _init(self, rng: jax.Array, scene: Scene, sample: Sample) -> dict:
         wp = sample.world_pos

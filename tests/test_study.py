@@ -191,6 +191,41 @@ def test_maven_against_mgn_takes_each_familys_recipe_rows(tmp_path):
     assert "| dp | `maven+recipe`, `mgn+recipe`: not both trained yet |" in section
 
 
+def test_runs_beyond_the_budget_draw_the_recipe_rows_longer_curves(tmp_path):
+    """Only the recipe rows' runs with more steps than the family's budget are long runs; each
+    is listed beside the same row and seed at the budget, with its lowest validation error and
+    where, its test errors and MAVEN / MGN at the same budget, and drawn."""
+    def rec(model, steps, seed, pos50, pos_all, valid, variant="recipe"):
+        checkpoints = range(steps // len(valid), steps + 1, steps // len(valid))
+        return dict(_record(model, seed, pos50, pos_all), dataset="dp", train_steps=steps,
+                    variant=variant, overrides=["a=1"],
+                    curve=[[0.1 * k, v] for k, v in enumerate(valid)],
+                    score_curve=[[s, 0.5] for s in checkpoints])
+    budget = [rec("maven", 10, 0, 3.0, 6.0, [9.0, 5.0]), rec("mgn", 10, 0, 2.0, 4.0, [8.0, 4.0]),
+              rec("maven", 10, 1, 1.0, 1.0, [1.0, 1.0])]
+    long = [rec("maven", 40, 0, 1.5, 3.0, [9.0, 2.0, 2.5, 3.0]),
+            rec("mgn", 40, 0, 2.0, 6.0, [8.0, 4.0, 3.0, 3.5])]
+    results = tmp_path / "study"
+    results.mkdir()
+    for r in [*budget, *long, rec("mgn", 40, 0, 1.0, 1.0, [1.0, 1.0], variant="other")]:
+        name = study.run_name("dp", r["model"], "small", r["train_steps"], r["seed"], False,
+                              r["variant"])
+        (results / f"{name}.json").write_text(json.dumps(r))
+    studies = {"dp": {"commands": [], "preset": "small", "steps": 10}}
+    found = study.long_records(results, studies)
+    assert [(r["model"], r["train_steps"]) for r in found] == [("maven", 40), ("mgn", 40)]
+    assert study.step_curve(found[0]) == [(10, 9.0), (20, 2.0), (30, 2.5), (40, 3.0)]
+    section = "\n".join(study.long_section(found, budget, "long.png"))
+    rows = [line for line in section.splitlines() if line.startswith("| dp |")]
+    assert rows == ["| dp | `maven+recipe` | 10 | 0 | 5.00 (10) | 3.00 | 6.00 | 1.50 / 1.50 |",
+                    "| dp | `mgn+recipe` | 10 | 0 | 4.00 (10) | 2.00 | 4.00 |  |",
+                    "| dp | `maven+recipe` | 40 | 0 | 2.00 (20) | 1.50 | 3.00 | 0.75 / 0.50 |",
+                    "| dp | `mgn+recipe` | 40 | 0 | 3.00 (30) | 2.00 | 6.00 |  |"]
+    assert "![validation rollout error vs training steps, beyond the budget](long.png)" in section
+    assert study.plot_long_curves(found, budget, tmp_path / "long.png").stat().st_size > 0
+    assert study.long_section([], budget, None) == []
+
+
 def test_a_variant_is_a_row_of_its_own_after_its_base_row(tmp_path):
     """`--variant NAME --overrides ...` runs: a row `model[+fit]+NAME` after the row without
     the variant, compared with the fit rows when it has the fit, its overrides listed."""

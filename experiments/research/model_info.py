@@ -22,6 +22,7 @@ from experiments import rollouts
 from experiments.research.benchmark import scenes
 from maven_jax.models import REGISTRY, get_model
 from maven_jax.simulator import Simulator, model_config
+from maven_jax.xla import jit
 
 FAMILY = "mbd"
 
@@ -40,7 +41,7 @@ def model_info(name: str, ep: ip.Episode, layers: int, scan: bool) -> dict:
     variables = sim.init(jax.random.PRNGKey(0), ep.scene, sample)
     state, nxt = rollouts.initial_state(ep), ep.world_pos[2]
     t0 = time.perf_counter()
-    step = jax.jit(sim.step).lower(variables, ep.scene, state, nxt).compile()
+    step = jit(sim.step).lower(variables, ep.scene, state, nxt).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(step(variables, ep.scene, state, nxt))
     t0 = time.perf_counter()

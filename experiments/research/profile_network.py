@@ -32,6 +32,7 @@ import optax
 from experiments import factory, train
 from experiments import input_pipeline as ip
 from experiments.research.benchmark import records, scenes, timing
+from maven_jax.xla import jit
 
 _DOT = re.compile(r"^(ynn_fusion|dot)(\.\d+)?$")
 _RUNTIME = ("ThunkExecutor", "$", "Pjit", "Slinky", "CommonPjRt", "ParseArguments", "Handle",
@@ -85,14 +86,14 @@ def train_parts(sim, variables: dict, ep: ip.Episode, batch_size: int, repeats: 
     windows = np.array([[0, 1 + t % (ep.num_frames - 2)] for t in range(batch_size)])
     batch = jax.device_put(ip.make_batch([ep], windows))
     rng = jax.random.PRNGKey(0)
-    inputs = jax.jit(jax.vmap(lambda scene, s: sim.network_inputs(
+    inputs = jit(jax.vmap(lambda scene, s: sim.network_inputs(
         variables, scene, s.world_pos[0], s.world_pos[1], s.world_pos[2], s.fields[0])[0]))
     x = inputs(batch.scene, batch.sample)
     forward = lambda p, x: jax.vmap(lambda xi: sim.network.apply({"params": p}, *xi))(x)
-    net = jax.jit(forward)
+    net = jit(forward)
     summed = lambda p, x: (sum(jnp.sum(o) for o in forward(p, x)),
                            jnp.zeros(jax.tree_util.tree_leaves(x)[0].shape[0]))
-    net_grad = jax.jit(lambda p, x: train.microbatched_value_and_grad(summed, p, x, microbatch)[1])
+    net_grad = jit(lambda p, x: train.microbatched_value_and_grad(summed, p, x, microbatch)[1])
     loss = lambda p: train._batch_loss(sim, p, variables["norm"], batch, rng)[0]
     loss_grad = lambda p: train._batch_value_and_grad(sim, p, variables["norm"], batch, rng,
                                                       microbatch)
@@ -107,8 +108,8 @@ def train_parts(sim, variables: dict, ep: ip.Episode, batch_size: int, repeats: 
     params = variables["params"]
     parts = {"features + contact search": (inputs, batch.scene, batch.sample),
              "network forward": (net, params, x), "network gradient": (net_grad, params, x),
-             "loss": (jax.jit(loss), params),
-             "loss value and gradient": (jax.jit(loss_grad), params),
+             "loss": (jit(loss), params),
+             "loss value and gradient": (jit(loss_grad), params),
              "whole training step": (whole_step,)}
     ms = {k: 1e3 * timing.median_time(fn, *a, repeats=repeats) for k, (fn, *a) in parts.items()}
     return ms, net_grad, (params, x)
@@ -136,7 +137,7 @@ def main(argv=None) -> None:
             print(f"{t:8.1f} ms  {part}")
     else:
         args = (variables["params"], timing.network_inputs(sim, variables, ep))
-        net = jax.jit(lambda params, x: sim.network.apply({"params": params}, *x))
+        net = jit(lambda params, x: sim.network.apply({"params": params}, *x))
     total = op_times(net, args, a.calls)
     sources = op_sources(net.lower(*args).compile().as_text())
     dots = sum(us for op, us in total.items() if _DOT.match(op))

@@ -377,6 +377,96 @@ def plot_curves(records: Sequence[dict], out: Path) -> Path | None:
     return out
 
 
+LONG_CURVE_PLOT = "study_long_curve.png"
+
+
+def long_records(results: Path, studies: dict[str, dict]) -> list[dict]:
+    """Per family the result records of its recipe rows (RECIPE_ROWS) trained for more steps
+    than its study budget: the runs of the longer learning curves (issue: one seed is enough
+    for a curve)."""
+    out = []
+    for dataset, st in studies.items():
+        for path in sorted(results.glob(f"{dataset}-*-{st['preset']}-*-s*.json")):
+            r = json.loads(path.read_text())
+            if (r["train_steps"] > st["steps"] and RECIPE_ROWS.get(dataset) ==
+                    label("", r.get("scripted_fit", False), r.get("variant", ""))):
+                out.append(r)
+    return out
+
+
+def step_curve(r: dict) -> list[tuple[int, float]]:
+    """[(step, validation whole-rollout pos RMSE x10³)] of a run's checkpoints (its `curve` and
+    `score_curve` come from the same log entries, in order)."""
+    return [(step, err) for (step, _), (_, err) in zip(r["score_curve"], r["curve"])]
+
+
+def curve_partners(long: Sequence[dict], records: Sequence[dict]) -> list[dict]:
+    """The study-budget runs of the long runs' rows and seeds, to draw beside them."""
+    keys = {(r["dataset"], r["model"], r.get("variant", ""), r["seed"]) for r in long}
+    return [r for r in records
+            if (r["dataset"], r["model"], r.get("variant", ""), r["seed"]) in keys]
+
+
+def plot_long_curves(long: Sequence[dict], records: Sequence[dict], out: Path) -> Path | None:
+    """Validation rollout error against training steps, one panel per family: each long run
+    (solid) and the same row and seed at the study budget (dashed)."""
+    families = sorted({r["dataset"] for r in long}, key=list(RECIPE_ROWS).index)
+    if not families:
+        return None
+    fig, axes = plt.subplots(1, len(families), figsize=(6 * len(families), 4), squeeze=False)
+    for ax, dataset in zip(axes[0], families):
+        runs = [r for r in (*long, *curve_partners(long, records)) if r["dataset"] == dataset]
+        for r in sorted(runs, key=lambda r: (r["model"], -r["train_steps"])):
+            steps, err = zip(*step_curve(r))
+            color = f"C{sorted({x['model'] for x in runs}).index(r['model'])}"
+            is_long = r["train_steps"] > min(x["train_steps"] for x in runs)
+            ax.plot(steps, err, "o-" if is_long else "s--", ms=3, lw=1, color=color,
+                    label=f"{r['model']}, {r['train_steps']} steps, seed {r['seed']}")
+            best = min(step_curve(r), key=lambda e: e[1])
+            ax.plot(*best, "*", ms=10, color=color)
+        ax.set_title(f"{dataset} (`{RECIPE_ROWS[dataset]}`; star: the lowest)")
+        ax.set_xlabel("training step")
+        ax.set_ylabel("validation rollout pos RMSE (x10³)")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def long_section(long: Sequence[dict], records: Sequence[dict], plot: str | None) -> list[str]:
+    """The longer learning curves: per family and run its budget, its lowest validation error
+    and where, its test errors, and MAVEN / MGN at each budget."""
+    if not long:
+        return []
+    lines = ["## Learning curves beyond the budget", "",
+             "One seed per row (a curve, not a result): each family's recipe rows trained for "
+             "a multiple of the study budget, beside the same row and seed at the budget. The "
+             "learning rate decays over each run's own steps, so a long run's early checkpoints "
+             "are not the budget run's. Validation: whole rollouts of the validation split; "
+             "test: the checkpoint with the lowest validation score, position RMSE x10³.", "",
+             "| family | row | steps | seed | lowest validation error (step) | test pos 50 | "
+             "test pos ALL | MAVEN / MGN, 50 / ALL |", "| --- " * 8 + "|"]
+    runs = [*long, *curve_partners(long, records)]
+    for r in sorted(runs, key=lambda r: (list(RECIPE_ROWS).index(r["dataset"]),
+                                         r["train_steps"], r["model"] != "maven")):
+        step, err = min(step_curve(r), key=lambda e: e[1])
+        other = [x for x in runs if x["dataset"] == r["dataset"] and x["seed"] == r["seed"]
+                 and x["train_steps"] == r["train_steps"] and x["model"] == "mgn"]
+        ratio = (" / ".join(f"{r[k]['pos'] / other[0][k]['pos']:.2f}"
+                            for k in ("rmse_50", "rmse_all"))
+                 if r["model"] == "maven" and other else "")
+        row = label(r["model"], r.get("scripted_fit", False), r.get("variant", ""))
+        lines.append(f"| {r['dataset']} | `{row}` | {r['train_steps']} | {r['seed']} | "
+                     f"{err:.2f} ({step}) | {_sig([r['rmse_50']['pos']])} | "
+                     f"{_sig([r['rmse_all']['pos']])} | {ratio} |")
+    if plot:
+        lines += ["", f"![validation rollout error vs training steps, beyond the budget]({plot})"]
+    return lines
+
+
 def validation_score(rs: Sequence[dict]) -> float | None:
     """Mean over seeds of the chosen checkpoint's validation score (the lowest of each run's
     `score_curve`); None when a run has no score curve (older result files)."""
@@ -543,14 +633,16 @@ def recipe_section(records: Sequence[dict], studies: dict[str, dict]) -> list[st
     return lines
 
 
-def markdown(records: Sequence[dict], studies: dict[str, dict], plot: str | None) -> str:
-    """docs/study.md: each family's default, the families side by side, then one section per
-    family (`studies`: {family: {"commands", "preset", "steps"}}, the budget and commands of
-    each family's study)."""
+def markdown(records: Sequence[dict], studies: dict[str, dict], plot: str | None,
+             long: Sequence[dict] = (), long_plot: str | None = None) -> str:
+    """docs/study.md: each family's default, MAVEN against MGN (and its longer curves), the
+    families side by side, then one section per family (`studies`: {family: {"commands",
+    "preset", "steps"}}, the budget and commands of each family's study)."""
     lines = ["# Seeded study", "",
              "Generated by `python -m experiments.research.study` from `docs/study/*.json`; do "
              "not edit by hand.", "", *current_section(records, studies), "",
-             *recipe_section(records, studies), "", *table1_section(records)]
+             *recipe_section(records, studies), "", *long_section(long, records, long_plot),
+             "", *table1_section(records)]
     if plot:
         lines += ["", f"![validation rollout error vs training minutes, per family]({plot})"]
     for dataset, study in studies.items():
@@ -582,11 +674,15 @@ def studied_records(results: Path, studies: dict[str, dict]) -> list[dict]:
 def write_report(records: Sequence[dict], docs: Path, studies: dict[str, dict],
                  command: str = "python -m experiments.research.study") -> None:
     """docs/study.json (schema: docs/metrics.md; `provenance`: the command, commit and the hash
-    of the CODE the page describes) and docs/study.md (+ docs/study_curve.png)."""
+    of the CODE the page describes) and docs/study.md (+ docs/study_curve.png and, with runs
+    beyond a budget, docs/study_long_curve.png)."""
     study = {**study_json(records, studies), "provenance": provenance.record(CODE, command)}
     (docs / "study.json").write_text(json.dumps(study, indent=1) + "\n")
     plot = plot_curves(records, docs / CURVE_PLOT)
-    (docs / "study.md").write_text(markdown(records, studies, plot.name if plot else None))
+    long = long_records(docs / "study", studies)
+    long_plot = plot_long_curves(long, records, docs / LONG_CURVE_PLOT)
+    (docs / "study.md").write_text(markdown(records, studies, plot.name if plot else None,
+                                            long, long_plot.name if long_plot else None))
 
 
 def recorded_studies(docs: Path) -> dict[str, dict]:

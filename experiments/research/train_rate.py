@@ -3,9 +3,13 @@
 Both run alternately on one machine; steps/s are read from each run's log.
 
     python -m experiments.research.train_rate --before model.scan_unroll=1 [--after ...] [--pairs 3]
+        [--before-env NAME=VALUE ...] [--after-env NAME=VALUE ...]
         [--steps 60] [--dataset mbd] [--model maven] [--preset small] [--data data/mbd]
         [--runs runs/train_rate]
         [--out docs/train_rate.json]
+
+(`--before-env MAVEN_JAX_XLA_DEFAULTS=1`: the before runs compile with XLA's own defaults,
+`maven_jax.xla`.)
 
 Runs before, after, before, after, ... (`--pairs` of each) so that a drift in the machine's
 speed falls on both sides, each a fresh process training `--steps` steps without evaluation.
@@ -66,6 +70,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="config overrides of the 'before' runs (without --config.)")
     p.add_argument("--after", nargs="*", default=[], metavar="KEY=VALUE",
                    help="config overrides of the 'after' runs (default: none, the defaults)")
+    p.add_argument("--before-env", nargs="*", default=[], metavar="NAME=VALUE",
+                   help="environment variables set for the 'before' runs")
+    p.add_argument("--after-env", nargs="*", default=[], metavar="NAME=VALUE",
+                   help="environment variables set for the 'after' runs")
     p.add_argument("--pairs", type=int, default=3)
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--dataset", default=DEFAULTS["dataset"], help=f"one of {known('dataset')}")
@@ -84,14 +92,21 @@ def parse_args(argv=None) -> argparse.Namespace:
     if a.steps < 20 or a.pairs < 1:
         raise SystemExit("--steps must be at least 20 (two logged intervals) and --pairs >= 1")
     a.data = a.data or default_data_dir(a.dataset)
+    for name in ("before_env", "after_env"):
+        bad = [e for e in getattr(a, name) if "=" not in e or e.startswith("=")]
+        if bad:
+            raise SystemExit(f"--{name.replace('_', '-')} {bad[0]!r}: give NAME=VALUE")
+        setattr(a, name, dict(e.split("=", 1) for e in getattr(a, name)))
     return a
 
 
 def main(argv=None) -> None:
     a = parse_args(argv)
     sides = {"before": a.before, "after": a.after}
+    envs = {"before": a.before_env, "after": a.after_env}
     rates = {side: [] for side in sides}
-    commands = {side: shlex.join([Path(sys.executable).name, *train_command(
+    commands = {side: shlex.join([*(f"{k}={v}" for k, v in envs[side].items()),
+                                  Path(sys.executable).name, *train_command(
         a.dataset, a.model, a.preset, a.steps, a.data, a.runs / side, o)])
         for side, o in sides.items()}
     for i in range(a.pairs):
@@ -100,7 +115,7 @@ def main(argv=None) -> None:
             shutil.rmtree(run, ignore_errors=True)
             t0 = time.perf_counter()
             cmd = train_command(a.dataset, a.model, a.preset, a.steps, a.data, run, overrides)
-            done = subprocess.run([sys.executable, *cmd])
+            done = subprocess.run([sys.executable, *cmd], env={**os.environ, **envs[side]})
             if done.returncode:
                 raise SystemExit(f"{run}: training exited with {done.returncode}")
             rates[side].append(run_rate(run))
@@ -110,9 +125,9 @@ def main(argv=None) -> None:
     result = {
         "dataset": a.dataset, "model": a.model, "preset": a.preset, "steps": a.steps,
         "pairs": a.pairs,
-        "before": {"overrides": a.before, "command": commands["before"],
+        "before": {"overrides": a.before, "env": a.before_env, "command": commands["before"],
                    "steps_per_s": rates["before"], "median": median["before"]},
-        "after": {"overrides": a.after, "command": commands["after"],
+        "after": {"overrides": a.after, "env": a.after_env, "command": commands["after"],
                   "steps_per_s": rates["after"], "median": median["after"]},
         "speedup": median["after"] / median["before"],
         "pairs_faster": sum(b > f for f, b in zip(rates["before"], rates["after"])),

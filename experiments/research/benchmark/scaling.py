@@ -41,6 +41,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from maven_jax.xla import jit
+
 # The source files the study times: its JSON records their hash (`provenance`), and
 # `experiments.research.docs_check` reports the JSON as stale once they change.
 CODE = ("maven_jax/**/*.py", "data_tools/fem/*.py", "data_tools/scenes/mbd.py")
@@ -141,7 +143,7 @@ def data_pairs(sim, ep) -> dict:
     if not sim.capacity(ep.scene):
         return {"mean": 0.0, "max": 0, "overflow_frames": 0}
 
-    @jax.jit
+    @jit
     def counts(scene, frames):
         def one(pos):
             c = sim.contacts(scene, pos)

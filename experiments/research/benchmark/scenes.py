@@ -19,6 +19,7 @@ from maven_jax import scene as scene_lib
 from maven_jax.data import NodeType
 from maven_jax.mesh import boundary_facets
 from maven_jax.simulator import DataSpec, Simulator
+from maven_jax.xla import jit
 
 
 class BenchScene(NamedTuple):
@@ -191,4 +192,4 @@ def init_variables(sim: Simulator, ep: ip.Episode, seed: int = 0) -> dict:
         norm = sim.update_normalizers(variables["norm"], scene, sample, k_norm)
         return {"params": variables["params"], "norm": norm}
 
-    return jax.jit(init)(jax.random.PRNGKey(seed), ep.scene, ip.sample_at(ep, 1))
+    return jit(init)(jax.random.PRNGKey(seed), ep.scene, ip.sample_at(ep, 1))

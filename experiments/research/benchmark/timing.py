@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from experiments import input_pipeline as ip
 from experiments import rollouts
 from maven_jax.simulator import Simulator
+from maven_jax.xla import jit
 
 # Dense-matmul probe shapes (m, k, n): MAVEN's layer shapes and the large square compute limit.
 MATMUL_SHAPES = {"layer_4096x384x96": (4096, 384, 96), "layer_2000x192x96": (2000, 192, 96),
@@ -34,7 +35,7 @@ class Compiled(NamedTuple):
 def compile_fn(fn: Callable, *args, donate_argnums=()) -> Compiled:
     """jit + lower + compile `fn` for `args`; wall time, XLA FLOPs and peak memory."""
     t0 = time.perf_counter()
-    compiled = jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile()
+    compiled = jit(fn, donate_argnums=donate_argnums).lower(*args).compile()
     compile_s = time.perf_counter() - t0
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list | tuple) else cost
@@ -112,7 +113,7 @@ def network_inputs(sim: Simulator, variables: dict, ep: ip.Episode):
     """The normalised model arguments of the first rollout step (what the network consumes)."""
     state, nxt = rollouts.initial_state(ep), ep.world_pos[2]
     inputs = lambda v, scene, *a: sim.network_inputs(v, scene, *a)[0]
-    return jax.jit(inputs)(variables, ep.scene, state.prev_pos, state.pos, nxt, state.fields)
+    return jit(inputs)(variables, ep.scene, state.prev_pos, state.pos, nxt, state.fields)
 
 
 def rollout_inputs(ep: ip.Episode, steps: int):
