@@ -84,7 +84,10 @@ def check_study(root: Path) -> list[str]:
         problems.append("docs/study.json: out of step with docs/study/*.json; regenerate with "
                         "`python -m experiments.research.study --report-only`")
     plot = study.CURVE_PLOT if study.curve_panels(records) else None
-    problems += out_of_step(docs / "study.md", study.markdown(records, studies, plot), root,
+    long = study.long_records(docs / "study", studies)
+    long_plot = study.LONG_CURVE_PLOT if long else None
+    problems += out_of_step(docs / "study.md",
+                            study.markdown(records, studies, plot, long, long_plot), root,
                             "docs/study.json and docs/study/*.json")
     return problems + stale(path, saved, root, "regenerate with `python -m "
                             "experiments.research.study --report-only` (after retraining the rows "
