@@ -424,7 +424,7 @@ def plot_long_curves(long: Sequence[dict], records: Sequence[dict], out: Path) -
                     label=f"{r['model']}, {r['train_steps']} steps, seed {r['seed']}")
             best = min(step_curve(r), key=lambda e: e[1])
             ax.plot(*best, "*", ms=10, color=color)
-        ax.set_title(f"{dataset} (`{RECIPE_ROWS[dataset]}`; star: the lowest)")
+        ax.set_title(f"{dataset}, rows {RECIPE_ROWS[dataset]} (star: the lowest)")
         ax.set_xlabel("training step")
         ax.set_ylabel("validation rollout pos RMSE (x10³)")
         ax.set_yscale("log")
