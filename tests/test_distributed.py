@@ -16,15 +16,17 @@ import jax
 import numpy as np
 import pytest
 from conftest import ROOT, TRAIN_CLI, run_train, train_env
-from test_train import DP_PARAM_ATOL, _final_state, _train_losses
+from test_train import DP_LOSS_RTOL, DP_PARAM_ATOL, _final_state, _train_losses
 
 from experiments import layout, train
 
 # Two processes vs one: the same global batch, its mean reduced across the two devices in
 # another order (gloo all-reduce): the round-off of two local devices. Measured over 30 steps:
-# loss curves within 1.5e-7 relative, parameters within 3e-6 absolute (the 2-process run and its
+# loss curves within 1.5e-7 relative with XLA's default fusions, one step of 30 1.4e-5 apart
+# without YNNPACK fusions (`maven_jax.xla`; test_train's DP_LOSS_RTOL), parameters within 3e-6
+# absolute (the 2-process run and its
 # 1-process resume alike); the parameter bound is test_train's DP_PARAM_ATOL.
-DIST_LOSS_RTOL = 1e-5
+DIST_LOSS_RTOL = DP_LOSS_RTOL
 
 
 def free_port() -> int:

@@ -26,10 +26,12 @@ from maven_jax.data import Dataset
 from maven_jax.simulator import DataSpec
 
 # 2 devices vs 1: the batch mean is reduced in another order. Measured over 30 steps: loss
-# curves within 3e-7 relative. Parameters: within 2e-5 absolute, the largest gap in a bias that
-# feeds a softmax (its gradient is zero up to round-off, which Adam's normalisation scales up to
-# lr-sized steps); everything else within 1e-6.
-DP_LOSS_RTOL = 1e-5
+# curves within 3e-7 relative with XLA's default fusions; compiled without YNNPACK fusions
+# (`maven_jax.xla`) one step of 30 is 1.4e-5 apart, the others within 4e-6 (Adam scales the
+# round-off up), so the bound is 1e-4. Parameters: within 2e-5 absolute, the largest gap in a
+# bias that feeds a softmax (its gradient is zero up to round-off, which Adam's normalisation
+# scales up to lr-sized steps); everything else within 1e-6.
+DP_LOSS_RTOL = 1e-4
 DP_PARAM_ATOL = 5e-5
 
 
