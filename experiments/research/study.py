@@ -340,6 +340,23 @@ def family_section(records: Sequence[dict], commands: Sequence[str]) -> list[str
 CURVE_PLOT = "study_curve.png"
 
 
+def _style(ax, title: str, xlabel: str) -> None:
+    """A learning-curve panel's title, axes (validation rollout error, log scale) and legend."""
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("validation rollout pos RMSE (x10³)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+
+
+def _save(fig, out: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def curve_panels(records: Sequence[dict]) -> dict[str, dict[str, list[dict]]]:
     """{family: {row: records}} of the CURVE_MODELS runs with a curve (label before the first
     `+variant` part): the panels of the learning-curve plot (none: no plot)."""
@@ -365,16 +382,8 @@ def plot_curves(records: Sequence[dict], out: Path) -> Path | None:
                 minutes, err = zip(*r["curve"])
                 ax.plot(minutes, err, "o-", ms=2, lw=1, color=f"C{k % 10}",
                         label=model if j == 0 else None, alpha=0.8)
-        ax.set_title(dataset)
-        ax.set_xlabel("training minutes")
-        ax.set_ylabel("validation rollout pos RMSE (x10³)")
-        ax.set_yscale("log")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+        _style(ax, dataset, "training minutes")
+    return _save(fig, out)
 
 
 LONG_CURVE_PLOT = "study_long_curve.png"
@@ -424,16 +433,8 @@ def plot_long_curves(long: Sequence[dict], records: Sequence[dict], out: Path) -
                     label=f"{r['model']}, {r['train_steps']} steps, seed {r['seed']}")
             best = min(step_curve(r), key=lambda e: e[1])
             ax.plot(*best, "*", ms=10, color=color)
-        ax.set_title(f"{dataset}, rows {RECIPE_ROWS[dataset]} (star: the lowest)")
-        ax.set_xlabel("training step")
-        ax.set_ylabel("validation rollout pos RMSE (x10³)")
-        ax.set_yscale("log")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+        _style(ax, f"{dataset}, rows {RECIPE_ROWS[dataset]} (star: the lowest)", "training step")
+    return _save(fig, out)
 
 
 def long_section(long: Sequence[dict], records: Sequence[dict], plot: str | None) -> list[str]:

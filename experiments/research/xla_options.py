@@ -25,7 +25,7 @@ from experiments.device import device_name
 from experiments.research.benchmark.records import fitted_episode, init_variables, simulator
 from experiments.research.benchmark.scenes import SCENES
 from experiments.research.benchmark.timing import rollout_inputs
-from maven_jax.xla import compiler_options
+from maven_jax.xla import compiler_options, jit
 
 
 def paired(model: str, scene: str, steps: int, repeats: int) -> dict:
@@ -36,8 +36,7 @@ def paired(model: str, scene: str, steps: int, repeats: int) -> dict:
     variables = init_variables(sim, ep)
     state, kinematic = rollout_inputs(ep, steps)
     args = jax.device_put((variables, ep.scene, state, kinematic))
-    programs = {"defaults": jax.jit(sim.rollout),
-                "options": jax.jit(sim.rollout, compiler_options=compiler_options() or None)}
+    programs = {"defaults": jax.jit(sim.rollout), "options": jit(sim.rollout)}
     outputs = {k: jax.block_until_ready(f(*args)) for k, f in programs.items()}
     times: dict[str, list[float]] = {k: [] for k in programs}
     for _ in range(repeats):
