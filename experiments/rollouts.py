@@ -67,6 +67,16 @@ def _fit_steps(scene, script) -> jnp.ndarray:
     return jax.vmap(lambda a, b: features.scripted_fit(scene, a, b))(script[:-1], script[1:])
 
 
+def _fit_of_script(scene, script: np.ndarray) -> np.ndarray:
+    """`_fit_steps` of a script [T,V,3], its time axis padded with its last frame (steps that
+    do not move) to a power of two, so that trajectories of different lengths share one compiled
+    program per padded scene instead of one each."""
+    steps = script.shape[0] - 1
+    pad = max(16, 1 << (steps - 1).bit_length()) - steps
+    padded = np.concatenate([script, np.repeat(script[-1:], pad, axis=0)])
+    return np.asarray(_fit_steps(scene, padded))[:steps]
+
+
 def scripted_fit(episode: ip.Episode, num_steps: int) -> tuple[np.ndarray, np.ndarray]:
     """Reference rollout without a model: each step every NORMAL vertex moves by its body's
     affine least-squares fit, in rest coordinates, of the body's kinematic vertices' prescribed
@@ -74,7 +84,7 @@ def scripted_fit(episode: ip.Episode, num_steps: int) -> tuple[np.ndarray, np.nd
     vertices follow the script, fields stay at frame 1."""
     normal = normal_mask(episode.scene)[:, None]
     script = np.concatenate([episode.world_pos[1:2], scripted_positions(episode, num_steps)])
-    moved = episode.world_pos[1] + np.cumsum(np.asarray(_fit_steps(episode.scene, script)), 0)
+    moved = episode.world_pos[1] + np.cumsum(_fit_of_script(episode.scene, script), 0)
     return (np.where(normal, moved, script[1:]),
             np.repeat(episode.fields[1:2], num_steps, axis=0))
 

@@ -157,6 +157,24 @@ def test_scripted_fit_is_exact_on_affine_motion_and_still_without_motion(setup):
                                atol=1e-6)
 
 
+def test_scripted_fit_of_different_lengths_shares_one_program(setup):
+    """The fit's time axis is padded to a power of two with steps that do not move: the padded
+    result is the unpadded one, and once a script of 7 steps has compiled, one of 5 steps (the
+    same padded length) compiles nothing."""
+    _, eps, _ = setup
+    ep = eps[0]
+    rng = np.random.default_rng(5)
+    script = (ep.world_pos[1] + np.cumsum(1e-3 * rng.standard_normal((8, *ep.world_pos.shape[1:])),
+                                          0)).astype(np.float32)
+    np.testing.assert_allclose(rollouts._fit_of_script(ep.scene, script),
+                               np.asarray(rollouts._fit_steps(ep.scene, script)), atol=1e-7)
+    before = rollouts._fit_steps._cache_size()
+    short = rollouts._fit_of_script(ep.scene, script[:6])
+    assert short.shape == (5, *script.shape[1:])
+    rollouts._fit_of_script(ep.scene, script)
+    assert rollouts._fit_steps._cache_size() == before
+
+
 def test_pushforward_rolls_the_model_over_the_earlier_frames(setup):
     """k pushforward frames = k model steps before the trained window: with the constant-velocity
     model (acceleration target, zero head) on uniform motion they reproduce the true frames, and

@@ -332,6 +332,27 @@ def test_rollout_semantics():
     np.testing.assert_allclose(batch.pos[1], other.pos, atol=1e-5)
 
 
+def test_maven_sees_a_tools_last_displacement_not_its_next():
+    """docs/model.md, "A tool's next motion": a facet-only tool's scripted features end in a
+    facet update that goes to cells, and a tool has none, so MAVEN's prediction for the part
+    does not change with the tool's next positions (exactly), while the tool's last
+    displacement (x^t - x^{t-1} of its vertices, the contact messages' input) does change it."""
+    sim = Simulator(model_config("maven", **SMALL), TINY_DATA)
+    variables = trained_variables(sim)
+    scene, sample = make_case(tiny_trajectory())
+    tool = np.asarray(scene.node_type) == int(NodeType.OBSTACLE)
+    free = np.asarray(scene.vertex_mask) & (np.asarray(scene.node_type) == int(NodeType.NORMAL))
+    lift = jnp.where(jnp.asarray(tool)[:, None], jnp.array([0.0, 0.0, 0.02]), 0.0)
+    step = jitted(sim, "step")
+    base, info = step(variables, scene, _state(sample), sample.world_pos[2])
+    assert int(info.num_contacts) > 0
+    later, _ = step(variables, scene, _state(sample), sample.world_pos[2] + lift)
+    np.testing.assert_array_equal(np.asarray(later.pos)[free], np.asarray(base.pos)[free])
+    earlier = _state(sample)._replace(prev_pos=sample.world_pos[0] - lift)
+    seen, _ = step(variables, scene, earlier, sample.world_pos[2])
+    assert np.abs(np.asarray(seen.pos) - np.asarray(base.pos))[free].max() > 1e-6
+
+
 def test_parameter_counts_near_paper():
     """Full-size configurations (hidden 96 / 128, 15 layers), counted with eval_shape only."""
     scene, sample = make_case(tiny_trajectory())

@@ -238,9 +238,9 @@ def test_resume_refuses_another_config_or_a_missing_flag(reference, tmp_path):
 def test_dp_and_cg_train_end_to_end_like_mbd(tmp_path, dataset, train_cli):
     """`make train DATASET=dp|cg` works the same way: generate, fit the contact capacity, train
     (the gradient 2 scenes at a time, as the `small` preset takes it), checkpoint, evaluate
-    (tiny preset, 4 steps)."""
+    (tiny preset, 4 steps; one padding bucket per split, so one training step compiles)."""
     args = ["--dataset", dataset, "--steps", "4", "--run", str(tmp_path / "run"), "--data",
-            str(tmp_path / "data"), "--config.train.microbatch=2"]
+            str(tmp_path / "data"), "--config.train.microbatch=2", "--config.data.max_buckets=1"]
     proc = train_cli(args, tmp_path / "xla", timeout=900)  # its --dataset replaces mbd
     assert proc.returncode == 0, proc.stderr[-3000:]
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
