@@ -68,11 +68,11 @@ def _fit_steps(scene, script) -> jnp.ndarray:
 
 
 def _fit_of_script(scene, script: np.ndarray) -> np.ndarray:
-    """`_fit_steps` of a script [T,V,3], its time axis padded with its last frame (steps that
-    do not move) to a power of two, so that trajectories of different lengths share one compiled
-    program per padded scene instead of one each."""
+    """`_fit_steps` of a script [T,V,3], its steps padded with still ones (its last frame
+    repeated) to the padding bucket of their count (`scene.bucket_size`), so that trajectories
+    of different lengths share a few compiled programs per padded scene instead of one each."""
     steps = script.shape[0] - 1
-    pad = max(16, 1 << (steps - 1).bit_length()) - steps
+    pad = bucket_size(steps, minimum=16) - steps
     padded = np.concatenate([script, np.repeat(script[-1:], pad, axis=0)])
     return np.asarray(_fit_steps(scene, padded))[:steps]
 

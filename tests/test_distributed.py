@@ -24,8 +24,8 @@ from experiments import layout, train
 # another order (gloo all-reduce): the round-off of two local devices. Measured over 30 steps:
 # loss curves within 1.5e-7 relative with XLA's default fusions, one step of 30 1.4e-5 apart
 # without YNNPACK fusions (`maven_jax.xla`; test_train's DP_LOSS_RTOL), parameters within 3e-6
-# absolute (the 2-process run and its
-# 1-process resume alike); the parameter bound is test_train's DP_PARAM_ATOL.
+# absolute (the 2-process run and its 1-process resume alike); the parameter bound is
+# test_train's DP_PARAM_ATOL.
 DIST_LOSS_RTOL = DP_LOSS_RTOL
 
 

@@ -158,9 +158,9 @@ def test_scripted_fit_is_exact_on_affine_motion_and_still_without_motion(setup):
 
 
 def test_scripted_fit_of_different_lengths_shares_one_program(setup):
-    """The fit's time axis is padded to a power of two with steps that do not move: the padded
-    result is the unpadded one, and once a script of 7 steps has compiled, one of 5 steps (the
-    same padded length) compiles nothing."""
+    """The fit's steps are padded with still ones to their padding bucket (16 for up to 16
+    steps): the padded result is the unpadded one, and once a script of 7 steps has compiled,
+    one of 5 steps (the same bucket) compiles nothing."""
     _, eps, _ = setup
     ep = eps[0]
     rng = np.random.default_rng(5)
