@@ -170,7 +170,9 @@ class _XdmfStream(meshio.xdmf.TimeSeriesWriter):
         self._end = 0  # where the next frame goes in the .xdmf file (its tail follows)
 
     def __enter__(self):
-        self.h5_file = h5py.File(self.h5_filename, "w")
+        # HDF5 1.8's file format: with the default (1.6) format's symbol table a writer's
+        # memory grew with the datasets written, six per frame (tests/test_io.py)
+        self.h5_file = h5py.File(self.h5_filename, "w", libver=("v108", "latest"))
         self._xdmf = open(self.filename, "wb")  # closed by `close`
         return self
 

@@ -49,7 +49,7 @@ def _scaling() -> dict:
 @pytest.fixture
 def root(tmp_path, monkeypatch):
     """A checkout with the code both pages describe and both pages written by their writers."""
-    for name in ("models/maven.py", "features.py", "simulator.py", "mesh.py"):
+    for name in ("models/maven.py", "features.py", "simulator.py", "mesh.py", "io.py"):
         (tmp_path / "maven_jax" / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / "maven_jax" / name).write_text(f"# {name}\n")
     monkeypatch.setattr(provenance, "ROOT", tmp_path)
@@ -103,13 +103,16 @@ def test_a_page_whose_json_changed_fails(root, capsys):
 
 
 def test_a_json_whose_code_hash_differs_is_stale(root):
+    (root / "maven_jax" / "io.py").write_text("# changed\n")  # timed by none
+    assert docs_check.check(root) == []
     (root / "maven_jax" / "mesh.py").write_text("# changed\n")  # timed by the benchmarks only
     line, scaling_line = docs_check.check(root)
-    assert line.startswith("docs/benchmarks.json: stale: maven_jax/**/*.py changed since an "
-                           "unrecorded commit (code sha256 ")
+    assert line.startswith("docs/benchmarks.json: stale: maven_jax/**/*.py (not maven_jax/io.py) "
+                           "changed since an unrecorded commit (code sha256 ")
     assert line.endswith("regenerate with `make bench QUICK=1`")
     assert scaling_line.startswith("docs/benchmarks_scaling.json: stale: maven_jax/**/*.py, "
-                                   "data_tools/fem/*.py, data_tools/scenes/mbd.py changed since")
+                                   "data_tools/fem/*.py, data_tools/scenes/mbd.py (not "
+                                   "maven_jax/io.py) changed since")
     assert scaling_line.endswith("regenerate with `make bench-scaling QUICK=1`")
     (root / "maven_jax" / "models" / "maven.py").write_text("# changed\n")
     study_line, _, _ = docs_check.check(root)
@@ -149,3 +152,21 @@ def test_code_hash_sees_an_added_a_renamed_and_an_edited_file(tmp_path):
     renamed = provenance.code_hash(["*.py"], tmp_path)
     (tmp_path / "a.py").write_text("x = 2\n")
     assert len({before, added, renamed, provenance.code_hash(["*.py"], tmp_path)}) == 4
+
+
+def test_a_left_out_file_is_not_hashed(tmp_path):
+    """"!pattern" leaves its files out: editing one keeps the hash, editing another changes it;
+    the hash is that of the other files alone."""
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "a.py").write_text("x = 1\n")
+    (tmp_path / "pkg" / "io.py").write_text("y = 1\n")
+    patterns = ["pkg/*.py", "!pkg/io.py"]
+    assert provenance.source_files(patterns, tmp_path) == [tmp_path / "pkg" / "a.py"]
+    before = provenance.code_hash(patterns, tmp_path)
+    (tmp_path / "pkg" / "io.py").write_text("y = 2\n")
+    assert provenance.code_hash(patterns, tmp_path) == before
+    (tmp_path / "pkg" / "a.py").write_text("x = 2\n")
+    assert provenance.code_hash(patterns, tmp_path) != before
+    (tmp_path / "pkg" / "io.py").unlink()
+    assert provenance.code_hash(patterns, tmp_path) == provenance.code_hash(["pkg/*.py"],
+                                                                            tmp_path)

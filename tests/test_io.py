@@ -225,3 +225,21 @@ def test_pieces_write_meshio_s_file_byte_for_byte(tmp_path):
         for k in want:
             assert have[k][0] == want[k][0], k
             np.testing.assert_array_equal(have[k][1], want[k][1])
+
+
+def test_frames_go_to_an_hdf5_1_8_file(tmp_path):
+    """The .h5 is HDF5 1.8's format (superblock version 2 at byte 8, the HDF5 file format
+    specification): its groups index their links in a B-tree held by the bounded metadata cache.
+    The default 1.6 format's symbol table grew a writer's memory with the datasets written (six
+    per frame; docs/simulate.md), so a long rollout's memory grew with its step count."""
+    traj = mixed_trajectory()
+    with TrajectoryWriter(tmp_path / "roll.xdmf", traj, 0.5) as w:
+        w.append(traj["world_pos"])
+    head = (tmp_path / "roll.h5").read_bytes()[:9]
+    assert head[:8] == b"\x89HDF\r\n\x1a\n"
+    assert head[8] >= 2
+    with meshio.xdmf.TimeSeriesReader(tmp_path / "roll.xdmf") as reader:
+        reader.read_points_cells()
+        assert reader.num_steps == len(traj["world_pos"])
+        np.testing.assert_array_equal(reader.read_data(1)[1]["displacement"],
+                                      traj["world_pos"][1] - traj["mesh_pos"])

@@ -50,7 +50,10 @@ def stale(json_path: Path, data: dict, root: Path, regenerate: str) -> list[str]
     if now != code["sha256"]:
         commit = data["provenance"].get("commit")
         commit = commit[:7] if commit else "an unrecorded commit"
-        return [f"{name}: stale: {', '.join(code['patterns'])} changed since {commit} (code "
+        files = ", ".join(p for p in code["patterns"] if not p.startswith("!"))
+        left_out = [p[1:] for p in code["patterns"] if p.startswith("!")]
+        files += f" (not {', '.join(left_out)})" if left_out else ""
+        return [f"{name}: stale: {files} changed since {commit} (code "
                 f"sha256 {code['sha256'][:12]}, now {now[:12]}); {regenerate}"]
     return []
 

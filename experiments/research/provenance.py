@@ -18,12 +18,13 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def source_files(patterns: Sequence[str], root: Path | None = None) -> list[Path]:
-    """The files of `patterns` (globs relative to `root`, default ROOT; `**` allowed), sorted, no
-    duplicates; `__pycache__` left out."""
+    """The files of `patterns` (globs relative to `root`, default ROOT; `**` allowed; a pattern
+    starting with "!" leaves its files out), sorted, no duplicates; `__pycache__` left out."""
     root = root or ROOT
-    found = {p for pattern in patterns for p in root.glob(pattern)
-             if p.is_file() and "__pycache__" not in p.parts}
-    return sorted(found)
+    glob = lambda pattern: {p for p in root.glob(pattern)  # noqa: E731
+                            if p.is_file() and "__pycache__" not in p.parts}
+    found = set().union(*(glob(p) for p in patterns if not p.startswith("!")))
+    return sorted(found.difference(*(glob(p[1:]) for p in patterns if p.startswith("!"))))
 
 
 def code_hash(patterns: Sequence[str], root: Path | None = None) -> str:

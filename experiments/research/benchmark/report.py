@@ -15,7 +15,7 @@ from experiments import input_pipeline as ip
 
 # The source files a benchmark times: its JSON records their hash (`provenance`), and
 # `experiments.research.docs_check` reports the JSON as stale once they change.
-CODE = ("maven_jax/**/*.py",)
+CODE = ("maven_jax/**/*.py", "!maven_jax/io.py")  # io.py: mesh files and results, untimed
 
 # Paper Table 5 (tab:time): inference ms/step on one RTX 3090, per model and dataset family.
 PAPER_GPU = "RTX 3090"

@@ -45,7 +45,8 @@ from maven_jax.xla import jit
 
 # The source files the study times: its JSON records their hash (`provenance`), and
 # `experiments.research.docs_check` reports the JSON as stale once they change.
-CODE = ("maven_jax/**/*.py", "data_tools/fem/*.py", "data_tools/scenes/mbd.py")
+CODE = ("maven_jax/**/*.py", "!maven_jax/io.py",  # io.py: mesh files and results, untimed
+        "data_tools/fem/*.py", "data_tools/scenes/mbd.py")
 SCHEMA_VERSION = 1
 # The bar's hex cells (length, width, thickness) of each size: 615, 1,224, 2,440, 4,914 vertices.
 SIZES = {"1x": (40, 4, 2), "2x": (50, 5, 3), "4x": (60, 7, 4), "8x": (90, 8, 5)}
