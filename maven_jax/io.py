@@ -152,6 +152,11 @@ def read_mesh(path: str | os.PathLike) -> dict[str, Any]:
     return mesh_arrays(load_meshio(path), str(path))
 
 
+# The .h5 files' format, h5py's (low, high) `libver`: HDF5 1.8's. With the default (1.6) format's
+# symbol table a writer's memory grew with the datasets written, six per frame of a rollout
+# (experiments.research.h5_memory measures it).
+H5_LIBVER = ("v108", "latest")
+
 class _XdmfStream(meshio.xdmf.TimeSeriesWriter):
     """meshio's XDMF time series writer, written frame by frame: each frame's datasets go to the
     HDF5 file as meshio writes them (`data0`, `data1`, ... in the order written), and its XML is
@@ -170,9 +175,7 @@ class _XdmfStream(meshio.xdmf.TimeSeriesWriter):
         self._end = 0  # where the next frame goes in the .xdmf file (its tail follows)
 
     def __enter__(self):
-        # HDF5 1.8's file format: with the default (1.6) format's symbol table a writer's
-        # memory grew with the datasets written, six per frame (tests/test_io.py)
-        self.h5_file = h5py.File(self.h5_filename, "w", libver=("v108", "latest"))
+        self.h5_file = h5py.File(self.h5_filename, "w", libver=H5_LIBVER)
         self._xdmf = open(self.filename, "wb")  # closed by `close`
         return self
 

@@ -170,3 +170,9 @@ def test_a_left_out_file_is_not_hashed(tmp_path):
     (tmp_path / "pkg" / "io.py").unlink()
     assert provenance.code_hash(patterns, tmp_path) == provenance.code_hash(["pkg/*.py"],
                                                                             tmp_path)
+
+
+def test_a_command_is_written_as_a_shell_would_run_it():
+    assert provenance.command("experiments.research.study", ["--dataset", "cg", "--overrides",
+                                                             "a=1 b"]) == \
+        "python -m experiments.research.study --dataset cg --overrides 'a=1 b'"

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +25,7 @@ import tqdm
 from experiments import metrics, rollouts
 from experiments.evaluate import evaluated_episodes
 from experiments.layout import load_run
+from experiments.research.provenance import command
 from maven_jax.cache import enable_compilation_cache
 
 PARTS = ("total", "rigid", "shape")
@@ -62,8 +62,7 @@ def measure(run: Path, progress: bool = True) -> dict:
     per_traj = []
     for ep, out in zip(episodes, outs):
         mask = rollouts.normal_mask(ep.scene)
-        steps = ep.num_frames - 2
-        per_traj.append(frame_parts(np.asarray(out.pos[:steps][:, mask], np.float64),
+        per_traj.append(frame_parts(np.asarray(out.pos[:, mask], np.float64),
                                     np.asarray(ep.world_pos[2:][:, mask], np.float64),
                                     np.asarray(ep.scene.vertex_body)[mask]))
     return {"run": str(run), "model": config.model.name, "dataset": config.dataset,
@@ -87,9 +86,8 @@ def main(argv=None) -> None:
         print(f"{r['run']}: " + "; ".join(
             f"{part} {r[part]['rmse_50']:.3f} / {r[part]['rmse_all']:.3f}" for part in PARTS))
     if args.out:
-        command = " ".join(["python -m experiments.research.error_shape",
-                            *(sys.argv[1:] if argv is None else argv)])
-        Path(args.out).write_text(json.dumps({"command": command, "results": results},
+        Path(args.out).write_text(json.dumps({"command": command(
+            "experiments.research.error_shape", argv), "results": results},
                                              indent=2) + "\n")
         print(f"wrote {args.out}")
 

@@ -24,12 +24,14 @@ import h5py
 import numpy as np
 import tqdm
 
-from experiments.research.provenance import ROOT, record
+from experiments.research.provenance import ROOT, command, record
+from maven_jax.io import H5_LIBVER
 
 DATASETS_PER_FRAME = 6  # what `experiments.simulate` writes of examples/bend: displacement,
 #                         node_type, stress, peeq, position, step_contacts
 CODE = ("experiments/research/h5_memory.py",)
-FORMATS = {"default": "earliest", "1.8": "v108"}  # the name in the docs: h5py's libver low bound
+# the name in the docs: h5py's libver low bound (the 1.8 format: `maven_jax.io`'s)
+FORMATS = {"default": "earliest", "1.8": H5_LIBVER[0]}
 
 
 def rss_mib() -> float:
@@ -41,7 +43,7 @@ def write(path: str, libver: str, frames: int, vertices: int, every: int) -> lis
     """[[frames written, resident MiB], ...] of one file written frame by frame."""
     data = np.random.default_rng(0).normal(size=(vertices, 3))
     curve = [[0, rss_mib()]]
-    with h5py.File(path, "w", libver=(libver, "latest")) as f:
+    with h5py.File(path, "w", libver=(libver, H5_LIBVER[1])) as f:
         for k in tqdm.trange(frames, desc=f"libver {libver}", unit="frame", mininterval=2):
             for j in range(DATASETS_PER_FRAME):
                 f.create_dataset(f"data{DATASETS_PER_FRAME * k + j}", data=data)
@@ -69,8 +71,7 @@ def main(argv=None) -> None:
     result = {"frames": args.frames, "vertices": args.vertices,
               "datasets_per_frame": DATASETS_PER_FRAME, "h5py": h5py.__version__,
               "hdf5": h5py.version.hdf5_version, "curves_mib": {},
-              "provenance": record(CODE, " ".join(["python -m experiments.research.h5_memory",
-                                                   *(sys.argv[1:] if argv is None else argv)]))}
+              "provenance": record(CODE, command("experiments.research.h5_memory", argv))}
     for name, libver in FORMATS.items():
         out = subprocess.run([sys.executable, "-m", "experiments.research.h5_memory",
                               "--libver", libver, "--frames", str(args.frames), "--vertices",

@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from experiments import ood
-from experiments.research.provenance import ROOT
+from experiments.research.provenance import ROOT, command
 from experiments.scene_file import EXAMPLE_SCENES, load_scene, prepare
 from experiments.shipped import DEFAULT_RUN, open_run
 from experiments.simulate import simulate
@@ -102,8 +101,7 @@ def main(argv=None) -> None:
         shown = Path(scene).resolve()
         shown = shown.relative_to(ROOT) if shown.is_relative_to(ROOT) else shown
         record = {"run": a.run, "scene": str(shown), "unit": unit, "rows": rows,
-                  "command": "python -m experiments.research.orientation " + " ".join(
-                      sys.argv[1:] if argv is None else argv)}
+                  "command": command("experiments.research.orientation", argv)}
         Path(a.out).write_text(json.dumps(record, indent=2) + "\n")
 
 

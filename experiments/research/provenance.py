@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import hashlib
 import platform
+import shlex
 import subprocess
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -46,6 +48,11 @@ def git_commit(root: Path | None = None) -> str | None:
     except (OSError, subprocess.CalledProcessError):
         return None
     return out.stdout.strip() or None
+
+
+def command(module: str, argv: Sequence[str] | None = None) -> str:
+    """The shell command `python -m module ARGS` that ran (ARGS: `argv`, default the process's)."""
+    return shlex.join(["python", "-m", module, *(sys.argv[1:] if argv is None else argv)])
 
 
 def record(patterns: Sequence[str], command: str, root: Path | None = None) -> dict:

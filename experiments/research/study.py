@@ -768,8 +768,7 @@ def main(argv=None) -> None:
     studies = {d: studies[d] for d in known("dataset") if d in studies}
     records = studied_records(results, studies)
     write_report(records, a.docs, studies,
-                 shlex.join(["python", "-m", "experiments.research.study",
-                             *(sys.argv[1:] if argv is None else argv)]))
+                 provenance.command("experiments.research.study", argv))
     print(f"study: {a.docs / 'study.md'} ({len(records)} runs)")
 
 
