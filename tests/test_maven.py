@@ -29,18 +29,25 @@ from maven_jax.simulator import Simulator, model_config
 from maven_jax.types import NodeType
 
 
+@pytest.mark.parametrize("heads", [1, 3])
 @pytest.mark.parametrize("normalisation", WEIGHTS)
 @pytest.mark.parametrize("mode", ["paper", "equivariant"])
-def test_element_weights_are_a_partition_of_unity(mode, normalisation):
+def test_element_weights_are_a_partition_of_unity(mode, normalisation, heads):
+    """Per head (`weight_heads`): [N,K] for one head, [N,K,H] for several, each head summing to
+    1 over an element's real slots and 0 on its padded ones; the heads differ."""
     rng = np.random.default_rng(0)
     vec = jnp.asarray(rng.standard_normal((6, 8, 3)).astype(np.float32))
     mask = jnp.asarray(np.arange(8)[None] < np.array([4, 8, 8, 4, 6, 8])[:, None])
     vec = jnp.where(mask[..., None], vec, 0.0)
-    module = ElementWeights(16, mode, normalisation=normalisation)
+    module = ElementWeights(16, mode, normalisation=normalisation, heads=heads)
     params = module.init(jax.random.PRNGKey(0), vec, mask)
     w = module.apply(params, vec, mask)
-    np.testing.assert_allclose(jnp.sum(w, -1), 1.0, atol=1e-6)
-    assert bool(jnp.all(jnp.where(mask, True, w == 0)))
+    assert w.shape == ((6, 8) if heads == 1 else (6, 8, heads))
+    w3 = w if heads > 1 else w[..., None]
+    np.testing.assert_allclose(jnp.sum(w3, 1), 1.0, atol=1e-6)
+    assert bool(jnp.all(jnp.where(mask[..., None], True, w3 == 0)))
+    if heads > 1:
+        assert float(jnp.max(jnp.abs(w3[..., 0] - w3[..., 1]))) > 1e-3
     if normalisation == "softmax":  # centred weights may be negative (test_paper_equations)
         assert bool(jnp.all(w >= 0))
     perm = np.r_[rng.permutation(4), 4 + rng.permutation(4)]
@@ -49,6 +56,16 @@ def test_element_weights_are_a_partition_of_unity(mode, normalisation):
         np.testing.assert_allclose(wp, w[1:3, perm], atol=1e-6)
     else:  # paper mode is order dependent (hence the canonical slot order in features.py)
         assert not np.allclose(wp, w[1:3, perm], atol=1e-4)
+
+
+def test_weight_heads_build_a_model_that_steps_and_must_divide_the_latent():
+    scene, sample = make_case(tiny_trajectory())
+    sim = Simulator(model_config("maven", **SMALL, weight_heads=4), TINY_DATA)
+    variables = random_variables(sim, scene, sample)
+    pred, _ = jitted(sim, "step")(variables, scene, _state(sample), sample.world_pos[2])
+    assert np.all(np.isfinite(np.asarray(pred.pos)))
+    with pytest.raises(ValueError, match="weight_heads 3 must be >= 1 and divide the latent"):
+        Simulator(model_config("maven", **SMALL, weight_heads=3), TINY_DATA)
 
 
 def test_vertex_relabelling_permutes_the_prediction_equivariant_mode():

@@ -209,3 +209,32 @@ def test_eq1_vertex_inputs_node_type_velocity_fields():
     got = np.asarray(feat.vertex_features(scene, prev, pos, fields))
     np.testing.assert_allclose(got[0], [1, 0, 0, -0.1, 0, 0.2, 0], atol=1e-6)  # NORMAL, x^t-x^t-1
     np.testing.assert_allclose(got[9], [0, 1, 0, 0, 0, 0, 9], atol=1e-6)  # OBSTACLE, at rest
+
+
+def test_weight_heads_aggregate_each_channel_group_with_its_own_weights():
+    """`weight_heads` H = 2: channels 0-1 of each vertex are aggregated with head 0's weights
+    (those of the Eq. 7 test), channels 2-3 with head 1's (the same weights in reverse slot
+    order), computed by hand; Eq. 10 the same way, per head, for both readings."""
+    cells, w = _two_tets()
+    w2 = jnp.stack([w, w[:, ::-1]], -1)  # [C,K,2]
+    h_v = jnp.arange(20.0).reshape(5, 4)  # vertex v carries (4v, 4v + 1, 4v + 2, 4v + 3)
+    rev = np.asarray(w[:, ::-1])
+    want = [[sum(rev[c, k] * (4 * int(cells[c, k]) + j) for k in range(4)) for j in (2, 3)]
+            for c in range(2)]
+    got = np.asarray(maven.aggregate(w2, h_v, cells))
+    np.testing.assert_allclose(got[:, :2], maven.aggregate(w, h_v[:, :2], cells), rtol=1e-6)
+    np.testing.assert_allclose(got[:, 2:], want, rtol=1e-6)
+    h_c = jnp.array([[1.0, 10.0, 100.0, 1000.0], [2.0, 20.0, 200.0, 2000.0]])
+    for mode in maven.DISAGGREGATIONS:
+        scale = maven.disaggregation_scale(w2, cells, 6, mode)
+        assert scale.shape == (6, 2)
+        got = np.asarray(maven.disaggregate(w2, h_c, cells, scale))
+        for head, (ww, cols) in enumerate(((w, slice(0, 2)), (w[:, ::-1], slice(2, 4)))):
+            one = maven.disaggregate(ww, h_c[:, cols], cells,
+                                     maven.disaggregation_scale(ww, cells, 6, mode))
+            np.testing.assert_allclose(got[:, cols], one, rtol=1e-6, err_msg=f"{mode} {head}")
+    # vertex 0 is in cell 0 only, slot 0: head 1's weight there is w[0, 3] = 0.4
+    np.testing.assert_allclose(maven.disaggregate(w2, h_c, cells,
+                                                  maven.disaggregation_scale(w2, cells, 6, "sum"))[0],
+                               [0.1, 1.0, 40.0, 400.0], rtol=1e-6)
+

@@ -50,6 +50,11 @@ WEIGHTS = ("softmax", "centred")
 # it (a vertex in more cells gets more); "mean", that sum divided by sum_c |a_{v,c}| (the
 # text's "boundary-aware averaging").
 DISAGGREGATIONS = ("mean", "sum")
+# `weight_heads` H: how many sets of those weights each element has. The paper's a_{e,v} is one
+# real number per vertex (H = 1). With H > 1 the latent's channels split into H equal groups,
+# each aggregated (and disaggregated) with its own weights: a cell can then take several
+# independent combinations of its vertices at once, as a shape function's gradient takes three
+# (d/dx, d/dy, d/dz) where the plain average takes one.
 
 
 class MavenInputs(NamedTuple):
@@ -84,9 +89,9 @@ class _Context(NamedTuple):
 
 class ElementWeights(nn.Module):
     """Aggregation weights a_{e,v} over an element's slots (sum to 1 over real slots, 0 on
-    padded ones).
+    padded ones): [N,K], or [N,K,H] with `heads` H > 1 (each head normalised on its own).
 
-    `paper`: MLP on the concatenated centroid->vertex vectors in canonical slot order -> K
+    `paper`: MLP on the concatenated centroid->vertex vectors in canonical slot order -> K (x H)
     logits. `equivariant`: a shared per-vertex MLP on its own vector and the element's pooled
     embedding, so permuting the slots permutes the weights. `normalisation`: see WEIGHTS.
     """
@@ -95,24 +100,27 @@ class ElementWeights(nn.Module):
     mode: str = "paper"
     num_hidden: int = 2
     normalisation: str = "softmax"
+    heads: int = 1
 
     @nn.compact
     def __call__(self, vec: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
         n, k, _ = vec.shape
+        h = self.heads
         if self.mode == "paper":
-            logits = MLP(k, self.hidden, self.num_hidden, layer_norm=False)(vec.reshape(n, 3 * k))
+            logits = MLP(k * h, self.hidden, self.num_hidden, layer_norm=False)(
+                vec.reshape(n, 3 * k)).reshape(n, k, h)
         elif self.mode == "equivariant":
             emb = MLP(self.hidden, self.hidden, self.num_hidden - 1, layer_norm=False)(vec)
             m = mask[..., None].astype(vec.dtype)
             pooled = jnp.sum(emb * m, 1, keepdims=True) / jnp.maximum(jnp.sum(m, 1, keepdims=True),
                                                                         1.0)
-            logits = MLP(1, self.hidden, 1, layer_norm=False)(
-                nn.relu(emb), jnp.broadcast_to(pooled, emb.shape))[..., 0]
+            logits = MLP(h, self.hidden, 1, layer_norm=False)(
+                nn.relu(emb), jnp.broadcast_to(pooled, emb.shape))
         else:
             raise ValueError(f"unknown aggregator {self.mode!r}; known: {', '.join(AGGREGATORS)}")
-        if self.normalisation == "centred":
-            return centred_weights(logits, mask)
-        return masked_softmax(logits, mask)
+        norm = centred_weights if self.normalisation == "centred" else masked_softmax
+        w = norm(jnp.swapaxes(logits, 1, 2), mask[:, None, :])  # [N,H,K]: per head over K
+        return jnp.swapaxes(w, 1, 2)[..., 0] if h == 1 else jnp.swapaxes(w, 1, 2)
 
 
 def cell_weights(module: ElementWeights, vec: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
@@ -123,6 +131,16 @@ def cell_weights(module: ElementWeights, vec: jnp.ndarray, mask: jnp.ndarray) ->
     pad = MAX_CELL_VERTS - k
     padded = module(jnp.pad(vec, ((0, 0), (0, pad), (0, 0))), jnp.pad(mask, ((0, 0), (0, pad))))
     return padded[:, :k]
+
+
+def _heads(weights: jnp.ndarray) -> jnp.ndarray:
+    """[N,K,H] view of element weights given as [N,K] (one head) or [N,K,H]."""
+    return weights[..., None] if weights.ndim == 2 else weights
+
+
+def _split(h: jnp.ndarray, heads: int) -> jnp.ndarray:
+    """[N,H,L/H]: the latent's channels [N,L] in `heads` equal groups."""
+    return h.reshape(h.shape[0], heads, -1)
 
 
 def centred_weights(logits: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
@@ -142,27 +160,35 @@ def _uniform(mask: jnp.ndarray) -> jnp.ndarray:
 def aggregate(weights, h, idx):
     """sum_k w[n,k] h[idx[n,k]]: weighted aggregation over an index table [N,K], one term per
     slot (K <= 8), which XLA fuses into one pass over the gathered rows instead of writing the
-    gathered [N,K,H] block for a batched dot (4-6 % of a MAVEN step, docs/perf_findings.md)."""
-    return sum(weights[:, k, None] * h[idx[:, k]] for k in range(idx.shape[1]))
+    gathered [N,K,H] block for a batched dot (4-6 % of a MAVEN step, docs/perf_findings.md).
+    Weights [N,K,H] (`weight_heads`): head j's weights on the j-th group of h's channels."""
+    w = _heads(weights)
+    out = sum(w[:, k, :, None] * _split(h[idx[:, k]], w.shape[-1]) for k in range(idx.shape[1]))
+    return out.reshape(idx.shape[0], h.shape[-1])
 
 
 def disaggregation_scale(weights: jnp.ndarray, idx: jnp.ndarray, num: int,
                          mode: str) -> jnp.ndarray:
-    """[V,1] factor of the disaggregation (paper Eq. 10) per vertex: 1 for "sum",
+    """[V,H] factor of the disaggregation (paper Eq. 10) per vertex and head: 1 for "sum",
     1 / sum over (n,k) with idx[n,k] = v of |weights[n,k]| for "mean" (0 where v is in no
-    element). weights, idx [N,K]."""
+    element). weights [N,K] (H = 1) or [N,K,H], idx [N,K]."""
+    w = _heads(weights)
     if mode == "sum":
-        return jnp.ones((num, 1), weights.dtype)
-    deg = segment_sum(jnp.abs(weights).reshape(-1), idx.reshape(-1), num)
-    return jnp.where(deg > 0, 1.0 / jnp.where(deg > 0, deg, 1.0), 0.0)[:, None]
+        return jnp.ones((num, w.shape[-1]), weights.dtype)
+    deg = segment_sum(jnp.abs(w).reshape(-1, w.shape[-1]), idx.reshape(-1), num)
+    return jnp.where(deg > 0, 1.0 / jnp.where(deg > 0, deg, 1.0), 0.0)
 
 
 def disaggregate(weights: jnp.ndarray, h: jnp.ndarray, idx: jnp.ndarray,
                  scale: jnp.ndarray) -> jnp.ndarray:
-    """[V,H]: scale[v] * sum over (n,k) with idx[n,k] = v of weights[n,k] h[n] (paper Eq. 10,
-    the symmetric weights a_{v,n} = a_{n,v}); h [N,H], scale from `disaggregation_scale`."""
-    msg = (weights[..., None] * h[:, None, :]).reshape(-1, h.shape[-1])
-    return segment_sum(msg, idx.reshape(-1), scale.shape[0]) * scale
+    """[V,L]: scale[v] * sum over (n,k) with idx[n,k] = v of weights[n,k] h[n] (paper Eq. 10,
+    the symmetric weights a_{v,n} = a_{n,v}); h [N,L], scale [V,H] from `disaggregation_scale`;
+    with H heads, per group of channels as in `aggregate`."""
+    w = _heads(weights)
+    heads, width = w.shape[-1], h.shape[-1]
+    msg = (w[..., None] * _split(h, heads)[:, None]).reshape(-1, width)
+    out = segment_sum(msg, idx.reshape(-1), scale.shape[0])
+    return (_split(out, heads) * scale[..., None]).reshape(-1, width)
 
 
 def facet_cell_weights(a_cf: jnp.ndarray, scene: Scene, slot: jnp.ndarray) -> jnp.ndarray:
@@ -220,6 +246,7 @@ class Maven(nn.Module):
     geometric_features: bool = True
     weights: str = "softmax"  # WEIGHTS
     disaggregation: str = "mean"  # DISAGGREGATIONS
+    weight_heads: int = 1  # sets of vertex weights per element (see WEIGHTS)
 
     @nn.compact
     @uses_matmul_dtype
@@ -234,7 +261,8 @@ class Maven(nn.Module):
         mlp = lambda name: MLP(self.latent, self.latent, self.mlp_layers, name=name)
         weights = lambda name: ElementWeights(hidden=self.latent, mode=self.aggregator,
                                               num_hidden=self.mlp_layers,
-                                              normalisation=self.weights, name=name)
+                                              normalisation=self.weights,
+                                              heads=self.weight_heads, name=name)
         fmask = g.facet_vmask & scene.facet_mask[:, None]
         a_fv = weights("facet_weights")(g.facet_vec, fmask) if self.geometric_weights \
             else _uniform(fmask)
@@ -284,6 +312,9 @@ class MavenModel(Model):
             if getattr(config, key) not in known:
                 raise ValueError(f"unknown {key} {getattr(config, key)!r}; "
                                  f"known: {', '.join(known)}")
+        if config.weight_heads < 1 or config.latent % config.weight_heads:
+            raise ValueError(f"weight_heads {config.weight_heads} must be >= 1 and divide the "
+                             f"latent width {config.latent}")
 
     def geometry(self, scene: Scene, pos: jnp.ndarray) -> StepGeometry:
         return feat.step_geometry(scene, pos)
@@ -332,7 +363,8 @@ class MavenModel(Model):
         return Maven(**network_settings(config, num_fields),
                      processor_mlp_layers=config.processor_mlp_layers,
                      aggregator=config.aggregator, weights=config.weights,
-                     disaggregation=config.disaggregation, use_cells=self.use_cells,
+                     disaggregation=config.disaggregation, weight_heads=config.weight_heads,
+                     use_cells=self.use_cells,
                      geometric_weights=self.geometric_weights,
                      geometric_features=self.geometric_features)
 
