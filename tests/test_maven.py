@@ -58,12 +58,28 @@ def test_element_weights_are_a_partition_of_unity(mode, normalisation, heads):
         assert not np.allclose(wp, w[1:3, perm], atol=1e-4)
 
 
-def test_weight_heads_build_a_model_that_steps_and_must_divide_the_latent():
+@pytest.mark.parametrize("options", [dict(weight_heads=4), dict(element_messages=True),
+                                     dict(element_messages=True, weight_heads=2)])
+def test_maven_options_build_a_model_that_steps(options):
     scene, sample = make_case(tiny_trajectory())
-    sim = Simulator(model_config("maven", **SMALL, weight_heads=4), TINY_DATA)
+    sim = Simulator(model_config("maven", **SMALL, **options), TINY_DATA)
     variables = random_variables(sim, scene, sample)
     pred, _ = jitted(sim, "step")(variables, scene, _state(sample), sample.world_pos[2])
     assert np.all(np.isfinite(np.asarray(pred.pos)))
+    params = variables["params"]
+    messages = {"vertex_cell_message", "vertex_facet_message", "to_vertex_message"}
+    assert (messages <= set(params["processor"])) == options.get("element_messages", False)
+
+
+def test_element_messages_of_fignet_are_the_facets_only():
+    scene, sample = make_case(tiny_trajectory())
+    sim = Simulator(model_config("fignet", **SMALL, element_messages=True), TINY_DATA)
+    params = jax.eval_shape(sim._init, jax.random.PRNGKey(0), scene, sample)["params"]
+    assert "facet_slot_encoder" in params and "cell_slot_encoder" not in params
+    assert "vertex_cell_message" not in params["processor"]
+
+
+def test_weight_heads_must_divide_the_latent():
     with pytest.raises(ValueError, match="weight_heads 3 must be >= 1 and divide the latent"):
         Simulator(model_config("maven", **SMALL, weight_heads=3), TINY_DATA)
 

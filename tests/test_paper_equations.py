@@ -238,3 +238,24 @@ def test_weight_heads_aggregate_each_channel_group_with_its_own_weights():
                                                   maven.disaggregation_scale(w2, cells, 6, "sum"))[0],
                                [0.1, 1.0, 40.0, 400.0], rtol=1e-6)
 
+
+
+def test_element_messages_sum_per_slot_messages_with_the_weights():
+    """`element_messages`: Eq. 7 sums per-slot messages m[n,k] (not h_v) with the weights and
+    Eq. 10 gives vertex idx[n,k] the weighted message of its own slot, by hand on two tets."""
+    cells, w = _two_tets()
+    msg = jnp.arange(16.0).reshape(2, 4, 2)  # m[n,k] = (8n + 2k, 8n + 2k + 1)
+    want = [[sum(float(w[n, k]) * (8 * n + 2 * k + j) for k in range(4)) for j in (0, 1)]
+            for n in range(2)]
+    np.testing.assert_allclose(maven.combine(w, msg), want, rtol=1e-6)
+    got = np.asarray(maven.disaggregate(w, msg, cells,
+                                        maven.disaggregation_scale(w, cells, 6, "sum")))
+    # vertex 2: slot 2 of cell 0 (weight 0.3, message (4, 5)), slot 3 of cell 1 (0.25, (14, 15))
+    np.testing.assert_allclose(got[2], [0.3 * 4 + 0.25 * 14, 0.3 * 5 + 0.25 * 15], rtol=1e-6)
+    np.testing.assert_allclose(got[0], [0.0, 0.1], rtol=1e-6)  # slot 0 of cell 0 only
+    np.testing.assert_allclose(got[5], [0.0, 0.0])  # in no cell
+    # the same message in every slot is the plain disaggregation of Eq. 10
+    h = jnp.array([[1.0, 10.0], [2.0, 20.0]])
+    scale = maven.disaggregation_scale(w, cells, 6, "mean")
+    np.testing.assert_array_equal(maven.disaggregate(w, jnp.repeat(h[:, None], 4, 1), cells, scale),
+                                  maven.disaggregate(w, h, cells, scale))

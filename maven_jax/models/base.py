@@ -50,6 +50,9 @@ class ModelConfig(NamedTuple):
     weights: str = "softmax"  # | "centred": MAVEN's vertex weights (`maven.WEIGHTS`)
     disaggregation: str = "mean"  # | "sum": MAVEN's Eq. 10 (`maven.DISAGGREGATIONS`)
     weight_heads: int = 1  # MAVEN's sets of vertex weights per element (1: the paper's Eq. 6)
+    element_messages: bool = False  # MAVEN's Eqs. 7 and 10 sum per-slot messages, an MLP of
+    #   the vertex's (element's) latent and that slot's centroid -> vertex vectors, instead of
+    #   the latents themselves (not in the paper)
     element_vectors: bool = False  # MAVEN's cell and facet inputs also carry their centroid ->
     #   vertex vectors, current and rest, in canonical slot order (what MGN's edges carry as
     #   x_s - x_r and X_s - X_r, per element; the paper's Eq. 2 has the scalars only)

@@ -24,6 +24,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from maven_jax import features as feat
+from maven_jax import geometry
 from maven_jax.contact import ContactPairs
 from maven_jax.features import StepGeometry
 from maven_jax.mesh import MAX_CELL_VERTS, MAX_FACET_VERTS
@@ -67,6 +68,8 @@ class MavenInputs(NamedTuple):
     geom: StepGeometry  # index tables + scale-normalised element vectors
     contact: jnp.ndarray | None  # [K,34] or None when the scene cannot touch
     pairs: ContactPairs | None
+    cell_rest_vec: jnp.ndarray | None = None  # [C,W,3] rest centroid -> vertex, `element_messages`
+    facet_rest_vec: jnp.ndarray | None = None  # [F,4,3]
 
 
 class _Context(NamedTuple):
@@ -85,6 +88,8 @@ class _Context(NamedTuple):
     facet_cells: jnp.ndarray
     cell_facets: jnp.ndarray
     pairs: ContactPairs | None
+    cell_slots: jnp.ndarray | None = None  # [C,W,L] encoded slot geometry (`element_messages`)
+    facet_slots: jnp.ndarray | None = None  # [F,4,L]
 
 
 class ElementWeights(nn.Module):
@@ -179,14 +184,24 @@ def disaggregation_scale(weights: jnp.ndarray, idx: jnp.ndarray, num: int,
     return jnp.where(deg > 0, 1.0 / jnp.where(deg > 0, deg, 1.0), 0.0)
 
 
+def combine(weights: jnp.ndarray, msg: jnp.ndarray) -> jnp.ndarray:
+    """[N,L]: sum_k w[n,k] msg[n,k] of per-slot messages msg [N,K,L] (`element_messages`;
+    per group of channels with H heads, as in `aggregate`)."""
+    w = _heads(weights)
+    n, k, width = msg.shape
+    return jnp.sum(w[..., None] * msg.reshape(n, k, w.shape[-1], -1), 1).reshape(n, width)
+
+
 def disaggregate(weights: jnp.ndarray, h: jnp.ndarray, idx: jnp.ndarray,
                  scale: jnp.ndarray) -> jnp.ndarray:
     """[V,L]: scale[v] * sum over (n,k) with idx[n,k] = v of weights[n,k] h[n] (paper Eq. 10,
-    the symmetric weights a_{v,n} = a_{n,v}); h [N,L], scale [V,H] from `disaggregation_scale`;
-    with H heads, per group of channels as in `aggregate`."""
+    the symmetric weights a_{v,n} = a_{n,v}); h [N,L], or per-slot messages [N,K,L] (h[n,k]
+    in that sum), scale [V,H] from `disaggregation_scale`; with H heads, per group of channels
+    as in `aggregate`."""
     w = _heads(weights)
     heads, width = w.shape[-1], h.shape[-1]
-    msg = (w[..., None] * _split(h, heads)[:, None]).reshape(-1, width)
+    per_slot = h.reshape(*h.shape[:2], heads, -1) if h.ndim == 3 else _split(h, heads)[:, None]
+    msg = (w[..., None] * per_slot).reshape(-1, width)
     out = segment_sum(msg, idx.reshape(-1), scale.shape[0])
     return (_split(out, heads) * scale[..., None]).reshape(-1, width)
 
@@ -209,21 +224,33 @@ class MavenLayer(nn.Module):
     def __call__(self, h_v: jnp.ndarray, ctx: _Context):
         mlp = lambda name: MLP(self.latent, self.latent, self.mlp_layers, name=name)
         g, num_f = ctx.geom, ctx.h_facet.shape[0]
-        h_f = mlp("vertex_to_facet")(ctx.h_facet, aggregate(ctx.a_fv, h_v, g.facet_idx))
+
+        def gather(a, idx, slots, name):  # Eq. 7's sum, of h_v or of per-slot messages
+            return aggregate(a, h_v, idx) if slots is None else \
+                combine(a, mlp(f"{name}_message")(h_v[idx], slots))
+
+        def scatter(a, h, idx, slots):  # Eq. 10, of h or of per-slot messages
+            if slots is not None:
+                h = mlp("to_vertex_message")(jnp.broadcast_to(h[:, None], slots.shape), slots)
+            return disaggregate(a, h, idx, ctx.inv_deg)
+
+        h_f = mlp("vertex_to_facet")(ctx.h_facet,
+                                     gather(ctx.a_fv, g.facet_idx, ctx.facet_slots, "vertex_facet"))
         facet_in = [ctx.h_scripted, h_f]
         if ctx.h_contact is not None:
             p = ctx.pairs
             msg = mlp("facet_to_facet")(ctx.h_contact, h_f[p.senders])
             facet_in.append(segment_sum(msg, p.receivers, num_f, p.mask))
         if self.use_cells:
-            h_c = mlp("vertex_to_cell")(ctx.h_cell, aggregate(ctx.a_cv, h_v, g.cell_idx))
+            h_c = mlp("vertex_to_cell")(ctx.h_cell,
+                                        gather(ctx.a_cv, g.cell_idx, ctx.cell_slots, "vertex_cell"))
             facet_in.append(aggregate(ctx.a_fc, h_c, ctx.facet_cells))
             h_f = mlp("facet_update")(*facet_in)
             h_c = mlp("cell_update")(h_c, aggregate(ctx.a_cf, h_f, ctx.cell_facets))
-            back = disaggregate(ctx.a_cv, h_c, g.cell_idx, ctx.inv_deg)
+            back = scatter(ctx.a_cv, h_c, g.cell_idx, ctx.cell_slots)
         else:
             h_f = mlp("facet_update")(*facet_in)
-            back = disaggregate(ctx.a_fv, h_f, g.facet_idx, ctx.inv_deg)
+            back = scatter(ctx.a_fv, h_f, g.facet_idx, ctx.facet_slots)
         h_up = mlp("vertex_update")(h_v, back)
         u = h_v + h_up
         return u + FFN(self.latent, self.latent, name="ffn")(u), None
@@ -247,6 +274,7 @@ class Maven(nn.Module):
     weights: str = "softmax"  # WEIGHTS
     disaggregation: str = "mean"  # DISAGGREGATIONS
     weight_heads: int = 1  # sets of vertex weights per element (see WEIGHTS)
+    element_messages: bool = False  # per-slot messages in Eqs. 7 and 10 (docs/model.md)
 
     @nn.compact
     @uses_matmul_dtype
@@ -266,7 +294,11 @@ class Maven(nn.Module):
         fmask = g.facet_vmask & scene.facet_mask[:, None]
         a_fv = weights("facet_weights")(g.facet_vec, fmask) if self.geometric_weights \
             else _uniform(fmask)
-        h_cell = a_cv = a_cf = a_fc = None
+        h_cell = a_cv = a_cf = a_fc = cell_slots = facet_slots = None
+        if self.element_messages:  # each slot's centroid -> vertex vectors, current and rest
+            facet_slots = mlp("facet_slot_encoder")(g.facet_vec, x.facet_rest_vec)
+            if self.use_cells:
+                cell_slots = mlp("cell_slot_encoder")(g.cell_vec, x.cell_rest_vec)
         if self.use_cells:
             cmask = g.cell_vmask & scene.cell_mask[:, None]
             a_cv = cell_weights(weights("cell_weights"), g.cell_vec, cmask) \
@@ -288,6 +320,7 @@ class Maven(nn.Module):
             a_cv=a_cv, a_fv=a_fv, a_cf=a_cf, a_fc=a_fc,
             inv_deg=disaggregation_scale(back_w, back_idx, num_v, self.disaggregation),
             geom=g, facet_cells=scene.facet_cells, cell_facets=scene.cell_facets, pairs=x.pairs,
+            cell_slots=cell_slots, facet_slots=facet_slots,
         )
         h = mlp("vertex_encoder")(x.vertex)
         h = layer_stack(MavenLayer, self.layers, self.scan_layers, h, ctx,
@@ -341,6 +374,11 @@ class MavenModel(Model):
             raw["facet_shape"] = (feat.element_vectors(geom.facet_vec, geom.facet_idx,
                                                        geom.facet_vmask, scene, MAX_FACET_VERTS),
                                   scene.facet_mask)
+        if config.element_messages:
+            for k, idx, vmask in (("cell", geom.cell_idx, geom.cell_vmask),
+                                  ("facet", geom.facet_idx, geom.facet_vmask)):
+                rest = geometry.centroid_vectors(scene.mesh_pos[idx], vmask)[1]
+                raw[f"{k}_rest_vec"] = (rest, raw[f"{k}_vec"][1])
         if pairs is not None:
             raw["contact"] = (feat.contact_features(geom, pairs), pairs.mask)
         return raw, geom
@@ -357,13 +395,15 @@ class MavenModel(Model):
         cell, facet = (jnp.concatenate([n[k], n[f"{k}_shape"]], -1) if f"{k}_shape" in n
                        else n[k] for k in ("cell", "facet"))
         return MavenInputs(n["vertex"], cell, facet, feat.facet_scripted(geom, scripted), geom,
-                           n.get("contact"), step.pairs)
+                           n.get("contact"), step.pairs, n.get("cell_rest_vec"),
+                           n.get("facet_rest_vec"))
 
     def network(self, config: ModelConfig, num_fields: int) -> Maven:
         return Maven(**network_settings(config, num_fields),
                      processor_mlp_layers=config.processor_mlp_layers,
                      aggregator=config.aggregator, weights=config.weights,
                      disaggregation=config.disaggregation, weight_heads=config.weight_heads,
+                     element_messages=config.element_messages,
                      use_cells=self.use_cells,
                      geometric_weights=self.geometric_weights,
                      geometric_features=self.geometric_features)
