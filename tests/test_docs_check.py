@@ -14,7 +14,7 @@ from experiments.research.benchmark import report, scaling
 
 STUDIES = {"mbd": {"commands": ["python -m experiments.research.study --dataset mbd --models "
                                 "maven --seeds 0,1,2 --preset small --steps 10 --scripted-fit on "
-                                "--data data/mbd --variant corrpf2 --overrides x=1"],
+                                "--data data/mbd --variant base --overrides x=1"],
                    "preset": "small", "steps": 10}}
 
 
@@ -24,7 +24,7 @@ def _run(seed: int, pos50: float) -> dict:
             "ms_per_step": 5.0, "rmse_50": {"pos": pos50}, "rmse_all": {"pos": 4 * pos50},
             "baseline_rmse_50": {"pos": 100.0}, "baseline_rmse_all": {"pos": 400.0},
             "num_trajectories": 12, "device": "cpu (1 device)", "curve": [[0.5, 300.0]],
-            "scripted_fit": True, "variant": "corrpf2", "overrides": ["x=1"],
+            "scripted_fit": True, "variant": "base", "overrides": ["x=1"],
             "command": "python -m experiments.train ..."}
 
 
@@ -56,7 +56,7 @@ def root(tmp_path, monkeypatch):
     docs = tmp_path / "docs"
     (docs / "study").mkdir(parents=True)
     for seed in range(3):
-        (docs / "study" / f"mbd-maven+fit+corrpf2-small-10-s{seed}.json").write_text(
+        (docs / "study" / f"mbd-maven+fit+base-small-10-s{seed}.json").write_text(
             json.dumps(_run(seed, 50.0 + seed)))
     study.write_report(study.studied_records(docs / "study", STUDIES), docs, STUDIES)
     report.write_outputs(_bench(), docs / "benchmarks.json", docs / "benchmarks.md")
@@ -76,13 +76,13 @@ def test_pages_written_by_their_generators_pass(root, capsys):
     assert saved["commit"] is None  # tmp_path is no git checkout
     # the generated first screen names the default row and its command
     page = (root / "docs" / "study.md").read_text()
-    assert "| mbd | `maven+fit+corrpf2` | 3 | 51.0 ± 1.0 | 204 ± 4 | 100 / 400 " \
+    assert "| mbd | `maven+fit+base` | 3 | 51.0 ± 1.0 | 204 ± 4 | 100 / 400 " \
            "(constant velocity) | 0.51 / 0.51 | not recorded |" in page
     assert STUDIES["mbd"]["commands"][0] in page
 
 
 def test_a_page_whose_json_changed_fails(root, capsys):
-    run = root / "docs" / "study" / "mbd-maven+fit+corrpf2-small-10-s1.json"
+    run = root / "docs" / "study" / "mbd-maven+fit+base-small-10-s1.json"
     run.write_text(json.dumps(_run(1, 70.0)))  # a run re-measured, the pages not rebuilt
     bench = root / "docs" / "benchmarks.json"
     result = json.loads(bench.read_text())
@@ -93,7 +93,7 @@ def test_a_page_whose_json_changed_fails(root, capsys):
         "docs/study.json: out of step with docs/study/*.json; regenerate with `python -m "
         "experiments.research.study --report-only`",
         "docs/study.md: out of step with docs/study.json and docs/study/*.json: the render "
-        "differs at line 11 (page '2` | 3 | 51.0 ± 1.0 | 204 ± 4 | 100 / 40', render '2` | 3 | "
+        "differs at line 11 (page 'e` | 3 | 51.0 ± 1.0 | 204 ± 4 | 100 / 40', render 'e` | 3 | "
         "57.3 ± 11.0 | 229 ± 44 | 100 / ')",
         "docs/benchmarks.md: out of step with docs/benchmarks.json and docs/study.json "
         "(`python -m experiments.research.benchmark --report-only`): the render differs at line "

@@ -120,18 +120,18 @@ def test_the_page_opens_with_each_familys_default_row_and_its_command(tmp_path):
                     overrides=["a=1"], scripted_fit=fit, scripted_fit_rmse_50={"pos": 50.0},
                     scripted_fit_rmse_all={"pos": 400.0}, command=f"train {dataset}",
                     provenance={"commit": commit} if commit else None)
-    records = ([rec("mbd", s, 30.0 + 10 * s, "corrpf2", True, "abcdef0123") for s in range(3)]
+    records = ([rec("mbd", s, 30.0 + 10 * s, "base", True, "abcdef0123") for s in range(3)]
                + [rec("mbd", 0, 1.0, "other", True)] + [rec("dp", 0, 80.0, "recipe", False)])
     studies = {"mbd": dict(STUDIES["mbd"], commands=[
         "python -m experiments.research.study --dataset mbd --models maven --scripted-fit off "
-        "--variant corrpf2 --overrides a=1",  # without the fit: another row
+        "--variant base --overrides a=1",  # without the fit: another row
         "python -m experiments.research.study --dataset mbd --models mgn,maven --scripted-fit on "
-        "--variant corrpf2 --overrides a=1"]),
+        "--variant base --overrides a=1"]),
         "dp": dict(STUDIES["mbd"], commands=[]), "cg": dict(STUDIES["mbd"], commands=[])}
     study.write_report(records, tmp_path, studies)
     page = (tmp_path / "study.md").read_text()
     first = page[:page.index("## MAVEN against MGN at one recipe")]
-    assert "| mbd | `maven+fit+corrpf2` | 3 | 40.0 ± 10.0 | 80.0 ± 20.0 | 50.0 (scripted fit " \
+    assert "| mbd | `maven+fit+base` | 3 | 40.0 ± 10.0 | 80.0 ± 20.0 | 50.0 (scripted fit " \
            "alone) / 400 (constant velocity = scripted fit alone) | 0.80 / 0.20 | `abcdef0` |" \
            in first
     assert "| dp | `maven+recipe` | 1 | 80.0 | 160 | 50.0 (scripted fit alone) / 400 " \

@@ -60,11 +60,11 @@ CODE = ("maven_jax/models/*.py", "maven_jax/features.py", "maven_jax/simulator.p
 # The study row that measured each family's default configuration (`make train DATASET=...`:
 # DEFAULTS["model"] at the `small` preset, `experiments.configs`): its variant pins the settings
 # that became the default (docs/training.md).
-DEFAULT_ROWS = {"mbd": "maven+fit+corrpf2", "dp": "maven+recipe", "cg": "maven+recipe"}
+DEFAULT_ROWS = {"mbd": "maven+fit+base", "dp": "maven+recipe", "cg": "maven+recipe"}
 # Per family the variant under which MAVEN and MGN were trained at one recipe (target, noise,
 # pushforward, steps, microbatch, checkpoint rule; parameters within 10 %): the page's
 # "MAVEN against MGN" rows are `maven<suffix>` and `mgn<suffix>`.
-RECIPE_ROWS = {"mbd": "+fit+corrn01mb2", "dp": "+recipe", "cg": "+recipe"}
+RECIPE_ROWS = {"mbd": "+fit+base", "dp": "+recipe", "cg": "+recipe"}
 
 CURVE_MODELS = ("maven", "maven+fit", "mgn", "mgn+fit")  # rows drawn in the learning-curve plot
 # Paper Table 1: rollout RMSE x10³ on the paper's own datasets, its columns (family, field) in
