@@ -234,8 +234,8 @@ def test_weight_heads_aggregate_each_channel_group_with_its_own_weights():
                                      maven.disaggregation_scale(ww, cells, 6, mode))
             np.testing.assert_allclose(got[:, cols], one, rtol=1e-6, err_msg=f"{mode} {head}")
     # vertex 0 is in cell 0 only, slot 0: head 1's weight there is w[0, 3] = 0.4
-    np.testing.assert_allclose(maven.disaggregate(w2, h_c, cells,
-                                                  maven.disaggregation_scale(w2, cells, 6, "sum"))[0],
+    ones = maven.disaggregation_scale(w2, cells, 6, "sum")
+    np.testing.assert_allclose(maven.disaggregate(w2, h_c, cells, ones)[0],
                                [0.1, 1.0, 40.0, 400.0], rtol=1e-6)
 
 
