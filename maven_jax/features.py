@@ -85,11 +85,17 @@ def step_geometry(scene: Scene, pos: jnp.ndarray) -> StepGeometry:
                            facet_vec, facet_c, normal, cell_facet, slot)
 
 
+def rest_vectors(scene: Scene, idx, vmask) -> jnp.ndarray:
+    """[N,K,3]: the centroid->vertex vectors of elements idx [N,K] (slot order kept) in the
+    rest shape; 0 on padded slots."""
+    return geometry.centroid_vectors(scene.mesh_pos[idx], vmask)[1]
+
+
 def element_vectors(vec, idx, vmask, scene: Scene, slots: int) -> jnp.ndarray:
     """[N,6 slots]: an element's centroid->vertex vectors at the current positions (vec [N,K,3],
     in its canonical slot order idx [N,K]) and at rest, each zero-padded to `slots` slots and
     flattened; 0 on padded slots (so 4-slot tet rows give the inputs of 8-slot ones)."""
-    _, rest = geometry.centroid_vectors(scene.mesh_pos[idx], vmask)
+    rest = rest_vectors(scene, idx, vmask)
     pad = lambda a: jnp.pad(a, ((0, 0), (0, slots - a.shape[1]), (0, 0))).reshape(a.shape[0], -1)
     return jnp.concatenate([pad(vec), pad(rest)], -1)
 

@@ -24,7 +24,6 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from maven_jax import features as feat
-from maven_jax import geometry
 from maven_jax.contact import ContactPairs
 from maven_jax.features import StepGeometry
 from maven_jax.mesh import MAX_CELL_VERTS, MAX_FACET_VERTS
@@ -124,8 +123,8 @@ class ElementWeights(nn.Module):
         else:
             raise ValueError(f"unknown aggregator {self.mode!r}; known: {', '.join(AGGREGATORS)}")
         norm = centred_weights if self.normalisation == "centred" else masked_softmax
-        w = norm(jnp.swapaxes(logits, 1, 2), mask[:, None, :])  # [N,H,K]: per head over K
-        return jnp.swapaxes(w, 1, 2)[..., 0] if h == 1 else jnp.swapaxes(w, 1, 2)
+        w = jnp.swapaxes(norm(jnp.swapaxes(logits, 1, 2), mask[:, None, :]), 1, 2)  # per head
+        return w[..., 0] if h == 1 else w
 
 
 def cell_weights(module: ElementWeights, vec: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
@@ -144,8 +143,8 @@ def _heads(weights: jnp.ndarray) -> jnp.ndarray:
 
 
 def _split(h: jnp.ndarray, heads: int) -> jnp.ndarray:
-    """[N,H,L/H]: the latent's channels [N,L] in `heads` equal groups."""
-    return h.reshape(h.shape[0], heads, -1)
+    """[...,H,L/H]: the latent's channels [...,L] in `heads` equal groups."""
+    return h.reshape(*h.shape[:-1], heads, -1)
 
 
 def centred_weights(logits: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
@@ -188,8 +187,7 @@ def combine(weights: jnp.ndarray, msg: jnp.ndarray) -> jnp.ndarray:
     """[N,L]: sum_k w[n,k] msg[n,k] of per-slot messages msg [N,K,L] (`element_messages`;
     per group of channels with H heads, as in `aggregate`)."""
     w = _heads(weights)
-    n, k, width = msg.shape
-    return jnp.sum(w[..., None] * msg.reshape(n, k, w.shape[-1], -1), 1).reshape(n, width)
+    return jnp.sum(w[..., None] * _split(msg, w.shape[-1]), 1).reshape(msg.shape[0], -1)
 
 
 def disaggregate(weights: jnp.ndarray, h: jnp.ndarray, idx: jnp.ndarray,
@@ -200,7 +198,7 @@ def disaggregate(weights: jnp.ndarray, h: jnp.ndarray, idx: jnp.ndarray,
     as in `aggregate`."""
     w = _heads(weights)
     heads, width = w.shape[-1], h.shape[-1]
-    per_slot = h.reshape(*h.shape[:2], heads, -1) if h.ndim == 3 else _split(h, heads)[:, None]
+    per_slot = _split(h, heads) if h.ndim == 3 else _split(h, heads)[:, None]
     msg = (w[..., None] * per_slot).reshape(-1, width)
     out = segment_sum(msg, idx.reshape(-1), scale.shape[0])
     return (_split(out, heads) * scale[..., None]).reshape(-1, width)
@@ -377,8 +375,7 @@ class MavenModel(Model):
         if config.element_messages:
             for k, idx, vmask in (("cell", geom.cell_idx, geom.cell_vmask),
                                   ("facet", geom.facet_idx, geom.facet_vmask)):
-                rest = geometry.centroid_vectors(scene.mesh_pos[idx], vmask)[1]
-                raw[f"{k}_rest_vec"] = (rest, raw[f"{k}_vec"][1])
+                raw[f"{k}_rest_vec"] = (feat.rest_vectors(scene, idx, vmask), raw[f"{k}_vec"][1])
         if pairs is not None:
             raw["contact"] = (feat.contact_features(geom, pairs), pairs.mask)
         return raw, geom
