@@ -9,7 +9,8 @@ RUN/input_ranges.json (`RANGES_NAME`). `report` measures a rollout against them,
 as given (the first step's inputs and the tool's motion throughout) and, apart, for every step
 of the model's own rollout (where its errors take it):
 - per group, `max_abs_z`: the largest |input - training mean| / training std over its rows
-  (the run's own normaliser statistics, so it is what the network is fed), and
+  (the run's own normaliser statistics, so it is what the network is fed: a column constant in
+  training is fed as 0, `nn.normalize_input`, and shows only in the share outside), and
   `share_outside`: the share of its rows with a column outside the training range, widened by
   `SLACK` of the range's width and `SLACK_REL` of its magnitude on each side;
 - the contact count's and the tool speed's [min, max] next to training's.
@@ -31,7 +32,7 @@ import numpy as np
 
 from experiments import input_pipeline as ip
 from maven_jax import features as feat
-from maven_jax.nn import normalize
+from maven_jax.nn import normalize_input
 from maven_jax.simulator import Simulator
 from maven_jax.xla import jit
 
@@ -116,7 +117,7 @@ def _measures(sim: Simulator):
             raw, count, speed = _frame_stats(sim, scene, *xs)
             out = {}
             for k, (x, m) in raw.items():
-                z = jnp.max(jnp.abs(normalize(norm[k], x, m)), initial=0.0)
+                z = jnp.max(jnp.abs(normalize_input(norm[k], x, m)), initial=0.0)
                 lo, hi = wide[k]
                 off = jnp.any((x < lo) | (x > hi), -1) & m
                 out[k] = (z, jnp.sum(off), jnp.sum(m))

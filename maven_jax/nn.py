@@ -227,6 +227,13 @@ def norm_update(stats: NormStats, x: jnp.ndarray, mask: jnp.ndarray | None = Non
     return jax.tree_util.tree_map(lambda old, new: jnp.where(keep, old, new), stats, merged)
 
 
+def _spread(stats: NormStats) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """(standard deviation, its floor, RMS) per column, as accumulated."""
+    var = stats.m2 / jnp.maximum(stats.count, 1.0)
+    rms = jnp.sqrt(var + stats.mean**2)
+    return jnp.sqrt(var), jnp.maximum(STD_EPSILON, REL_EPSILON * rms), rms
+
+
 def norm_std(stats: NormStats) -> jnp.ndarray:
     """Standard deviation, floored at REL_EPSILON x the feature's RMS (and the MGN epsilon);
     1 while nothing was accumulated and for a feature that was exactly 0 throughout.
@@ -235,16 +242,31 @@ def norm_std(stats: NormStats) -> jnp.ndarray:
     mesh, the normal of a fixed plane): without them float32 rounding noise would be amplified
     to O(1) inputs, and a translated scene would not give the same prediction.
     """
-    var = stats.m2 / jnp.maximum(stats.count, 1.0)
-    rms = jnp.sqrt(var + stats.mean**2)
-    std = jnp.maximum(jnp.sqrt(var), jnp.maximum(STD_EPSILON, REL_EPSILON * rms))
-    return jnp.where((stats.count > 0) & (rms > 0), std, 1.0)
+    std, floor, rms = _spread(stats)
+    return jnp.where((stats.count > 0) & (rms > 0), jnp.maximum(std, floor), 1.0)
+
+
+def norm_varies(stats: NormStats) -> jnp.ndarray:
+    """[D] True for a column whose spread in the data reached the floor of `norm_std` (and
+    for every column while nothing was accumulated); False for one constant in the data."""
+    std, floor, _ = _spread(stats)
+    return (stats.count == 0) | (std >= floor)
 
 
 def normalize(stats: NormStats, x: jnp.ndarray, mask: jnp.ndarray | None = None) -> jnp.ndarray:
     """(x - mean) / std; rows with mask False become 0 (they carry no information)."""
     y = (x - stats.mean) / norm_std(stats)
     return y if mask is None else jnp.where(mask[..., None], y, 0.0)
+
+
+def normalize_input(stats: NormStats, x: jnp.ndarray,
+                    mask: jnp.ndarray | None = None) -> jnp.ndarray:
+    """`normalize` for a network input, with the columns constant in the data (`norm_varies`
+    False) set to 0. Such a column was about 0 on every training row, so the network learned
+    nothing from it; at the floor's scale a 1 % departure in a rollout (a hex's volume, which
+    plastic flow keeps in the training data) would reach the network as one standard deviation
+    and grow without bound."""
+    return jnp.where(norm_varies(stats), normalize(stats, x, mask), 0.0)
 
 
 def denormalize(stats: NormStats, y: jnp.ndarray) -> jnp.ndarray:

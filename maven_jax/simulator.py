@@ -36,6 +36,7 @@ from maven_jax.nn import (
     norm_init,
     norm_update,
     normalize,
+    normalize_input,
     position_noise,
 )
 from maven_jax.scene import Scene
@@ -221,7 +222,7 @@ class Simulator:
     def _network_args(self, norm: dict[str, NormStats], step: Step, raw: Raw,
                       structure) -> tuple:
         """(scene, the model's normalised inputs): the `network.apply` arguments."""
-        n = {k: normalize(norm[k], x, m) for k, (x, m) in raw.items()}
+        n = {k: normalize_input(norm[k], x, m) for k, (x, m) in raw.items()}
         return step.scene, self.model.inputs(step, n, structure)
 
     def network_inputs(self, variables, scene: Scene, prev_pos, pos, next_pos, fields):

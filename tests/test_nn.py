@@ -138,6 +138,20 @@ def test_normalizer_floors():
     np.testing.assert_allclose(std, [nn.REL_EPSILON * 5.0, 1.0], rtol=1e-6)
 
 
+def test_a_column_constant_in_the_data_is_fed_as_zero():
+    # columns: constant 5 (std 0 < 1 % of 5), all 0, spread 0.2 (std 0.1 > 1 % of ~5),
+    # spread 0.04 (std 0.02 < 1 % of ~5: the floor decides, not the exact 0)
+    rows = jnp.array([[5.0, 0.0, 4.9, 4.98], [5.0, 0.0, 5.1, 5.02]])
+    stats = nn.norm_update(nn.norm_init(4), rows)
+    np.testing.assert_array_equal(nn.norm_varies(stats), [False, False, True, False])
+    x = jnp.array([[5.3, 2.0, 5.3, 5.3]])  # 6 % off: 6 floors (0.05) from the mean
+    np.testing.assert_allclose(nn.normalize(stats, x), [[6.0, 2.0, 3.0, 6.0]], rtol=1e-3)
+    np.testing.assert_allclose(nn.normalize_input(stats, x), [[0.0, 0.0, 3.0, 0.0]], rtol=1e-3)
+    # masked rows stay 0, and nothing accumulated yet is the identity, as in `normalize`
+    assert np.all(np.asarray(nn.normalize_input(stats, x, jnp.zeros(1, bool))) == 0)
+    np.testing.assert_array_equal(nn.normalize_input(nn.norm_init(4), x), x)
+
+
 def test_noise_and_target_correction():
     rng = np.random.default_rng(2)
     frames = jnp.asarray(rng.standard_normal((3, 500, 3)).astype(np.float32))
