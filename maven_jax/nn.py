@@ -263,9 +263,9 @@ def normalize_input(stats: NormStats, x: jnp.ndarray,
                     mask: jnp.ndarray | None = None) -> jnp.ndarray:
     """`normalize` for a network input, with the columns constant in the data (`norm_varies`
     False) set to 0. Such a column was about 0 on every training row, so the network learned
-    nothing from it; at the floor's scale a 1 % departure in a rollout (a hex's volume, which
-    plastic flow keeps in the training data) would reach the network as one standard deviation
-    and grow without bound."""
+    nothing from it, while at the floor's scale each 1 % that a rollout departs from it (a hex's
+    volume, which plastic flow keeps in the training data) would reach the network as one more
+    standard deviation."""
     return jnp.where(norm_varies(stats), normalize(stats, x, mask), 0.0)
 
 

@@ -446,8 +446,10 @@ def long_section(long: Sequence[dict], records: Sequence[dict], plot: str | None
              "One seed per row (a curve, not a result): each family's recipe rows trained for "
              "a multiple of the study budget, beside the same row and seed at the budget. The "
              "learning rate decays over each run's own steps, so a long run's early checkpoints "
-             "are not the budget run's. Validation: whole rollouts of the validation split; "
-             "test: the checkpoint with the lowest validation score, position RMSE x10³.", "",
+             "are not the budget run's; a run resumed to a new total decays from its rate where "
+             "it stopped (docs/training.md, \"Training longer\"). Validation: whole rollouts "
+             "of the validation split; test: the checkpoint with the lowest validation score, "
+             "position RMSE x10³.", "",
              "| family | row | steps | seed | lowest validation error (step) | test pos 50 | "
              "test pos ALL | MAVEN / MGN, 50 / ALL |", "| --- " * 8 + "|"]
     runs = [*long, *curve_partners(long, records)]
