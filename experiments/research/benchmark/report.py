@@ -33,8 +33,8 @@ PAPER_MS = {"maven": {"cg": 25.48, "dp": 48.27, "mbd": 23.57},
 # of the same variant; mbd: the default row and MGN's correction to the scripted fit (the
 # README's results table).
 ERROR_ROWS = {
-    "mbd": {"maven@32x3": ("maven+fit+base", "maven+fit+corrpf2"),
-            "mgn@42x3": ("mgn+fit+base", "mgn+fit+corrn01")},
+    "mbd": {"maven@32x3": ("maven+fit+noconst", "maven+fit+base", "maven+fit+corrpf2"),
+            "mgn@42x3": ("mgn+fit+noconst", "mgn+fit+base", "mgn+fit+corrn01")},
     "dp": {"maven@32x3": ("maven+recipe", "maven+noise01mm"),
            "mgn@42x3": ("mgn+recipe", "mgn+noise01mm")},
     "cg": {"maven@32x3": ("maven+recipe", "maven+noise005mm"),
