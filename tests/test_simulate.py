@@ -396,11 +396,17 @@ def bend_variant(folder, turn_deg=0.0, length_factor=None, every=1):
 def test_the_shipped_model_says_when_a_scene_is_outside_its_training_data(tmp_path, change,
                                                                           flagged):
     """pretrained:mbd-maven on its example scene: no warning; the same scene turned 90°,
-    3x larger or with a 5x faster clamp: a warning line (its summary carries the report)."""
+    3x larger or with a 5x faster clamp: a warning line (its summary carries the report).
+    Every mbd training cell has one volume and area, so the cell columns are constant in
+    training: the network is fed 0 there (`nn.normalize_input`), and so |z| is 0 even where
+    every cell row is outside the training range (the 3x larger part)."""
     run = shipped.open_run(shipped.DEFAULT_RUN)
     inp = scene_file.load_scene(bend_variant(tmp_path, **change), run, steps=30)
     res = sim_mod.simulate(run, inp, progress=False)
     assert bool(ood.warnings(res.ood)) == flagged, ood.warnings(res.ood)
+    cell = res.ood["groups"]["cell"]
+    assert cell["max_abs_z"] == 0.0 and (cell["share_outside"] == 1.0) == ("length_factor" in
+                                                                           change), cell
     summary = sim_mod.write_output(tmp_path / "out", run, inp, res)
     assert summary["out_of_distribution"]["groups"] == res.ood["groups"]
 
@@ -426,10 +432,9 @@ def test_a_rollout_written_in_pieces_is_the_rollout_in_one_piece(shipped_run, tm
     mm at the first step (XLA compiles a 3-step and a 32-step scan apart), which the model's
     dynamics grow to 0.006 mm RMSE at step 32 (measured; the product's bound is 0.01 mm), and
     each field the same as a share of its largest value (measured at step 32: stress 0.15 %,
-    peeq 0.31 %). The
-    script's pieces are the rows of the whole script; one piece shape compiles; the
-    out-of-distribution report accumulated over the pieces is the report of all their frames
-    at once; the disk estimate holds."""
+    peeq 0.31 %). The script's pieces are the rows of the whole script; one piece shape
+    compiles; the out-of-distribution report accumulated over the pieces is the report of all
+    their frames at once; the disk estimate holds."""
     run, steps = shipped_run, 32
     in_pieces(monkeypatch)
     inp = scene_file.load_scene(scene_file.DEFAULT_SCENE, run, steps)
@@ -465,8 +470,8 @@ def test_a_rollout_written_in_pieces_is_the_rollout_in_one_piece(shipped_run, tm
     for k, name in enumerate(run.spec.fields):
         scale = np.abs(traj.fields[..., k]).max()
         gap = np.abs(fields[name][2:] - traj.fields[:, inp.new_id, k]) / scale
-        assert gap[0].max() <= 1e-5 and np.sqrt(np.mean(gap**2, 1)).max() <= 1e-2, (name,
-                                                                               gap.max(1))
+        per_step = np.sqrt(np.mean(gap**2, 1))
+        assert gap[0].max() <= 1e-5 and per_step.max() <= 1e-2, (name, per_step)
     assert summary["first_nonfinite_step"] is None and np.all(info.finite)
     written = sum(q.stat().st_size for q in (tmp_path / "out").glob("rollout.*"))
     assert 0.9 * sim_mod.output_bytes(inp, len(run.spec.fields)) <= written
