@@ -59,7 +59,8 @@ def test_element_weights_are_a_partition_of_unity(mode, normalisation, heads):
 
 
 @pytest.mark.parametrize("options", [dict(weight_heads=4), dict(element_messages=True),
-                                     dict(element_messages=True, weight_heads=2)])
+                                     dict(element_messages=True, weight_heads=2),
+                                     dict(element_state=True)])
 def test_maven_options_build_a_model_that_steps(options):
     scene, sample = make_case(tiny_trajectory())
     sim = Simulator(model_config("maven", **SMALL, **options), TINY_DATA)

@@ -53,6 +53,9 @@ class ModelConfig(NamedTuple):
     element_messages: bool = False  # MAVEN's Eqs. 7 and 10 sum per-slot messages, an MLP of
     #   the vertex's (element's) latent and that slot's centroid -> vertex vectors, instead of
     #   the latents themselves (not in the paper)
+    element_state: bool = False  # MAVEN's cell and facet latents carried from layer to layer,
+    #   updated by residuals as MGN's edge latents are, instead of re-built each layer from the
+    #   encoded elements (not in the paper)
     element_vectors: bool = False  # MAVEN's cell and facet inputs also carry their centroid ->
     #   vertex vectors, current and rest, in canonical slot order (what MGN's edges carry as
     #   x_s - x_r and X_s - X_r, per element; the paper's Eq. 2 has the scalars only)

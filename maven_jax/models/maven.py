@@ -212,16 +212,23 @@ def facet_cell_weights(a_cf: jnp.ndarray, scene: Scene, slot: jnp.ndarray) -> jn
 
 
 class MavenLayer(nn.Module):
-    """One processor layer (paper Eqs. 7-10; facets only when `use_cells` is False)."""
+    """One processor layer (paper Eqs. 7-10; facets only when `use_cells` is False).
+
+    The carry is h_v [V,L], or with `element_state` (h_v, s_c [C,L], s_f [F,L]): the element
+    latents that Eq. 7 combines with the vertex aggregate, in place of the encoded h_c and h_f,
+    and that each layer updates by a residual, s_c + h_C and s_f + h_F, as MGN's edge latents
+    are (s_c is None without cells)."""
 
     latent: int
     mlp_layers: int
     use_cells: bool = True
+    element_state: bool = False
 
     @nn.compact
-    def __call__(self, h_v: jnp.ndarray, ctx: _Context):
+    def __call__(self, carry, ctx: _Context):
         mlp = lambda name: MLP(self.latent, self.latent, self.mlp_layers, name=name)
-        g, num_f = ctx.geom, ctx.h_facet.shape[0]
+        h_v, s_c, s_f = carry if self.element_state else (carry, ctx.h_cell, ctx.h_facet)
+        g, num_f = ctx.geom, s_f.shape[0]
 
         def gather(a, idx, slots, name):  # Eq. 7's sum, of h_v or of per-slot messages
             return aggregate(a, h_v, idx) if slots is None else \
@@ -232,16 +239,17 @@ class MavenLayer(nn.Module):
                 h = mlp("to_vertex_message")(jnp.broadcast_to(h[:, None], slots.shape), slots)
             return disaggregate(a, h, idx, ctx.inv_deg)
 
-        h_f = mlp("vertex_to_facet")(ctx.h_facet,
-                                     gather(ctx.a_fv, g.facet_idx, ctx.facet_slots, "vertex_facet"))
+        h_f = mlp("vertex_to_facet")(s_f, gather(ctx.a_fv, g.facet_idx, ctx.facet_slots,
+                                                 "vertex_facet"))
         facet_in = [ctx.h_scripted, h_f]
         if ctx.h_contact is not None:
             p = ctx.pairs
             msg = mlp("facet_to_facet")(ctx.h_contact, h_f[p.senders])
             facet_in.append(segment_sum(msg, p.receivers, num_f, p.mask))
+        h_c = None
         if self.use_cells:
-            h_c = mlp("vertex_to_cell")(ctx.h_cell,
-                                        gather(ctx.a_cv, g.cell_idx, ctx.cell_slots, "vertex_cell"))
+            h_c = mlp("vertex_to_cell")(s_c, gather(ctx.a_cv, g.cell_idx, ctx.cell_slots,
+                                                    "vertex_cell"))
             facet_in.append(aggregate(ctx.a_fc, h_c, ctx.facet_cells))
             h_f = mlp("facet_update")(*facet_in)
             h_c = mlp("cell_update")(h_c, aggregate(ctx.a_cf, h_f, ctx.cell_facets))
@@ -251,7 +259,10 @@ class MavenLayer(nn.Module):
             back = scatter(ctx.a_fv, h_f, g.facet_idx, ctx.facet_slots)
         h_up = mlp("vertex_update")(h_v, back)
         u = h_v + h_up
-        return u + FFN(self.latent, self.latent, name="ffn")(u), None
+        h_v = u + FFN(self.latent, self.latent, name="ffn")(u)
+        if not self.element_state:
+            return h_v, None
+        return (h_v, None if h_c is None else s_c + h_c, s_f + h_f), None
 
 
 class Maven(nn.Module):
@@ -273,6 +284,7 @@ class Maven(nn.Module):
     disaggregation: str = "mean"  # DISAGGREGATIONS
     weight_heads: int = 1  # sets of vertex weights per element (see WEIGHTS)
     element_messages: bool = False  # per-slot messages in Eqs. 7 and 10 (docs/model.md)
+    element_state: bool = False  # element latents carried across layers (docs/model.md)
 
     @nn.compact
     @uses_matmul_dtype
@@ -321,9 +333,13 @@ class Maven(nn.Module):
             cell_slots=cell_slots, facet_slots=facet_slots,
         )
         h = mlp("vertex_encoder")(x.vertex)
+        if self.element_state:
+            h = (h, ctx.h_cell, ctx.h_facet)
         h = layer_stack(MavenLayer, self.layers, self.scan_layers, h, ctx,
                         unroll=self.scan_unroll, latent=self.latent,
-                        mlp_layers=self.processor_mlp_layers, use_cells=self.use_cells)
+                        mlp_layers=self.processor_mlp_layers, use_cells=self.use_cells,
+                        element_state=self.element_state)
+        h = h[0] if self.element_state else h
         return Decoder(self.latent, self.num_fields, self.mlp_layers, name="decoder")(h)
 
 
@@ -401,6 +417,7 @@ class MavenModel(Model):
                      aggregator=config.aggregator, weights=config.weights,
                      disaggregation=config.disaggregation, weight_heads=config.weight_heads,
                      element_messages=config.element_messages,
+                     element_state=config.element_state,
                      use_cells=self.use_cells,
                      geometric_weights=self.geometric_weights,
                      geometric_features=self.geometric_features)
