@@ -4,6 +4,7 @@ every model are in test_models.py)."""
 
 from __future__ import annotations
 
+import flax.linen
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,6 +25,7 @@ from test_simulator import (
 from maven_jax import features
 from maven_jax.meshgen import tet_box
 from maven_jax.models.maven import WEIGHTS, ElementWeights
+from maven_jax.nn import MLP
 from maven_jax.scene import pad_vertices
 from maven_jax.simulator import Simulator, model_config
 from maven_jax.types import NodeType
@@ -60,7 +62,8 @@ def test_element_weights_are_a_partition_of_unity(mode, normalisation, heads):
 
 @pytest.mark.parametrize("options", [dict(weight_heads=4), dict(element_messages=True),
                                      dict(element_messages=True, weight_heads=2),
-                                     dict(element_state=True)])
+                                     dict(element_state=True), dict(element_moments=True),
+                                     dict(element_moments=True, element_state=True)])
 def test_maven_options_build_a_model_that_steps(options):
     scene, sample = make_case(tiny_trajectory())
     sim = Simulator(model_config("maven", **SMALL, **options), TINY_DATA)
@@ -192,3 +195,46 @@ def test_a_tet_only_scene_has_4_slot_cells_and_the_same_rollout_as_8(element_vec
     outs = [jitted(sim, "rollout")(variables, sc, _state(sample), kin)[0] for sc in (four, eight)]
     np.testing.assert_allclose(outs[0].pos, outs[1].pos, atol=1e-5)
     np.testing.assert_allclose(outs[0].fields, outs[1].fields, atol=1e-4)
+
+
+def _mlp_calls(sim: Simulator, variables, scene, sample) -> dict[tuple[str, ...], tuple]:
+    """{module path: (inputs, output)} of every MLP the network calls in one step."""
+    calls = {}
+
+    def record(next_fun, args, kwargs, context):
+        out = next_fun(*args, **kwargs)
+        if isinstance(context.module, MLP) and context.method_name == "__call__":
+            calls[context.module.path] = (args, out)
+        return out
+
+    w = sample.world_pos
+    net_args, _ = sim.network_inputs(variables, scene, w[0], w[1], w[2], sample.fields[1])
+    with flax.linen.intercept_methods(record):
+        sim.network.apply({"params": variables["params"]}, *net_args)
+    return calls
+
+
+def test_element_state_carries_the_element_latents_by_residuals():
+    """`element_state`: layer 0's Eq. 7 combines the vertex aggregate with the encoded cell and
+    facet (as the paper's), layer 1's with those plus layer 0's h_C (`cell_update`) and h_F
+    (`facet_update`), as an MGN edge latent gets its update. One layer is the paper's map."""
+    scene, sample = make_case(tiny_trajectory())
+    unrolled = dict(SMALL, scan_layers=False, layers=2)
+    sim = Simulator(model_config("maven", **unrolled, element_state=True), TINY_DATA)
+    variables = random_variables(sim, scene, sample)
+    calls = _mlp_calls(sim, variables, scene, sample)
+    out = lambda *path: np.asarray(calls[path][1])
+    first_input = lambda *path: np.asarray(calls[path][0][0])
+    for element, update in (("cell", "cell_update"), ("facet", "facet_update")):
+        encoded = out(f"{element}_encoder")
+        np.testing.assert_array_equal(first_input("processor_0", f"vertex_to_{element}"), encoded)
+        np.testing.assert_allclose(first_input("processor_1", f"vertex_to_{element}"),
+                                   encoded + out("processor_0", update), rtol=1e-6, atol=1e-6)
+        assert np.abs(out("processor_0", update)).max() > 0.1  # the state does change
+    one = dict(unrolled, layers=1)
+    paper = Simulator(model_config("maven", **one), TINY_DATA)
+    state = Simulator(model_config("maven", **one, element_state=True), TINY_DATA)
+    variables = random_variables(paper, scene, sample)
+    step = lambda s: np.asarray(jitted(s, "step")(variables, scene, _state(sample),
+                                                  sample.world_pos[2])[0].pos)
+    np.testing.assert_array_equal(step(state), step(paper))

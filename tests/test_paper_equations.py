@@ -240,6 +240,30 @@ def test_weight_heads_aggregate_each_channel_group_with_its_own_weights():
 
 
 
+def test_element_moments_by_hand_on_a_right_tet():
+    """`element_moments`, on the right tet (centroid (1/4, 1/4, 1/4)) in an 8-slot row whose
+    padded slots (d = 0) point at vertex 4. Eq. 7's moment of a linear field h = g . x is
+    (sum_k d_k d_k^T) g = (I - J/4) g, J all ones: (1, 2, 3) -> (-1/2, 1/2, 3/2); a constant
+    field has moment 0. Eq. 10's moment gives vertex k its own d_k . p, here p = (1, 0, 0) in
+    channel 0 and (0, 0, 2) in channel 1: 0 to the padded slots' vertex, 0 summed over the
+    cell (a difference of its vertices, as the internal forces of a uniform stress)."""
+    d = np.zeros((1, 8, 3))
+    d[0, :4] = RIGHT_TET - 0.25
+    idx = jnp.array([[0, 1, 2, 3, 4, 4, 4, 4]])
+    h = np.zeros((5, 2))
+    h[:4, 0] = RIGHT_TET @ [1.0, 2.0, 3.0]
+    h[:4, 1] = 7.0
+    h[4] = 100.0
+    got = np.asarray(maven.moment(jnp.asarray(d), jnp.asarray(h), idx)).reshape(1, 3, 2)
+    np.testing.assert_allclose(got[0, :, 0], [-0.5, 0.5, 1.5], atol=1e-6)
+    np.testing.assert_allclose(got[0, :, 1], [0, 0, 0], atol=1e-6)
+    p = jnp.array([[[1.0, 0.0], [0.0, 0.0], [0.0, 2.0]]])  # [N,3,L]: the x and z vectors
+    back = np.asarray(maven.moment_back(jnp.asarray(d), p, idx, 5))
+    np.testing.assert_allclose(back[:, 0], [-0.25, 0.75, -0.25, -0.25, 0], atol=1e-6)
+    np.testing.assert_allclose(back[:, 1], [-0.5, -0.5, -0.5, 1.5, 0], atol=1e-6)
+    np.testing.assert_allclose(back[:4].sum(0), [0, 0], atol=1e-6)
+
+
 def test_element_messages_sum_per_slot_messages_with_the_weights():
     """`element_messages`: Eq. 7 sums per-slot messages m[n,k] (not h_v) with the weights and
     Eq. 10 gives vertex idx[n,k] the weighted message of its own slot, by hand on two tets."""

@@ -56,6 +56,9 @@ class ModelConfig(NamedTuple):
     element_state: bool = False  # MAVEN's cell and facet latents carried from layer to layer,
     #   updated by residuals as MGN's edge latents are, instead of re-built each layer from the
     #   encoded elements (not in the paper)
+    element_moments: bool = False  # MAVEN's Eq. 7 also takes the first moment sum_k d_k (x) h_k
+    #   of the vertex latents over the element (d_k its centroid -> vertex vectors) and Eq. 10
+    #   gives each vertex sum_j d_j P_j(h_e) by its own d (not in the paper)
     element_vectors: bool = False  # MAVEN's cell and facet inputs also carry their centroid ->
     #   vertex vectors, current and rest, in canonical slot order (what MGN's edges carry as
     #   x_s - x_r and X_s - X_r, per element; the paper's Eq. 2 has the scalars only)

@@ -33,6 +33,7 @@ from maven_jax.nn import (
     FFN,
     MLP,
     Decoder,
+    Dense,
     layer_stack,
     masked_softmax,
     segment_sum,
@@ -89,6 +90,8 @@ class _Context(NamedTuple):
     pairs: ContactPairs | None
     cell_slots: jnp.ndarray | None = None  # [C,W,L] encoded slot geometry (`element_messages`)
     facet_slots: jnp.ndarray | None = None  # [F,4,L]
+    cell_d: jnp.ndarray | None = None  # [C,W,3] masked centroid -> vertex (`element_moments`)
+    facet_d: jnp.ndarray | None = None  # [F,4,3]
 
 
 class ElementWeights(nn.Module):
@@ -190,6 +193,21 @@ def combine(weights: jnp.ndarray, msg: jnp.ndarray) -> jnp.ndarray:
     return jnp.sum(w[..., None] * _split(msg, w.shape[-1]), 1).reshape(msg.shape[0], -1)
 
 
+def moment(d: jnp.ndarray, h: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
+    """[N,3L]: sum_k d[n,k] (x) h[idx[n,k]], the first moment of the vertex latents over an
+    element (`element_moments`): for a field linear over the element, (sum_k d d^T) times its
+    gradient. d [N,K,3] centroid -> vertex vectors, 0 on padded slots."""
+    return jnp.einsum("nkj,nkl->njl", d, h[idx]).reshape(idx.shape[0], -1)
+
+
+def moment_back(d: jnp.ndarray, p: jnp.ndarray, idx: jnp.ndarray, num: int) -> jnp.ndarray:
+    """[V,L]: sum over (n,k) with idx[n,k] = v of sum_j d[n,k,j] p[n,j], p [N,3,L]: each
+    vertex of an element gets the element's three vectors combined by its own position in it
+    (`element_moments`), as sigma . grad N_v gives a vertex its force."""
+    msg = jnp.einsum("nkj,njl->nkl", d, p)
+    return segment_sum(msg.reshape(-1, p.shape[-1]), idx.reshape(-1), num)
+
+
 def disaggregate(weights: jnp.ndarray, h: jnp.ndarray, idx: jnp.ndarray,
                  scale: jnp.ndarray) -> jnp.ndarray:
     """[V,L]: scale[v] * sum over (n,k) with idx[n,k] = v of weights[n,k] h[n] (paper Eq. 10,
@@ -230,17 +248,18 @@ class MavenLayer(nn.Module):
         h_v, s_c, s_f = carry if self.element_state else (carry, ctx.h_cell, ctx.h_facet)
         g, num_f = ctx.geom, s_f.shape[0]
 
-        def gather(a, idx, slots, name):  # Eq. 7's sum, of h_v or of per-slot messages
-            return aggregate(a, h_v, idx) if slots is None else \
+        def gather(a, idx, slots, d, name):  # Eq. 7's sum, of h_v or of per-slot messages
+            agg = aggregate(a, h_v, idx) if slots is None else \
                 combine(a, mlp(f"{name}_message")(h_v[idx], slots))
+            return [agg] if d is None else [agg, moment(d, h_v, idx)]
 
         def scatter(a, h, idx, slots):  # Eq. 10, of h or of per-slot messages
             if slots is not None:
                 h = mlp("to_vertex_message")(jnp.broadcast_to(h[:, None], slots.shape), slots)
             return disaggregate(a, h, idx, ctx.inv_deg)
 
-        h_f = mlp("vertex_to_facet")(s_f, gather(ctx.a_fv, g.facet_idx, ctx.facet_slots,
-                                                 "vertex_facet"))
+        h_f = mlp("vertex_to_facet")(s_f, *gather(ctx.a_fv, g.facet_idx, ctx.facet_slots,
+                                                  ctx.facet_d, "vertex_facet"))
         facet_in = [ctx.h_scripted, h_f]
         if ctx.h_contact is not None:
             p = ctx.pairs
@@ -248,16 +267,22 @@ class MavenLayer(nn.Module):
             facet_in.append(segment_sum(msg, p.receivers, num_f, p.mask))
         h_c = None
         if self.use_cells:
-            h_c = mlp("vertex_to_cell")(s_c, gather(ctx.a_cv, g.cell_idx, ctx.cell_slots,
-                                                    "vertex_cell"))
+            h_c = mlp("vertex_to_cell")(s_c, *gather(ctx.a_cv, g.cell_idx, ctx.cell_slots,
+                                                     ctx.cell_d, "vertex_cell"))
             facet_in.append(aggregate(ctx.a_fc, h_c, ctx.facet_cells))
             h_f = mlp("facet_update")(*facet_in)
             h_c = mlp("cell_update")(h_c, aggregate(ctx.a_cf, h_f, ctx.cell_facets))
-            back = scatter(ctx.a_cv, h_c, g.cell_idx, ctx.cell_slots)
+            back, d, h_e, idx = scatter(ctx.a_cv, h_c, g.cell_idx, ctx.cell_slots), ctx.cell_d, \
+                h_c, g.cell_idx
         else:
             h_f = mlp("facet_update")(*facet_in)
-            back = scatter(ctx.a_fv, h_f, g.facet_idx, ctx.facet_slots)
-        h_up = mlp("vertex_update")(h_v, back)
+            back, d, h_e, idx = scatter(ctx.a_fv, h_f, g.facet_idx, ctx.facet_slots), \
+                ctx.facet_d, h_f, g.facet_idx
+        back = [back]
+        if d is not None:
+            p = Dense(3 * self.latent, name="to_vertex_moment")(h_e).reshape(-1, 3, self.latent)
+            back.append(moment_back(d, p, idx, h_v.shape[0]))
+        h_up = mlp("vertex_update")(h_v, *back)
         u = h_v + h_up
         h_v = u + FFN(self.latent, self.latent, name="ffn")(u)
         if not self.element_state:
@@ -285,6 +310,7 @@ class Maven(nn.Module):
     weight_heads: int = 1  # sets of vertex weights per element (see WEIGHTS)
     element_messages: bool = False  # per-slot messages in Eqs. 7 and 10 (docs/model.md)
     element_state: bool = False  # element latents carried across layers (docs/model.md)
+    element_moments: bool = False  # first moments in Eqs. 7 and 10 (docs/model.md)
 
     @nn.compact
     @uses_matmul_dtype
@@ -331,6 +357,9 @@ class Maven(nn.Module):
             inv_deg=disaggregation_scale(back_w, back_idx, num_v, self.disaggregation),
             geom=g, facet_cells=scene.facet_cells, cell_facets=scene.cell_facets, pairs=x.pairs,
             cell_slots=cell_slots, facet_slots=facet_slots,
+            cell_d=None if a_cv is None or not self.element_moments else
+            g.cell_vec * cmask[..., None],
+            facet_d=g.facet_vec * fmask[..., None] if self.element_moments else None,
         )
         h = mlp("vertex_encoder")(x.vertex)
         if self.element_state:
@@ -418,6 +447,7 @@ class MavenModel(Model):
                      disaggregation=config.disaggregation, weight_heads=config.weight_heads,
                      element_messages=config.element_messages,
                      element_state=config.element_state,
+                     element_moments=config.element_moments,
                      use_cells=self.use_cells,
                      geometric_weights=self.geometric_weights,
                      geometric_features=self.geometric_features)
