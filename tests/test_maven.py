@@ -73,6 +73,9 @@ def test_maven_options_build_a_model_that_steps(options):
     params = variables["params"]
     messages = {"vertex_cell_message", "vertex_facet_message", "to_vertex_message"}
     assert (messages <= set(params["processor"])) == options.get("element_messages", False)
+    moments = "to_vertex_moment" in params["processor"] and \
+        "in_2" in params["processor"]["vertex_to_cell"]  # Eq. 7's third input: the moment
+    assert moments == options.get("element_moments", False)
 
 
 def test_element_messages_of_fignet_are_the_facets_only():
