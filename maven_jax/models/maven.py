@@ -272,13 +272,11 @@ class MavenLayer(nn.Module):
             facet_in.append(aggregate(ctx.a_fc, h_c, ctx.facet_cells))
             h_f = mlp("facet_update")(*facet_in)
             h_c = mlp("cell_update")(h_c, aggregate(ctx.a_cf, h_f, ctx.cell_facets))
-            back, d, h_e, idx = scatter(ctx.a_cv, h_c, g.cell_idx, ctx.cell_slots), ctx.cell_d, \
-                h_c, g.cell_idx
+            a, h_e, idx, slots, d = ctx.a_cv, h_c, g.cell_idx, ctx.cell_slots, ctx.cell_d
         else:
             h_f = mlp("facet_update")(*facet_in)
-            back, d, h_e, idx = scatter(ctx.a_fv, h_f, g.facet_idx, ctx.facet_slots), \
-                ctx.facet_d, h_f, g.facet_idx
-        back = [back]
+            a, h_e, idx, slots, d = ctx.a_fv, h_f, g.facet_idx, ctx.facet_slots, ctx.facet_d
+        back = [scatter(a, h_e, idx, slots)]
         if d is not None:
             p = Dense(3 * self.latent, name="to_vertex_moment")(h_e).reshape(-1, 3, self.latent)
             back.append(moment_back(d, p, idx, h_v.shape[0]))
