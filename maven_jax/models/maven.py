@@ -90,8 +90,6 @@ class _Context(NamedTuple):
     pairs: ContactPairs | None
     cell_slots: jnp.ndarray | None = None  # [C,W,L] encoded slot geometry (`element_messages`)
     facet_slots: jnp.ndarray | None = None  # [F,4,L]
-    cell_d: jnp.ndarray | None = None  # [C,W,3] masked centroid -> vertex (`element_moments`)
-    facet_d: jnp.ndarray | None = None  # [F,4,3]
 
 
 class ElementWeights(nn.Module):
@@ -197,7 +195,8 @@ def moment(d: jnp.ndarray, h: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
     """[N,3L]: sum_k d[n,k] (x) h[idx[n,k]], the first moment of the vertex latents over an
     element (`element_moments`): for a field linear over the element, (sum_k d d^T) times its
     gradient. d [N,K,3] centroid -> vertex vectors, 0 on padded slots."""
-    return jnp.einsum("nkj,nkl->njl", d, h[idx]).reshape(idx.shape[0], -1)
+    out = sum(d[:, k, :, None] * h[idx[:, k]][:, None] for k in range(idx.shape[1]))
+    return out.reshape(idx.shape[0], -1)  # one term per slot, as in `aggregate`
 
 
 def moment_back(d: jnp.ndarray, p: jnp.ndarray, idx: jnp.ndarray, num: int) -> jnp.ndarray:
@@ -241,6 +240,7 @@ class MavenLayer(nn.Module):
     mlp_layers: int
     use_cells: bool = True
     element_state: bool = False
+    element_moments: bool = False  # Eqs. 7 and 10 also over the first moments (`moment`)
 
     @nn.compact
     def __call__(self, carry, ctx: _Context):
@@ -251,7 +251,7 @@ class MavenLayer(nn.Module):
         def gather(a, idx, slots, d, name):  # Eq. 7's sum, of h_v or of per-slot messages
             agg = aggregate(a, h_v, idx) if slots is None else \
                 combine(a, mlp(f"{name}_message")(h_v[idx], slots))
-            return [agg] if d is None else [agg, moment(d, h_v, idx)]
+            return [agg, moment(d, h_v, idx)] if self.element_moments else [agg]
 
         def scatter(a, h, idx, slots):  # Eq. 10, of h or of per-slot messages
             if slots is not None:
@@ -259,7 +259,7 @@ class MavenLayer(nn.Module):
             return disaggregate(a, h, idx, ctx.inv_deg)
 
         h_f = mlp("vertex_to_facet")(s_f, *gather(ctx.a_fv, g.facet_idx, ctx.facet_slots,
-                                                  ctx.facet_d, "vertex_facet"))
+                                                  g.facet_vec, "vertex_facet"))
         facet_in = [ctx.h_scripted, h_f]
         if ctx.h_contact is not None:
             p = ctx.pairs
@@ -268,16 +268,16 @@ class MavenLayer(nn.Module):
         h_c = None
         if self.use_cells:
             h_c = mlp("vertex_to_cell")(s_c, *gather(ctx.a_cv, g.cell_idx, ctx.cell_slots,
-                                                     ctx.cell_d, "vertex_cell"))
+                                                     g.cell_vec, "vertex_cell"))
             facet_in.append(aggregate(ctx.a_fc, h_c, ctx.facet_cells))
             h_f = mlp("facet_update")(*facet_in)
             h_c = mlp("cell_update")(h_c, aggregate(ctx.a_cf, h_f, ctx.cell_facets))
-            a, h_e, idx, slots, d = ctx.a_cv, h_c, g.cell_idx, ctx.cell_slots, ctx.cell_d
+            a, h_e, idx, slots, d = ctx.a_cv, h_c, g.cell_idx, ctx.cell_slots, g.cell_vec
         else:
             h_f = mlp("facet_update")(*facet_in)
-            a, h_e, idx, slots, d = ctx.a_fv, h_f, g.facet_idx, ctx.facet_slots, ctx.facet_d
+            a, h_e, idx, slots, d = ctx.a_fv, h_f, g.facet_idx, ctx.facet_slots, g.facet_vec
         back = [scatter(a, h_e, idx, slots)]
-        if d is not None:
+        if self.element_moments:
             p = Dense(3 * self.latent, name="to_vertex_moment")(h_e).reshape(-1, 3, self.latent)
             back.append(moment_back(d, p, idx, h_v.shape[0]))
         h_up = mlp("vertex_update")(h_v, *back)
@@ -355,9 +355,6 @@ class Maven(nn.Module):
             inv_deg=disaggregation_scale(back_w, back_idx, num_v, self.disaggregation),
             geom=g, facet_cells=scene.facet_cells, cell_facets=scene.cell_facets, pairs=x.pairs,
             cell_slots=cell_slots, facet_slots=facet_slots,
-            cell_d=None if a_cv is None or not self.element_moments else
-            g.cell_vec * cmask[..., None],
-            facet_d=g.facet_vec * fmask[..., None] if self.element_moments else None,
         )
         h = mlp("vertex_encoder")(x.vertex)
         if self.element_state:
@@ -365,7 +362,8 @@ class Maven(nn.Module):
         h = layer_stack(MavenLayer, self.layers, self.scan_layers, h, ctx,
                         unroll=self.scan_unroll, latent=self.latent,
                         mlp_layers=self.processor_mlp_layers, use_cells=self.use_cells,
-                        element_state=self.element_state)
+                        element_state=self.element_state,
+                        element_moments=self.element_moments)
         h = h[0] if self.element_state else h
         return Decoder(self.latent, self.num_fields, self.mlp_layers, name="decoder")(h)
 
