@@ -100,6 +100,18 @@ def element_vectors(vec, idx, vmask, scene: Scene, slots: int) -> jnp.ndarray:
     return jnp.concatenate([pad(vec), pad(rest)], -1)
 
 
+def element_strain(scene: Scene, geom: StepGeometry) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Raw cell [C,6] and facet [F,6] Green strains (`geometry.green_strain`) at the step's
+    positions: what a finite element computes its stress from."""
+    cell = geometry.green_strain(geom.cell_vec, rest_vectors(scene, geom.cell_idx,
+                                                             geom.cell_vmask), geom.cell_vmask)
+    rest_normal, _ = geometry.facet_normal(scene.mesh_pos[scene.facets])
+    facet = geometry.green_strain(geom.facet_vec, rest_vectors(scene, geom.facet_idx,
+                                                               geom.facet_vmask),
+                                  geom.facet_vmask, geom.facet_normal, rest_normal)
+    return cell, facet
+
+
 FIT_RCOND = 1e-6  # spread (eigenvalue) below this share of a body's largest counts as none
 
 

@@ -129,6 +129,32 @@ def centroid_vectors(x: jnp.ndarray, mask: jnp.ndarray) -> tuple[jnp.ndarray, jn
     return c, jnp.where(mask[..., None], x - c[..., None, :], 0.0)
 
 
+def green_strain(vec: jnp.ndarray, rest: jnp.ndarray, mask: jnp.ndarray,
+                 normal: jnp.ndarray | None = None,
+                 rest_normal: jnp.ndarray | None = None) -> jnp.ndarray:
+    """[...,6] Green-Lagrange strain E = (F^T F - I) / 2 (xx, yy, zz, xy, yz, xz, in the rest
+    frame) of the least-squares affine map F from an element's rest centroid->vertex vectors
+    rest [...,K,3] to its current ones vec (exact for a tet, the best fit for a hex; 0 on padded
+    slots, mask [...,K]). A facet's vectors span a plane only: with its unit normals given
+    (current and rest), F also maps the rest normal to the current one, so E is the in-plane
+    strain and 0 along the normal. Zero for a rigid motion; finite for degenerate elements."""
+    m = mask.astype(vec.dtype)[..., None]
+    a = jnp.einsum("...ki,...kj->...ij", vec * m, rest)
+    b = jnp.einsum("...ki,...kj->...ij", rest * m, rest)
+    scale = jnp.trace(b, axis1=-2, axis2=-1)[..., None, None]
+    if normal is not None:
+        s = 0.5 * scale
+        a = a + s * normal[..., :, None] * rest_normal[..., None, :]
+        b = b + s * rest_normal[..., :, None] * rest_normal[..., None, :]
+    eye = jnp.eye(3, dtype=vec.dtype)
+    b = b + 1e-6 * jnp.maximum(scale, _TINY) * eye  # a sliver stays invertible
+    f = jnp.swapaxes(jnp.linalg.solve(b, jnp.swapaxes(a, -1, -2)), -1, -2)  # a b^-1
+    e = 0.5 * (jnp.einsum("...ki,...kj->...ij", f, f) - eye)
+    out = jnp.stack([e[..., 0, 0], e[..., 1, 1], e[..., 2, 2], e[..., 0, 1], e[..., 1, 2],
+                     e[..., 0, 2]], -1)
+    return jnp.where(jnp.any(mask, -1)[..., None], out, 0.0)
+
+
 # A fixed direction with no rational relation between its components: `canonical_order` sorts
 # an element's vertices by their projection on it, so two vertices tie only when they coincide.
 _TIE_DIRECTION = np.array([1.0, 0.6180339887, 0.4142135624]) / np.sqrt(1 + 0.6180339887**2

@@ -63,7 +63,9 @@ def test_element_weights_are_a_partition_of_unity(mode, normalisation, heads):
 @pytest.mark.parametrize("options", [dict(weight_heads=4), dict(element_messages=True),
                                      dict(element_messages=True, weight_heads=2),
                                      dict(element_state=True), dict(element_moments=True),
-                                     dict(element_moments=True, element_state=True)])
+                                     dict(element_moments=True, element_state=True),
+                                     dict(element_strain=True),
+                                     dict(element_strain=True, element_vectors=True)])
 def test_maven_options_build_a_model_that_steps(options):
     scene, sample = make_case(tiny_trajectory())
     sim = Simulator(model_config("maven", **SMALL, **options), TINY_DATA)
@@ -76,6 +78,8 @@ def test_maven_options_build_a_model_that_steps(options):
     moments = "to_vertex_moment" in params["processor"] and \
         "in_2" in params["processor"]["vertex_to_cell"]  # Eq. 7's third input: the moment
     assert moments == options.get("element_moments", False)
+    width = 4 + 48 * options.get("element_vectors", False) + 6 * options.get("element_strain", False)
+    assert params["cell_encoder"]["in_0"]["kernel"].shape[0] == width  # Eq. 2 (+ the options)
 
 
 def test_element_messages_of_fignet_are_the_facets_only():

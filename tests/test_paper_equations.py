@@ -202,6 +202,49 @@ def test_element_vectors_current_then_rest_in_canonical_order():
         scene, wp[0], wp[1], wp[2], sample.fields[0])[1]
 
 
+def _rotation(a, b, c) -> np.ndarray:
+    """A rotation matrix from three angles (about x, then y, then z)."""
+    cx, sx, cy, sy, cz, sz = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _voigt(e: np.ndarray) -> np.ndarray:
+    return e[[0, 1, 2, 0, 1, 0], [0, 1, 2, 1, 2, 2]]
+
+
+def test_element_strain_of_an_affine_motion_by_hand():
+    """`model.element_strain` (not in the paper): a right tet and a unit box moved by one
+    affine map x = R F X + t. Each cell's strain is (F^T F - I) / 2, exact for the tet and for
+    the box's least-squares fit; each facet's is that tensor's in-plane part P E P (P = I - n n^T,
+    n the facet's rest normal), 0 along its normal; a rigid motion (F = I) strains nothing."""
+    rest = np.concatenate([RIGHT_TET, BOX + [3, 0, 0]])
+    scene = make_scene(rest, np.zeros(12, np.int32), np.arange(4)[None], 4 + np.arange(8)[None])
+    r = _rotation(0.3, -1.1, 0.7)
+    for f in (np.array([[2.0, 0.3, 0.0], [0.0, 1.0, 0.1], [0.2, 0.0, 0.9]]), np.eye(3)):
+        x = rest @ (r @ f).T + [5.0, -2.0, 1.0]
+        pos = jnp.asarray(np.pad(x, ((0, scene.node_type.shape[0] - 12), (0, 0))), jnp.float32)
+        cell, facet = map(np.asarray, feat.element_strain(scene, feat.step_geometry(scene, pos)))
+        e = 0.5 * (f.T @ f - np.eye(3))
+        np.testing.assert_allclose(cell[:2], [_voigt(e)] * 2, atol=2e-5)
+        assert not np.any(cell[2:]) and not np.any(facet[~np.asarray(scene.facet_mask)])
+        for k in np.flatnonzero(np.asarray(scene.facet_mask)):
+            v = np.asarray(scene.facets[k])
+            n = np.cross(rest[v[1]] - rest[v[0]], rest[v[2]] - rest[v[0]])
+            p = np.eye(3) - np.outer(n, n) / (n @ n)
+            np.testing.assert_allclose(facet[k], _voigt(p @ e @ p), atol=2e-5, err_msg=f"{k}")
+    sim = Simulator(model_config("maven", **SMALL, element_strain=True), TINY_DATA)
+    scene, sample = make_case(tiny_trajectory())
+    wp = sample.world_pos
+    raw = sim._raw(scene, wp[0], wp[1], wp[2], sample.fields[0])[1]
+    assert raw["cell_strain"][0].shape == (scene.cells.shape[0], 6)
+    assert raw["facet_strain"][0].shape == (scene.facets.shape[0], 6)
+    assert "cell_strain" not in Simulator(model_config("maven", **SMALL), TINY_DATA)._raw(
+        scene, wp[0], wp[1], wp[2], sample.fields[0])[1]
+
+
 def test_eq1_vertex_inputs_node_type_velocity_fields():
     scene, pos, _ = _facing_facets()
     prev = pos.at[0].add(jnp.array([0.1, 0.0, -0.2]))

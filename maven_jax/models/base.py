@@ -62,6 +62,9 @@ class ModelConfig(NamedTuple):
     element_vectors: bool = False  # MAVEN's cell and facet inputs also carry their centroid ->
     #   vertex vectors, current and rest, in canonical slot order (what MGN's edges carry as
     #   x_s - x_r and X_s - X_r, per element; the paper's Eq. 2 has the scalars only)
+    element_strain: bool = False  # MAVEN's cell and facet inputs also carry their Green strain
+    #   (`geometry.green_strain`: from the least-squares map of the rest element onto the current
+    #   one), the quantity a finite element computes its stress from (not in the paper)
     scan_layers: bool = True  # nn.scan over processor layers (stacked parameters)
     scan_unroll: int = 0  # layers per iteration of that scan's loop (`nn.layer_stack`): 0 = all
     #   (no loop: a faster training step), 1 = compile time flat in depth

@@ -62,8 +62,9 @@ class MavenInputs(NamedTuple):
     """Normalised per-step inputs of MAVEN (masked rows are 0)."""
 
     vertex: jnp.ndarray  # [V,dv]
-    cell: jnp.ndarray  # [C,4] (+ [C,48] with ModelConfig.element_vectors, 8 slots padded)
-    facet: jnp.ndarray  # [F,4] (+ [F,24])
+    cell: jnp.ndarray  # [C,4] (+ [C,48] with ModelConfig.element_vectors, 8 slots padded;
+    #   + [C,6] with ModelConfig.element_strain)
+    facet: jnp.ndarray  # [F,4] (+ [F,24]; + [F,6])
     facet_scripted: jnp.ndarray  # [F,16]
     geom: StepGeometry  # index tables + scale-normalised element vectors
     contact: jnp.ndarray | None  # [K,34] or None when the scene cannot touch
@@ -413,6 +414,10 @@ class MavenModel(Model):
             raw["facet_shape"] = (feat.element_vectors(geom.facet_vec, geom.facet_idx,
                                                        geom.facet_vmask, scene, MAX_FACET_VERTS),
                                   scene.facet_mask)
+        if config.element_strain:
+            cell, facet = feat.element_strain(scene, geom)
+            raw["cell_strain"] = (cell, scene.cell_mask)
+            raw["facet_strain"] = (facet, scene.facet_mask)
         if config.element_messages:
             for k, idx, vmask in (("cell", geom.cell_idx, geom.cell_vmask),
                                   ("facet", geom.facet_idx, geom.facet_vmask)):
@@ -430,8 +435,9 @@ class MavenModel(Model):
         # constant to 0: it is put back after normalisation
         flag = feat.is_scripted(step.scene).astype(n["scripted"].dtype)
         scripted = n["scripted"].at[:, 0].set(flag)
-        cell, facet = (jnp.concatenate([n[k], n[f"{k}_shape"]], -1) if f"{k}_shape" in n
-                       else n[k] for k in ("cell", "facet"))
+        cell, facet = (jnp.concatenate([n[k]] + [n[f"{k}_{extra}"] for extra in ("shape", "strain")
+                                                 if f"{k}_{extra}" in n], -1)
+                       for k in ("cell", "facet"))
         return MavenInputs(n["vertex"], cell, facet, feat.facet_scripted(geom, scripted), geom,
                            n.get("contact"), step.pairs, n.get("cell_rest_vec"),
                            n.get("facet_rest_vec"))
