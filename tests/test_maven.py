@@ -78,8 +78,8 @@ def test_maven_options_build_a_model_that_steps(options):
     moments = "to_vertex_moment" in params["processor"] and \
         "in_2" in params["processor"]["vertex_to_cell"]  # Eq. 7's third input: the moment
     assert moments == options.get("element_moments", False)
-    width = 4 + 48 * options.get("element_vectors", False) + 6 * options.get("element_strain", False)
-    assert params["cell_encoder"]["in_0"]["kernel"].shape[0] == width  # Eq. 2 (+ the options)
+    extra = 48 * options.get("element_vectors", False) + 6 * options.get("element_strain", False)
+    assert params["cell_encoder"]["in_0"]["kernel"].shape[0] == 4 + extra  # Eq. 2 (+ the options)
 
 
 def test_element_messages_of_fignet_are_the_facets_only():
