@@ -194,6 +194,18 @@ def contact_features(geom: StepGeometry, pairs: ContactPairs) -> jnp.ndarray:
     return jnp.where(pairs.mask[:, None], feat, 0.0)
 
 
+def contact_gaps(geom: StepGeometry, pairs: ContactPairs) -> jnp.ndarray:
+    """[K,2] signed distance of each face-face edge's receiver centroid from the sender's plane
+    (along the sender's unit normal) and of the sender's centroid from the receiver's plane:
+    a facing pair's gap, which Eq. 3's vectors give only as a product the network would have
+    to learn; 0 on padded pairs."""
+    r, s = pairs.receivers, pairs.senders
+    d = geom.facet_centroid[r] - geom.facet_centroid[s]
+    gaps = jnp.stack([jnp.sum(geom.facet_normal[s] * d, -1),
+                      -jnp.sum(geom.facet_normal[r] * d, -1)], -1)
+    return jnp.where(pairs.mask[:, None], gaps, 0.0)
+
+
 def mesh_edges(scene: Scene) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Directed mesh edges, both ways: (senders [2E], receivers [2E], mask [2E])."""
     e = scene.edges

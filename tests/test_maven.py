@@ -65,7 +65,8 @@ def test_element_weights_are_a_partition_of_unity(mode, normalisation, heads):
                                      dict(element_state=True), dict(element_moments=True),
                                      dict(element_moments=True, element_state=True),
                                      dict(element_strain=True),
-                                     dict(element_strain=True, element_vectors=True)])
+                                     dict(element_strain=True, element_vectors=True),
+                                     dict(contact_gap=True)])
 def test_maven_options_build_a_model_that_steps(options):
     scene, sample = make_case(tiny_trajectory())
     sim = Simulator(model_config("maven", **SMALL, **options), TINY_DATA)
@@ -80,6 +81,8 @@ def test_maven_options_build_a_model_that_steps(options):
     assert moments == options.get("element_moments", False)
     extra = 48 * options.get("element_vectors", False) + 6 * options.get("element_strain", False)
     assert params["cell_encoder"]["in_0"]["kernel"].shape[0] == 4 + extra  # Eq. 2 (+ the options)
+    gap = 2 * options.get("contact_gap", False)
+    assert params["contact_encoder"]["in_0"]["kernel"].shape[0] == 34 + gap  # Eq. 3 (+ gaps)
 
 
 def test_element_messages_of_fignet_are_the_facets_only():

@@ -89,6 +89,14 @@ def test_eq3_face_face_features_of_two_facing_facets():
                            [0, 0, -1], [0, 0, 1]])
     np.testing.assert_allclose(got, want, atol=1e-6)
     assert np.all(np.asarray(feat.contact_features(geom, pairs))[1:] == 0)  # padded pairs
+    # `model.contact_gap` (not in the paper): each centroid 0.1 from the other facet's plane, on
+    # the side its normal points to; the triangle lowered to 0.05 below the top face: -0.15
+    gaps = np.asarray(feat.contact_gaps(geom, pairs))
+    np.testing.assert_allclose(gaps[0], [0.1, 0.1], atol=1e-6)
+    assert np.all(gaps[1:] == 0)
+    low = feat.step_geometry(scene, pos.at[8:11, 2].add(-0.25))
+    np.testing.assert_allclose(np.asarray(feat.contact_gaps(low, pairs))[0], [-0.15, -0.15],
+                               atol=1e-6)
 
 
 def test_eq4_eq5_scripted_features_and_the_flag_through_the_normaliser():

@@ -153,6 +153,7 @@ def get_config(dataset: str = DEFAULTS["dataset"], model: str = DEFAULTS["model"
             "element_state": False,
             "element_moments": False,
             "element_strain": False,
+            "contact_gap": False,
             "scan_layers": True,
             "scan_unroll": 0,
             "matmul_dtype": p["matmul_dtype"],
@@ -202,7 +203,7 @@ ADDED_KEYS = {"model.scripted_fit": False, "model.scan_unroll": 1,
               "model.element_vectors": False, "data.augment_rotation": False,
               "model.weight_heads": 1, "model.element_messages": False,
               "model.element_state": False, "model.element_moments": False,
-              "model.element_strain": False}
+              "model.element_strain": False, "model.contact_gap": False}
 
 # Keys that may change between a checkpoint and a resumed run: those that do not affect the
 # result beyond float round-off (`model.scan_unroll` and `train.microbatch` change the order of

@@ -65,6 +65,8 @@ class ModelConfig(NamedTuple):
     element_strain: bool = False  # MAVEN's cell and facet inputs also carry their Green strain
     #   (`geometry.green_strain`: from the least-squares map of the rest element onto the current
     #   one), the quantity a finite element computes its stress from (not in the paper)
+    contact_gap: bool = False  # MAVEN's face-face contact inputs also carry the two signed
+    #   centroid-to-plane distances of each pair (`features.contact_gaps`; not in the paper)
     scan_layers: bool = True  # nn.scan over processor layers (stacked parameters)
     scan_unroll: int = 0  # layers per iteration of that scan's loop (`nn.layer_stack`): 0 = all
     #   (no loop: a faster training step), 1 = compile time flat in depth

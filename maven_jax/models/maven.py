@@ -67,7 +67,8 @@ class MavenInputs(NamedTuple):
     facet: jnp.ndarray  # [F,4] (+ [F,24]; + [F,6])
     facet_scripted: jnp.ndarray  # [F,16]
     geom: StepGeometry  # index tables + scale-normalised element vectors
-    contact: jnp.ndarray | None  # [K,34] or None when the scene cannot touch
+    contact: jnp.ndarray | None  # [K,34] (+ [K,2] with ModelConfig.contact_gap) or None when
+    #   the scene cannot touch
     pairs: ContactPairs | None
     cell_rest_vec: jnp.ndarray | None = None  # [C,W,3] rest centroid -> vertex, `element_messages`
     facet_rest_vec: jnp.ndarray | None = None  # [F,4,3]
@@ -424,6 +425,8 @@ class MavenModel(Model):
                 raw[f"{k}_rest_vec"] = (feat.rest_vectors(scene, idx, vmask), raw[f"{k}_vec"][1])
         if pairs is not None:
             raw["contact"] = (feat.contact_features(geom, pairs), pairs.mask)
+            if config.contact_gap:
+                raw["contact_gap"] = (feat.contact_gaps(geom, pairs), pairs.mask)
         return raw, geom
 
     def inputs(self, step: Step, normalised: dict[str, jnp.ndarray],
@@ -438,8 +441,11 @@ class MavenModel(Model):
         cell, facet = (jnp.concatenate([n[k]] + [n[f"{k}_{extra}"] for extra in ("shape", "strain")
                                                  if f"{k}_{extra}" in n], -1)
                        for k in ("cell", "facet"))
+        contact = n.get("contact")
+        if "contact_gap" in n:
+            contact = jnp.concatenate([contact, n["contact_gap"]], -1)
         return MavenInputs(n["vertex"], cell, facet, feat.facet_scripted(geom, scripted), geom,
-                           n.get("contact"), step.pairs, n.get("cell_rest_vec"),
+                           contact, step.pairs, n.get("cell_rest_vec"),
                            n.get("facet_rest_vec"))
 
     def network(self, config: ModelConfig, num_fields: int) -> Maven:
