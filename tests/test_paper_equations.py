@@ -187,6 +187,14 @@ def test_eq10_disaggregation_sum_and_mean(mode):
         np.testing.assert_allclose(got[v], want, rtol=1e-6, atol=1e-7, err_msg=f"vertex {v}")
 
 
+def _tiny_raw(**options):
+    """The tiny scene and the raw inputs of its first step for a MAVEN with `options`."""
+    sim = Simulator(model_config("maven", **SMALL, **options), TINY_DATA)
+    scene, sample = make_case(tiny_trajectory())
+    wp = sample.world_pos
+    return scene, sim._raw(scene, wp[0], wp[1], wp[2], sample.fields[0])[1]
+
+
 def test_element_vectors_current_then_rest_in_canonical_order():
     """`model.element_vectors` (not in the paper): a unit box stretched 2x along x carries its
     centroid->vertex vectors, current then rest, in the rest shape's order (the corners by their
@@ -200,14 +208,10 @@ def test_element_vectors_current_then_rest_in_canonical_order():
     rest = BOX[order] - 0.5
     np.testing.assert_allclose(got[0], np.r_[np.ravel(rest * [2, 1, 1]), np.ravel(rest)],
                                atol=1e-6)
-    sim = Simulator(model_config("maven", **SMALL, element_vectors=True), TINY_DATA)
-    scene, sample = make_case(tiny_trajectory())
-    wp = sample.world_pos
-    raw = sim._raw(scene, wp[0], wp[1], wp[2], sample.fields[0])[1]
+    scene, raw = _tiny_raw(element_vectors=True)
     assert raw["cell_shape"][0].shape == (scene.cells.shape[0], 48)
     assert raw["facet_shape"][0].shape == (scene.facets.shape[0], 24)
-    assert "cell_shape" not in Simulator(model_config("maven", **SMALL), TINY_DATA)._raw(
-        scene, wp[0], wp[1], wp[2], sample.fields[0])[1]
+    assert "cell_shape" not in _tiny_raw()[1]
 
 
 def _rotation(a, b, c) -> np.ndarray:
@@ -243,14 +247,10 @@ def test_element_strain_of_an_affine_motion_by_hand():
             n = np.cross(rest[v[1]] - rest[v[0]], rest[v[2]] - rest[v[0]])
             p = np.eye(3) - np.outer(n, n) / (n @ n)
             np.testing.assert_allclose(facet[k], _voigt(p @ e @ p), atol=2e-5, err_msg=f"{k}")
-    sim = Simulator(model_config("maven", **SMALL, element_strain=True), TINY_DATA)
-    scene, sample = make_case(tiny_trajectory())
-    wp = sample.world_pos
-    raw = sim._raw(scene, wp[0], wp[1], wp[2], sample.fields[0])[1]
+    scene, raw = _tiny_raw(element_strain=True)
     assert raw["cell_strain"][0].shape == (scene.cells.shape[0], 6)
     assert raw["facet_strain"][0].shape == (scene.facets.shape[0], 6)
-    assert "cell_strain" not in Simulator(model_config("maven", **SMALL), TINY_DATA)._raw(
-        scene, wp[0], wp[1], wp[2], sample.fields[0])[1]
+    assert "cell_strain" not in _tiny_raw()[1]
 
 
 def test_eq1_vertex_inputs_node_type_velocity_fields():
